@@ -1,0 +1,155 @@
+"""The `graphloc` command line: thin wrappers over library calls (every result is also a Python call)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Factor-graph localization with OpenStreetMap building priors.")
+console = Console()
+err_console = Console(stderr=True)
+
+
+def _fail(msg: str, code: int = 2) -> None:
+    err_console.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+def _fmt(v: Optional[float], unit: str = "", nd: int = 4) -> str:
+    return "-" if v is None else f"{v:.{nd}f}{unit}"
+
+
+def _print_eval(res: dict) -> None:
+    t = Table(title="Trajectory error", show_header=True, header_style="bold")
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    ate = res["ate_m"]
+    t.add_row(f"ATE ({res['align']}) RMSE", _fmt(ate["rmse"], " m"))
+    t.add_row("ATE mean / median / max", f"{ate['mean']:.4f} / {ate['median']:.4f} / {ate['max']:.4f} m")
+    rp = res["rpe"]
+    t.add_row(f"RPE ({rp['delta']:g} {rp['unit']}) trans RMSE", _fmt(rp["translation_m"]["rmse"], " m"))
+    t.add_row("RPE rot RMSE", _fmt(rp["rotation_deg"]["rmse"], " deg"))
+    for key, name in (("kitti_relative", "KITTI rel. error 100-800 m"), ("rit_relative", "RIT rel. error 100-3000 m")):
+        k = res.get(key)
+        if k:
+            t.add_row(name, f"{k['translation_pct']:.3f} %  {k['rotation_deg_per_m']:.5f} deg/m  ({k['n_segments']} seg.)")
+        else:
+            t.add_row(name, f"- (route {res['reference_length_m']:.0f} m too short)")
+    nn = res["ordered_nn_m"]
+    t.add_row("ordered NN distance mean / RMSE", f"{nn['mean']:.4f} / {nn['rmse']:.4f} m")
+    t.add_row("poses matched", f"{res['n_matched']} of {res['n_est']} est, {res['n_ref']} ref")
+    console.print(t)
+
+
+def _print_relations(res: dict) -> None:
+    t = Table(title=f"Relation error (Kuemmerle et al. 2009), {res['n_used']} relations", header_style="bold")
+    t.add_column("error")
+    t.add_column("mean ± std", justify="right")
+    ta, ra, ts, rs = res["translation_abs"], res["rotation_abs_deg"], res["translation_sq"], res["rotation_sq_deg2"]
+    t.add_row("translation |e|", f"{ta['mean']:.4f} ± {ta['std']:.4f} m")
+    t.add_row("rotation |e|", f"{ra['mean']:.4f} ± {ra['std']:.4f} deg")
+    t.add_row("translation e²", f"{ts['mean']:.4f} ± {ts['std']:.4f} m²")
+    t.add_row("rotation e²", f"{rs['mean']:.4f} ± {rs['std']:.4f} deg²")
+    if res["n_missing"]:
+        t.add_row("relations without a pose", str(res["n_missing"]))
+    console.print(t)
+
+
+@app.command("eval")
+def eval_cmd(
+    est: Path = typer.Argument(..., help="estimate: TUM/KITTI/CSV/GeoJSON trajectory, or a log (its odometry track)"),
+    gt: Path = typer.Argument(..., help="reference trajectory file, or a Kuemmerle .relations file"),
+    align: str = typer.Option("se3", help="se3 | sim3 | none"),
+    max_dt: float = typer.Option(0.01, help="time tolerance pairing estimate and reference poses [s]"),
+    rpe_delta: float = typer.Option(1.0, help="RPE pair spacing"),
+    rpe_unit: str = typer.Option("frames", help="frames | m"),
+    plot: Optional[Path] = typer.Option(None, help="write a PNG of the route coloured by error"),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="write every figure as JSON"),
+) -> None:
+    """ATE, RPE, KITTI and RIT relative errors, the ordered-NN distance; or the relation error."""
+    from .eval.evaluate import evaluate, evaluate_relations, load_estimate
+    from .io.errors import LogReadError
+    from .io.trajectory_files import read_trajectory
+
+    if align not in ("se3", "sim3", "none"):
+        _fail(f"--align must be se3, sim3 or none, not {align!r}")
+    try:
+        estimate = load_estimate(est)
+        if gt.suffix == ".relations":
+            res = evaluate_relations(estimate, gt)
+            _print_relations(res)
+        else:
+            reference = read_trajectory(gt)
+            res = evaluate(estimate, reference, align=align, max_dt=max_dt, rpe_delta=rpe_delta, rpe_unit=rpe_unit)
+            _print_eval(res)
+            if plot is not None:
+                from .eval import metrics as M
+                from .eval.plots import plot_error_map
+
+                a = M.ate(estimate, reference, align=align, max_dt=max_dt)
+                plot_error_map(a.aligned, a.reference, a.errors, plot, title=f"{est.name} vs {gt.name}")
+                console.print(f"plot: {plot}")
+    except (LogReadError, ValueError) as exc:
+        _fail(str(exc))
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(res, indent=2))
+        console.print(f"json: {json_out}")
+
+
+@app.command("info")
+def info_cmd(log: Path = typer.Argument(..., help="a sensor log: rosbag/MCAP, KITTI raw drive, CARMEN .clf, NMEA")) -> None:
+    """Read a whole log: messages by kind, time span, and every rejection with its reason."""
+    from rich.progress import Progress
+
+    from .io.errors import LogReadError
+    from .io.source import open_source
+
+    try:
+        src = open_source(log)
+        t0 = t1 = None
+        with Progress(transient=True, console=err_console) as prog:
+            task = prog.add_task(f"reading {log.name}", total=None)
+            for i, msg in enumerate(src):
+                t0 = msg.t if t0 is None else min(t0, msg.t)
+                t1 = msg.t if t1 is None else max(t1, msg.t)
+                if i % 2000 == 0:
+                    prog.update(task, completed=i)
+    except LogReadError as exc:
+        _fail(str(exc))
+    t = Table(title=f"{log.name} ({src.name} reader, clock: {src.clock})", header_style="bold")
+    t.add_column("kind")
+    t.add_column("messages", justify="right")
+    for kind, n in sorted(src.counts.items()):
+        t.add_row(kind, str(n))
+    for reason, n in sorted(src.rejections.counts.items()):
+        t.add_row(f"[yellow]rejected: {reason}[/]", str(n))
+    console.print(t)
+    if t0 is not None:
+        console.print(f"time span {t0:.3f} .. {t1:.3f} s ({t1 - t0:.1f} s)")
+
+
+@app.command("demo")
+def demo_cmd(out: Path = typer.Option(Path("out/demo"), "-o", "--out", help="output folder")) -> None:
+    """The whole chain on the bundled samples in data/, no network."""
+    from .demo import run_demo
+
+    try:
+        run_demo(out, console)
+    except Exception as exc:  # the demo must end with a message, not a traceback
+        _fail(f"demo failed: {exc}", code=1)
+
+
+def main() -> None:  # pragma: no cover
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(app())

@@ -1,0 +1,396 @@
+"""ROS 1 bags and ROS 2 bags (sqlite3 or MCAP, directory or bare file) as one time-ordered stream.
+
+rosbags' ``AnyReader`` does the container and CDR/ROS1 deserialisation; this module only maps
+the four message types graphloc uses onto its Stamped types:
+
+===========================  ===============  ==============================================
+ROS type                     graphloc type    notes
+===========================  ===============  ==============================================
+sensor_msgs/PointCloud2      LidarScan        x,y,z (+intensity, ring, per-point time)
+sensor_msgs/NavSatFix        GnssFix          status -1 rejected as ``no_fix``
+sensor_msgs/Imu              ImuSample        orientation kept unless cov[0] == -1
+nav_msgs/Odometry            WheelOdometry    pose 4x4, twist [v, w], ROS-order covariances
+===========================  ===============  ==============================================
+
+Clock: ``header.stamp`` of each message (the driver's time of measurement), because the bag's
+receive time adds transport latency that differs per topic (20-36 ms for the Husky IMU in
+test1.bag, under 1 ms for its odometry). A zero header stamp (drivers that never fill it) falls
+back to the receive time; those are counted in ``stamp_fallbacks`` per topic.
+
+Order: the bag is read once in receive order. Within a topic, a stamp earlier than the previous
+one is rejected as ``time_backwards`` and an equal one as ``duplicate_stamp``. Across topics the
+stamps interleave with that latency jitter, so messages wait in a heap until the newest stamp
+seen is ``reorder_window_s`` past them; a message that still arrives behind what was already
+emitted is rejected as ``reorder_window_exceeded``.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+from collections import Counter, defaultdict
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator, Optional
+
+import numpy as np
+
+from ..types import GnssFix, GnssStatus, ImuSample, LidarScan, Stamped, WheelOdometry
+from .errors import LogReadError
+from .pointcloud2 import PointCloud2Error, decode_pointcloud2_msg
+from .source import LogSource, register_source
+
+__all__ = ["RosbagSource", "MSGTYPES", "POINT_TIME_FIELDS", "point_times_absolute"]
+
+log = logging.getLogger(__name__)
+
+# graphloc kind -> the ROS message type that feeds it (rosbags names ROS 1 types the ROS 2 way).
+MSGTYPES: dict[str, str] = {
+    "lidar": "sensor_msgs/msg/PointCloud2",
+    "gnss": "sensor_msgs/msg/NavSatFix",
+    "imu": "sensor_msgs/msg/Imu",
+    "odom": "nav_msgs/msg/Odometry",
+}
+# Per-point time field names, first match wins: Ouster `t` (uint32 ns offset), Velodyne `time`
+# (float32 s offset), Hesai `timestamp` (float64 absolute s), Livox `offset_time` (uint32 ns).
+POINT_TIME_FIELDS: tuple[str, ...] = ("t", "time", "timestamp", "offset_time")
+INTENSITY_FIELDS: tuple[str, ...] = ("intensity",)
+RING_FIELDS: tuple[str, ...] = ("ring",)
+
+# NavSatStatus.status -> GnssStatus. GBAS (2) is what nmea_navsat_driver reports for both RTK
+# float and RTK fixed (GGA quality 4 and 5), so it cannot say which: the safer RTK_FLOAT is the
+# default and the ``gbas_status`` option overrides it for receivers known to mean RTK fixed.
+_NAVSAT_STATUS = {0: GnssStatus.SINGLE, 1: GnssStatus.SBAS}
+
+
+def _stamp_ns(stamp: Any) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def point_times_absolute(values: np.ndarray, stamp_s: float) -> np.ndarray:
+    """Per-point time field values -> absolute seconds on the header clock.
+
+    Integer fields are nanoseconds (Ouster ``t``, Livox ``offset_time``); float fields are seconds,
+    except magnitudes above 1e12, which only nanoseconds since the epoch reach. Whether the values
+    are offsets from the header stamp or absolute times is decided by which they lie closer to:
+    an offset is near 0 (|v| < 1 s for any spinning lidar), an absolute time is near the stamp.
+    """
+    v = np.asarray(values)
+    if v.size == 0:
+        return np.zeros(0)
+    if v.dtype.kind in "iu":
+        sec = v.astype(np.float64) * 1e-9
+    else:
+        sec = v.astype(np.float64)
+        if np.nanmedian(np.abs(sec)) > 1e12:
+            sec = sec * 1e-9
+    med = float(np.nanmedian(sec))
+    if abs(med - stamp_s) < abs(med):
+        return sec
+    return stamp_s + sec
+
+
+def _first_field(names: tuple[str, ...], candidates: tuple[str, ...]) -> Optional[str]:
+    for c in candidates:
+        if c in names:
+            return c
+    return None
+
+
+class _Reject(Exception):
+    """A record that must be skipped, with its counted reason."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.detail = detail
+
+
+@register_source("rosbag")
+class RosbagSource(LogSource):
+    """A ROS 1 ``.bag``, a ROS 2 bag directory (``metadata.yaml``) or a bare ``.mcap``/``.db3``.
+
+    ``topics`` maps kind ("lidar", "gnss", "imu", "odom") to a topic and reads only those; with
+    None every kind is found by message type, taking the topic with most messages when several
+    share a type (the others are named in ``notes``). ``topics_used`` says what was chosen.
+    """
+
+    clock = "header.stamp (receive time where the stamp is zero)"
+
+    def __init__(
+        self,
+        path: str | Path,
+        topics: Optional[dict[str, str]] = None,
+        reorder_window_s: float = 0.5,
+        gbas_status: GnssStatus = GnssStatus.RTK_FLOAT,
+        lidar_frame: Optional[str] = None,
+    ) -> None:
+        super().__init__(path)
+        self.reorder_window_s = float(reorder_window_s)
+        self.gbas_status = GnssStatus(gbas_status)
+        self.lidar_frame = lidar_frame
+        self.notes: list[str] = []
+        self.stamp_fallbacks: Counter = Counter()
+        self.per_topic: Counter = Counter()
+        with self._open() as reader:
+            by_topic: dict[str, list] = defaultdict(list)
+            for conn in reader.connections:
+                by_topic[conn.topic].append(conn)
+            self._available = {t: (cs[0].msgtype, sum(c.msgcount for c in cs)) for t, cs in by_topic.items()}
+        self.topics_used = self._resolve_topics(topics)
+
+    # -- opening -------------------------------------------------------------------------------
+    @classmethod
+    def can_open(cls, path: Path) -> bool:
+        path = Path(path)
+        if path.is_dir():
+            return (path / "metadata.yaml").exists()
+        return path.suffix in (".bag", ".mcap", ".db3")
+
+    @contextmanager
+    def _open(self) -> Iterator[Any]:
+        """An open AnyReader; every rosbags failure to open becomes a LogReadError naming the file."""
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+
+        store = Stores.ROS1_NOETIC if self.path.suffix == ".bag" else Stores.ROS2_HUMBLE
+        try:
+            reader = AnyReader([self.path], default_typestore=get_typestore(store))
+            reader.open()
+        except Exception as exc:  # rosbags raises several types (AnyReaderError, ReaderError, OSError)
+            raise LogReadError(self.path, f"cannot open bag: {type(exc).__name__}: {exc}") from None
+        try:
+            yield reader
+        finally:
+            reader.close()
+
+    def _available_text(self) -> str:
+        return ", ".join(f"{t} ({ty}, {n} msgs)" for t, (ty, n) in sorted(self._available.items())) or "none"
+
+    def _resolve_topics(self, topics: Optional[dict[str, str]]) -> dict[str, str]:
+        if topics is not None:
+            out = {}
+            for kind, topic in topics.items():
+                if kind not in MSGTYPES:
+                    raise LogReadError(self.path, f"unknown sensor kind {kind!r}; known: {', '.join(MSGTYPES)}")
+                if topic not in self._available:
+                    raise LogReadError(
+                        self.path, f"topic {topic!r} (wanted for {kind}) is not in the bag; available: {self._available_text()}"
+                    )
+                msgtype = self._available[topic][0]
+                if msgtype != MSGTYPES[kind]:
+                    raise LogReadError(
+                        self.path, f"topic {topic!r} has type {msgtype}, but {kind} needs {MSGTYPES[kind]}"
+                    )
+                out[kind] = topic
+            if not out:
+                raise LogReadError(self.path, "topics is empty: name at least one topic to read")
+            return out
+        out = {}
+        for kind, msgtype in MSGTYPES.items():
+            cands = sorted(
+                ((n, t) for t, (ty, n) in self._available.items() if ty == msgtype), key=lambda x: (-x[0], x[1])
+            )
+            if not cands:
+                continue
+            out[kind] = cands[0][1]
+            if len(cands) > 1:
+                note = (
+                    f"{len(cands)} {msgtype} topics; using {cands[0][1]} ({cands[0][0]} msgs), ignoring "
+                    + ", ".join(f"{t} ({n})" for n, t in cands[1:])
+                )
+                self.notes.append(note)
+                log.warning("%s: %s", self.path.name, note)
+        if not out:
+            raise LogReadError(
+                self.path,
+                f"no usable topic (needs one of {', '.join(MSGTYPES.values())}); available: {self._available_text()}",
+            )
+        return out
+
+    # -- reading -------------------------------------------------------------------------------
+    def _raw_records(self, reader, conns) -> Iterator[tuple[Any, int, bytes]]:
+        """rosbags' message iterator, with a read failure mid-file counted instead of raised."""
+        it = reader.messages(connections=conns)
+        n = 0
+        while True:
+            try:
+                rec = next(it)
+            except StopIteration:
+                return
+            except Exception as exc:  # a damaged chunk: what was read stays, the rest is counted lost
+                self.rejections.add("read_error", f"{self.path.name} after {n} records: {type(exc).__name__}: {exc}")
+                return
+            n += 1
+            yield rec
+
+    def _messages(self) -> Iterator[Stamped]:
+        kind_of = {topic: kind for kind, topic in self.topics_used.items()}
+        window_ns = int(round(self.reorder_window_s * 1e9))
+        last_ns: dict[str, int] = {}
+        heap: list[tuple[int, int, Stamped]] = []
+        newest = None
+        last_emitted = None
+        seq = 0
+        with self._open() as reader:
+            conns = [c for c in reader.connections if c.topic in kind_of]
+            for conn, recv_ns, raw in self._raw_records(reader, conns):
+                topic = conn.topic
+                idx = self.per_topic[topic]
+                self.per_topic[topic] += 1
+                origin = f"{self.path.name}:{topic}#{idx}"
+                try:
+                    msg = reader.deserialize(raw, conn.msgtype)
+                except Exception as exc:  # rosbags' serde errors: one bad record, not a dead run
+                    self.rejections.add("deserialize_error", f"{origin}: {exc}")
+                    continue
+                ns = _stamp_ns(msg.header.stamp)
+                if ns == 0:
+                    ns = int(recv_ns)
+                    self.stamp_fallbacks[topic] += 1
+                prev = last_ns.get(topic)
+                if prev is not None and ns < prev:
+                    self.rejections.add("time_backwards", origin)
+                    continue
+                if prev is not None and ns == prev:
+                    self.rejections.add("duplicate_stamp", origin)
+                    continue
+                last_ns[topic] = ns
+                try:
+                    out = self._convert(kind_of[topic], msg, ns / 1e9, origin)
+                except _Reject as rej:
+                    self.rejections.add(rej.reason, f"{origin}{': ' + rej.detail if rej.detail else ''}")
+                    continue
+                if last_emitted is not None and ns < last_emitted:
+                    self.rejections.add("reorder_window_exceeded", origin)
+                    continue
+                heapq.heappush(heap, (ns, seq, out))
+                seq += 1
+                newest = ns if newest is None else max(newest, ns)
+                while heap and heap[0][0] <= newest - window_ns:
+                    last_emitted, _, m = heapq.heappop(heap)
+                    yield m
+        while heap:
+            _, _, m = heapq.heappop(heap)
+            yield m
+
+    # -- conversions ---------------------------------------------------------------------------
+    def _convert(self, kind: str, msg: Any, t: float, origin: str) -> Stamped:
+        if kind == "lidar":
+            return self._lidar(msg, t, origin)
+        if kind == "gnss":
+            return self._gnss(msg, t, origin)
+        if kind == "imu":
+            return self._imu(msg, t, origin)
+        return self._odom(msg, t, origin)
+
+    def _lidar(self, msg: Any, t: float, origin: str) -> LidarScan:
+        try:
+            cloud = decode_pointcloud2_msg(msg)
+        except PointCloud2Error as exc:
+            raise _Reject("bad_pointcloud", str(exc)) from None
+        names = cloud.dtype.names or ()
+        missing = [c for c in "xyz" if c not in names]
+        if missing:
+            raise _Reject("no_xyz_fields", f"fields {list(names)} lack {missing}")
+        xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=1).astype(np.float64)
+        tf = _first_field(names, POINT_TIME_FIELDS)
+        times = point_times_absolute(cloud[tf], t) if tf is not None and len(cloud) else None
+        ok = np.all(np.isfinite(xyz), axis=1)
+        if times is not None:
+            ok &= np.isfinite(times)
+        n_bad = int((~ok).sum())
+        if n_bad:
+            self.rejections.add("nan_points", origin)
+            self.rejections.counts["nan_points"] += n_bad - 1  # counted per point, one example per scan
+        if not ok.any():
+            raise _Reject("empty_scan", f"{len(cloud)} points, none finite")
+        fi = _first_field(names, INTENSITY_FIELDS)
+        fr = _first_field(names, RING_FIELDS)
+        return LidarScan(
+            t=t,
+            frame_id=self.lidar_frame or msg.header.frame_id,
+            origin=origin,
+            points=xyz[ok],
+            point_times=None if times is None else times[ok],
+            intensity=None if fi is None else cloud[fi][ok].astype(np.float64),
+            ring=None if fr is None else cloud[fr][ok].astype(np.int32),
+        )
+
+    def _gnss(self, msg: Any, t: float, origin: str) -> GnssFix:
+        st = int(msg.status.status)
+        if st < 0:
+            raise _Reject("no_fix", f"status {st}")
+        if st == 2:
+            status = self.gbas_status
+        elif st in _NAVSAT_STATUS:
+            status = _NAVSAT_STATUS[st]
+        else:
+            raise _Reject("bad_fix_status", f"status {st}")
+        lat, lon, alt = float(msg.latitude), float(msg.longitude), float(msg.altitude)
+        if not (np.isfinite(lat) and np.isfinite(lon)) or abs(lat) > 90 or abs(lon) > 180:
+            raise _Reject("bad_position", f"lat {lat} lon {lon}")
+        cov = None
+        if int(msg.position_covariance_type) > 0:  # REP-145: ENU, row-major, m^2
+            cov = np.asarray(msg.position_covariance, dtype=np.float64).reshape(3, 3).copy()
+            if not np.all(np.isfinite(cov)) or np.any(np.diag(cov) < 0):
+                raise _Reject("bad_covariance", f"position_covariance {cov.ravel().tolist()}")
+        return GnssFix(
+            t=t, frame_id=msg.header.frame_id, origin=origin, lat=lat, lon=lon, alt=alt, status=status, covariance_enu=cov
+        )
+
+    def _imu(self, msg: Any, t: float, origin: str) -> ImuSample:
+        acc = np.array([msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z], dtype=np.float64)
+        gyro = np.array([msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z], dtype=np.float64)
+        if not (np.all(np.isfinite(acc)) and np.all(np.isfinite(gyro))):
+            raise _Reject("nan_imu", f"accel {acc.tolist()} gyro {gyro.tolist()}")
+
+        def cov3(c: Any) -> Optional[np.ndarray]:
+            c = np.asarray(c, dtype=np.float64)
+            return None if c[0] == -1 else c.reshape(3, 3).copy()  # -1: "no estimate" (sensor_msgs/Imu)
+
+        q = None
+        q_cov = cov3(msg.orientation_covariance)
+        if q_cov is not None:
+            q = np.array([msg.orientation.x, msg.orientation.y, msg.orientation.z, msg.orientation.w], dtype=np.float64)
+            norm = float(np.linalg.norm(q))
+            if not np.isfinite(norm) or abs(norm - 1.0) > 1e-3:
+                raise _Reject("bad_quaternion", f"orientation norm {norm}")
+        return ImuSample(
+            t=t,
+            frame_id=msg.header.frame_id,
+            origin=origin,
+            accel=acc,
+            gyro=gyro,
+            orientation_xyzw=q,
+            orientation_covariance=q_cov,
+            accel_covariance=cov3(msg.linear_acceleration_covariance),
+            gyro_covariance=cov3(msg.angular_velocity_covariance),
+        )
+
+    def _odom(self, msg: Any, t: float, origin: str) -> WheelOdometry:
+        from scipy.spatial.transform import Rotation
+
+        p, o = msg.pose.pose.position, msg.pose.pose.orientation
+        q = np.array([o.x, o.y, o.z, o.w], dtype=np.float64)
+        norm = float(np.linalg.norm(q))
+        if not np.isfinite(norm) or abs(norm - 1.0) > 1e-3:
+            raise _Reject("bad_quaternion", f"pose orientation norm {norm}")
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_quat(q / norm).as_matrix()
+        pose[:3, 3] = [p.x, p.y, p.z]
+        lin, ang = msg.twist.twist.linear, msg.twist.twist.angular
+        twist = np.array([lin.x, lin.y, lin.z, ang.x, ang.y, ang.z], dtype=np.float64)
+        if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(twist))):
+            raise _Reject("nan_odom", "non-finite pose or twist")
+        return WheelOdometry(
+            t=t,
+            frame_id=msg.header.frame_id,
+            origin=origin,
+            pose=pose,
+            twist=twist,
+            # ROS order [x y z rx ry rz] (REP-103 / nav_msgs), same as ``twist``; not GTSAM's [rot, trans]
+            pose_covariance=np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6).copy(),
+            twist_covariance=np.asarray(msg.twist.covariance, dtype=np.float64).reshape(6, 6).copy(),
+            child_frame_id=msg.child_frame_id,
+        )

@@ -1,0 +1,41 @@
+"""Shared fixtures: where the real public data lives, and small generated trajectories."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / "shared" / "data"
+BUNDLED = REPO / "data"
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"public data folder {SHARED_DATA} not present")
+    return SHARED_DATA
+
+
+def make_drive(n: int = 400, seed: int = 0, dt: float = 0.1, speed: float = 8.0):
+    """A smooth 3D drive (curving, gentle hills) and a noisy, drifting copy of it."""
+    from scipy.spatial.transform import Rotation
+
+    from graphloc.types import Trajectory
+
+    rng = np.random.default_rng(seed)
+    t = 1000.0 + dt * np.arange(n)
+    yaw = 0.3 * np.sin(t / 9.0) + 0.002 * np.arange(n)
+    pitch = 0.02 * np.sin(t / 5.0)
+    xy = np.cumsum(speed * dt * np.column_stack([np.cos(yaw), np.sin(yaw)]), axis=0)
+    z = 2.0 * np.sin(t / 20.0)
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, :3] = Rotation.from_euler("zyx", np.column_stack([yaw, pitch, np.zeros(n)])).as_matrix()
+    poses[:, :3, 3] = np.column_stack([xy, z])
+    gt = Trajectory(t, poses)
+    noisy = poses.copy()
+    noisy[:, :3, 3] += rng.normal(0, 0.3, (n, 3)) + np.linspace(0, 1, n)[:, None] * np.array([3.0, -2.0, 0.5])
+    noisy[:, :3, :3] = noisy[:, :3, :3] @ Rotation.from_rotvec(rng.normal(0, 0.01, (n, 3))).as_matrix()
+    return gt, Trajectory(t, noisy)
