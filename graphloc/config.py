@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Literal, Optional
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 __all__ = ["GraphlocConfig", "load_config", "ConfigError"]
 
@@ -37,6 +37,97 @@ class InputConfig(_Section):
     reorder_window_s: float = Field(0.05, ge=0.0, le=10.0, description="messages later than this are rejected, not reordered")
 
 
+Vec3 = tuple[float, float, float]
+RobustName = Literal["none", "huber", "cauchy", "tukey", "dcs", "geman_mcclure"]
+
+
+class ExtrinsicConfig(_Section):
+    """body_T_sensor: translation in metres, rotation as roll, pitch, yaw in radians (ROS static_transform order)."""
+
+    xyz: Vec3 = (0.0, 0.0, 0.0)
+    rpy: Vec3 = (0.0, 0.0, 0.0)
+
+
+class KeyframeConfig(_Section):
+    """When a new pose variable is made: on messages of ``trigger`` kind, at most every ``min_interval_s``."""
+
+    trigger: Literal["auto", "lidar", "odom", "gnss", "imu"] = "auto"
+    min_interval_s: float = Field(0.0, ge=0.0)
+    min_distance_m: float = Field(0.0, ge=0.0, description="with lidar: new keyframe after this much motion")
+    min_angle_rad: float = Field(0.0, ge=0.0)
+    max_interval_s: float = Field(1.0, gt=0.0, description="a keyframe at least this often while moving or not")
+
+
+class WheelOdometryConfig(_Section):
+    enabled: bool = True
+    use: Literal["twist", "pose"] = Field("twist", description="integrate body velocities, or difference the odometry poses")
+    sigma_translation_per_m: float = Field(0.05, gt=0.0, description="1-sigma translation noise per metre travelled")
+    sigma_translation_min: float = Field(0.005, gt=0.0)
+    sigma_lateral_per_m: float = Field(0.02, gt=0.0, description="sideways and vertical slip of a wheeled base, per metre")
+    sigma_rotation_per_rad: float = Field(0.1, gt=0.0, description="yaw noise per radian turned")
+    sigma_rotation_min: float = Field(0.002, gt=0.0)
+    sigma_roll_pitch: float = Field(0.05, gt=0.0, description="wheels know nothing of tilt: loose per step")
+    use_rotation: bool = Field(True, description="False: translation only (skid-steer yaw rates are poor; let the IMU turn)")
+    max_gap_s: float = Field(1.0, gt=0.0, description="longer gaps in odometry are rejected, not bridged")
+
+
+class ImuConfig(_Section):
+    enabled: bool = True
+    extrinsic: ExtrinsicConfig = ExtrinsicConfig()
+    orientation: Literal["none", "attitude", "attitude_relative_yaw", "full"] = Field(
+        "full", description="how a reported AHRS orientation is used: none, roll/pitch only, roll/pitch + yaw "
+        "change, or absolute roll/pitch/yaw")
+    orientation_sigma_rad: Optional[float] = Field(None, gt=0.0, description="override the message's orientation covariance")
+    orientation_sigma_min_rad: float = Field(0.005, gt=0.0)
+    preintegration: bool = Field(False, description="CombinedImuFactor between keyframes (velocity and bias states)")
+    gyro_between: Literal["auto", "on", "off"] = Field(
+        "auto", description="rotation between keyframes from the integrated gyro; auto: only when nothing better "
+        "(no reported yaw, no preintegration), since an uncompensated gyro bias (0.01 rad/s on the Husky's) drifts")
+    gravity: float = 9.80665
+    accel_noise_density: float = Field(0.01, gt=0.0, description="m/s^2/sqrt(Hz)")
+    gyro_noise_density: float = Field(1.75e-4, gt=0.0, description="rad/s/sqrt(Hz)")
+    accel_bias_random_walk: float = Field(1.67e-4, gt=0.0)
+    gyro_bias_random_walk: float = Field(2.91e-6, gt=0.0)
+    integration_sigma: float = Field(1e-4, ge=0.0)
+    bias_prior_sigma_accel: float = Field(0.1, gt=0.0)
+    bias_prior_sigma_gyro: float = Field(5e-3, gt=0.0)
+    velocity_prior_sigma: float = Field(1.0, gt=0.0)
+    max_gap_s: float = Field(0.5, gt=0.0)
+
+
+class GnssConfig(_Section):
+    enabled: bool = True
+    lever_arm: Vec3 = Field((0.0, 0.0, 0.0), description="antenna position in the body frame [m]")
+    sigma_default_m: float = Field(3.0, gt=0.0, description="horizontal sigma when a fix reports no covariance")
+    sigma_min_m: float = Field(0.05, gt=0.0)
+    covariance_scale: float = Field(1.0, gt=0.0, description="drivers are often optimistic: scale reported variances")
+    vertical: Literal["full", "weak", "off"] = Field("full", description="weak or off where fix altitude is unreliable")
+    weak_vertical_sigma_m: float = Field(30.0, gt=0.0)
+    robust: RobustName = "huber"
+    robust_k: float = Field(1.345, gt=0.0)
+    gate_probability: float = Field(0.999, gt=0.5, lt=1.0, description="chi-square innovation gate; fixes outside are rejected")
+    max_keyframe_dt_s: float = Field(0.06, gt=0.0, description="fix must be this close in time to a keyframe")
+    max_age_s: float = Field(3600.0, gt=0.0, description="fixes this far before the log start are rejected as 'far past'")
+    initial_heading_from_course: bool = Field(True, description="rotate the dead-reckoned start onto the GNSS course (haversine)")
+    course_min_distance_m: float = Field(5.0, gt=0.0)
+
+
+class SensorsConfig(_Section):
+    odom: WheelOdometryConfig = WheelOdometryConfig()
+    imu: ImuConfig = ImuConfig()
+    gnss: GnssConfig = GnssConfig()
+
+
+class SmootherConfig(_Section):
+    kind: Literal["batch"] = "batch"
+    max_iterations: int = Field(100, ge=1)
+    relative_error_tol: float = Field(1e-6, gt=0.0)
+    gating_rounds: int = Field(2, ge=0, description="optimise, gate GNSS, re-optimise: this many times")
+    marginals: bool = True
+    prior_sigma_rot: float = Field(1e-3, gt=0.0)
+    prior_sigma_trans: float = Field(1e-3, gt=0.0)
+
+
 class EvalConfig(_Section):
     align: Literal["se3", "sim3", "none"] = "se3"
     max_dt_s: float = Field(0.01, gt=0.0, description="time tolerance when pairing estimate and reference poses")
@@ -46,6 +137,9 @@ class EvalConfig(_Section):
 
 class GraphlocConfig(_Section):
     input: InputConfig = InputConfig()
+    keyframes: KeyframeConfig = KeyframeConfig()
+    sensors: SensorsConfig = SensorsConfig()
+    smoother: SmootherConfig = SmootherConfig()
     eval: EvalConfig = EvalConfig()
 
 

@@ -18,6 +18,7 @@ __all__ = [
     "LidarScan",
     "GnssStatus",
     "GnssFix",
+    "LocalPositionFix",
     "ImuSample",
     "WheelOdometry",
     "LandmarkObservation",
@@ -98,6 +99,19 @@ class GnssFix(Stamped):
     hdop: Optional[float] = None
     speed_mps: Optional[float] = None
     course_rad: Optional[float] = None  # over ground, clockwise from north, as NMEA gives it
+
+    kind: ClassVar[str] = "gnss"
+
+
+@dataclass(frozen=True)
+class LocalPositionFix(Stamped):
+    """A position already in the world frame (metres): converted GPS tracks, UWB, motion capture.
+
+    Goes through the same GNSS frontend (gating, robust kernel) as a geodetic fix, minus the datum.
+    """
+
+    position: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    covariance: Optional[np.ndarray] = None
 
     kind: ClassVar[str] = "gnss"
 

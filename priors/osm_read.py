@@ -144,11 +144,12 @@ def read_osm_online(
 
 @dataclass
 class _Scan:
-    ways: dict[int, tuple[int, bool]] = field(default_factory=dict)  # id -> (n nodes, closed)
+    ways: dict[int, tuple[int, bool, int]] = field(default_factory=dict)  # id -> (n nodes, closed, n missing)
     relations: dict[int, tuple[str, list[int]]] = field(default_factory=dict)  # id -> (type, member way ids)
     relation_outers: dict[int, list[int]] = field(default_factory=dict)
     candidates: dict[str, int] = field(default_factory=lambda: {"way": 0, "relation": 0})
     newest: Optional[str] = None
+    locations: object = None  # the scan's node location table (lookups for the reconciliation)
     header_timestamp: Optional[str] = None
     generator: Optional[str] = None
 
@@ -164,7 +165,8 @@ def _scan_candidates(path: Path, kind: str) -> _Scan:
     scan = _Scan()
     newest = None
     try:
-        fp = osmium.FileProcessor(str(path), osmium.osm.WAY | osmium.osm.RELATION)
+        # node locations are cached in C++ (all nodes); Python sees only building-tagged objects
+        fp = osmium.FileProcessor(str(path)).with_locations()
         header = fp.header
         scan.generator = header.get("generator") or None
         scan.header_timestamp = header.get("osmosis_replication_timestamp") or None
@@ -175,7 +177,8 @@ def _scan_candidates(path: Path, kind: str) -> _Scan:
             if obj.is_way():
                 refs = obj.nodes
                 n = len(refs)
-                scan.ways[obj.id] = (n, n > 0 and refs[0].ref == refs[-1].ref)
+                missing = sum(1 for r in refs if not r.location.valid())
+                scan.ways[obj.id] = (n, n > 0 and refs[0].ref == refs[-1].ref, missing)
                 scan.candidates["way"] += 1
             elif obj.is_relation():
                 members = [(m.role, m.ref) for m in obj.members if m.type == "w"]
@@ -184,6 +187,7 @@ def _scan_candidates(path: Path, kind: str) -> _Scan:
                 scan.candidates["relation"] += 1
     except RuntimeError as exc:
         raise _osmium_error(path, kind, exc) from None
+    scan.locations = fp.node_location_storage
     scan.newest = newest.strftime("%Y-%m-%dT%H:%M:%SZ") if newest is not None else None
     if kind == "xml" and scan.header_timestamp is None:
         scan.header_timestamp = _xml_root_timestamp(path)
@@ -282,43 +286,61 @@ def _extract_from_gdf(gdf, source: str, reader: str) -> OsmExtract:
 
 
 def _reconcile(path: Path, ext: OsmExtract, scan: _Scan) -> None:
-    """Give every candidate that produced no outline a counted reason."""
+    """Give every candidate that produced no outline a counted reason.
+
+    Extracts are clipped at their bbox, so the usual reason is a way whose nodes (or a relation
+    whose member ways or their nodes) lie outside the extract: checked, not guessed.
+    """
     got_way = set(ext.osm_id[ext.osm_type == "way"].tolist())
     got_rel = set(ext.osm_id[ext.osm_type == "relation"].tolist())
-    for wid, (n, closed) in scan.ways.items():
-        if wid in got_way:
-            continue
+    lost_ways = {wid: v for wid, v in scan.ways.items() if wid not in got_way}
+    lost_rels = {rid: v for rid, v in scan.relations.items() if rid not in got_rel and v[0] == "multipolygon"}
+    for rid, (rtype, _refs) in scan.relations.items():
+        if rid not in got_rel and rtype != "multipolygon":
+            ext.rejections.add(f"relation type={rtype or '(none)'} is not a multipolygon", f"relation {rid}")
+    member_ids = {ref for _t, refs in lost_rels.values() for ref in refs}
+    way_nodes = _way_node_refs(path, member_ids)
+
+    def nodes_missing(wid: int) -> int:
+        return sum(1 for n in way_nodes.get(wid, ()) if not _has_location(scan.locations, n))
+
+    for wid, (n, closed, missing) in lost_ways.items():
         if n < 4:
             ext.rejections.add("degenerate: way with fewer than 4 nodes", f"way {wid} ({n} nodes)")
         elif not closed:
             ext.rejections.add("unclosed way", f"way {wid}")
+        elif missing > 0:
+            ext.rejections.add("way incomplete: nodes missing from extract", f"way {wid} ({missing} of {n} nodes missing)")
         else:
-            ext.rejections.add("no outline assembled (node locations missing)", f"way {wid}")
-    missing_rel = {rid: v for rid, v in scan.relations.items() if rid not in got_rel}
-    if not missing_rel:
-        return
-    present = _ways_present(path, {ref for _t, refs in missing_rel.values() for ref in refs})
-    for rid, (rtype, refs) in missing_rel.items():
-        if rtype != "multipolygon":
-            ext.rejections.add(f"relation type={rtype or '(none)'} is not a multipolygon", f"relation {rid}")
-            continue
-        absent = [r for r in refs if r not in present]
+            ext.rejections.add("no outline assembled (invalid ring)", f"way {wid}")
+    for rid, (_rtype, refs) in lost_rels.items():
+        absent = [r for r in refs if r not in way_nodes]
         if absent:
             ext.rejections.add(
                 "multipolygon incomplete: member ways missing from extract",
                 f"relation {rid} ({len(absent)} of {len(refs)} ways missing)",
             )
+        elif any(nodes_missing(r) for r in refs):
+            ext.rejections.add("multipolygon incomplete: member nodes missing from extract", f"relation {rid}")
         else:
             ext.rejections.add("multipolygon rings do not close", f"relation {rid}")
 
 
-def _ways_present(path: Path, way_ids: set[int]) -> set[int]:
+def _has_location(table, node_id: int) -> bool:
+    try:
+        return table.get(node_id).valid()
+    except KeyError:
+        return False
+
+
+def _way_node_refs(path: Path, way_ids: set[int]) -> dict[int, list[int]]:
+    """Node refs of the given ways (only the member ways of relations that did not assemble)."""
     import osmium
 
     if not way_ids:
-        return set()
+        return {}
     fp = osmium.FileProcessor(str(path), osmium.osm.WAY).with_filter(osmium.filter.IdFilter(way_ids))
-    return {w.id for w in fp}
+    return {w.id: [n.ref for n in w.nodes] for w in fp}
 
 
 def _version(dist: str) -> str:

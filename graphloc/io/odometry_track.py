@@ -11,19 +11,28 @@ __all__ = ["odometry_trajectory"]
 
 
 def odometry_trajectory(source: LogSource, frame: str = "odom") -> Trajectory:
-    """Poses of every WheelOdometry message that carries one, in file order.
+    """The odometry poses of a log, in file order.
 
+    Where scans carry the odometry pose at their own stamp (CARMEN FLASER), those are used:
+    benchmark relations are keyed on scan times. Otherwise every WheelOdometry pose is.
     Stamps that do not increase are skipped and counted on the source (``odom_track_not_increasing``):
     a trajectory must be strictly time-ordered to be interpolated or evaluated.
     """
-    ts, poses = [], []
+    tracks: dict[str, tuple[list[float], list[np.ndarray]]] = {"scan": ([], []), "odom": ([], [])}
     for msg in source:
         if isinstance(msg, WheelOdometry) and msg.pose is not None:
-            if ts and msg.t <= ts[-1]:
-                source.rejections.add("odom_track_not_increasing", msg.origin)
-                continue
-            ts.append(msg.t)
-            poses.append(msg.pose)
+            which, pose = "odom", msg.pose
+        elif getattr(msg, "odom_pose", None) is not None:
+            which, pose = "scan", msg.odom_pose  # type: ignore[attr-defined]
+        else:
+            continue
+        ts, poses = tracks[which]
+        if ts and msg.t <= ts[-1]:
+            source.rejections.add("odom_track_not_increasing", msg.origin)
+            continue
+        ts.append(msg.t)
+        poses.append(pose)
+    ts, poses = tracks["scan"] if len(tracks["scan"][0]) >= 2 else tracks["odom"]
     if len(ts) < 2:
         raise ValueError(f"{source.path}: fewer than two odometry poses in the log")
     return Trajectory(np.asarray(ts), np.asarray(poses), frame=frame)

@@ -232,6 +232,8 @@ class RosbagSource(LogSource):
         newest = None
         last_emitted = None
         seq = 0
+        self.per_topic.clear()  # record indices (origins) restart with every pass over the bag
+        self.stamp_fallbacks.clear()
         with self._open() as reader:
             conns = [c for c in reader.connections if c.topic in kind_of]
             for conn, recv_ns, raw in self._raw_records(reader, conns):
@@ -257,7 +259,7 @@ class RosbagSource(LogSource):
                     continue
                 last_ns[topic] = ns
                 try:
-                    out = self._convert(kind_of[topic], msg, ns / 1e9, origin)
+                    out = self._convert(kind_of[topic], msg, ns / 1_000_000_000, origin)
                 except _Reject as rej:
                     self.rejections.add(rej.reason, f"{origin}{': ' + rej.detail if rej.detail else ''}")
                     continue

@@ -1,0 +1,53 @@
+"""The one place that builds the enabled frontends from the config, for the pipeline and the daemon alike.
+
+Adding a sensor is one new frontend file and one line in ``_FACTORIES``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Iterable
+
+from ..config import GraphlocConfig
+from .base import Frontend, FrontendContext
+
+__all__ = ["build_frontends", "SENSOR_NAMES"]
+
+
+def _wheel(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
+    from .wheel_odometry import WheelOdometryFrontend
+
+    return WheelOdometryFrontend(cfg.sensors.odom, ctx)
+
+
+def _imu(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
+    from .imu import ImuFrontend
+
+    return ImuFrontend(cfg.sensors.imu, ctx)
+
+
+def _gnss(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
+    from .gnss import GnssFrontend
+
+    return GnssFrontend(cfg.sensors.gnss, ctx)
+
+
+_FACTORIES: dict[str, Callable[[GraphlocConfig, FrontendContext], Frontend]] = {
+    "odom": _wheel,
+    "imu": _imu,
+    "gnss": _gnss,
+}
+SENSOR_NAMES = tuple(_FACTORIES)
+
+
+def build_frontends(cfg: GraphlocConfig, ctx: FrontendContext, sensors: Iterable[str]) -> dict[str, Frontend]:
+    """Frontends keyed by the message kind they consume, for the sensors asked for and enabled."""
+    out: dict[str, Frontend] = {}
+    for name in sensors:
+        if name not in _FACTORIES:
+            raise ValueError(f"unknown sensor {name!r}; known: {', '.join(SENSOR_NAMES)}")
+        section = getattr(cfg.sensors, name, None)
+        if section is not None and not section.enabled:
+            continue
+        fe = _FACTORIES[name](cfg, ctx)
+        out[fe.kind] = fe
+    return out
