@@ -136,6 +136,89 @@ def info_cmd(log: Path = typer.Argument(..., help="a sensor log: rosbag/MCAP, KI
         console.print(f"time span {t0:.3f} .. {t1:.3f} s ({t1 - t0:.1f} s)")
 
 
+def _load_messages(log: Path, cfg) -> tuple[list, object]:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .io.source import open_source
+
+    opts = {}
+    if cfg.input.topics.as_dict():
+        opts["topics"] = cfg.input.topics.as_dict()
+    src = open_source(log, cfg.input.format, **opts)
+    msgs = []
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed} messages"),
+                  TimeElapsedColumn(), console=err_console, transient=True) as prog:
+        task = prog.add_task(f"reading {log.name}", total=None)
+        for i, m in enumerate(src):
+            msgs.append(m)
+            if i % 1000 == 0:
+                prog.update(task, completed=i)
+    return msgs, src
+
+
+@app.command("optimise")
+def optimise_cmd(
+    log: Path = typer.Argument(..., help="sensor log: rosbag/MCAP, KITTI raw, CARMEN, NMEA"),
+    out: Path = typer.Option(Path("out/optimise"), "-o", "--out", help="output folder"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML config (see data/configs/)"),
+    prior: Optional[Path] = typer.Option(None, "--prior", help="building prior file (graphloc-prior ingest)"),
+    sensors: Optional[str] = typer.Option(None, help="comma list of odom,imu,gnss (default: all the log has)"),
+    gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth trajectory: adds ATE to the report"),
+) -> None:
+    """Batch fusion of a whole log into one optimised trajectory, with report and rejections."""
+    from .config import ConfigError, load_config
+    from .frontend.registry import SENSOR_NAMES
+    from .io.errors import LogReadError
+    from .io.trajectory_files import read_trajectory
+    from .pipeline import OfflinePipeline
+    from .run_outputs import write_run_outputs
+
+    try:
+        cfg = load_config(config)
+        msgs, src = _load_messages(log, cfg)
+    except (ConfigError, LogReadError) as exc:
+        _fail(str(exc))
+    present = {m.kind for m in msgs}
+    wanted = [s.strip() for s in sensors.split(",")] if sensors else list(SENSOR_NAMES)
+    unknown = [s for s in wanted if s not in SENSOR_NAMES]
+    if unknown:
+        _fail(f"unknown sensor(s) {', '.join(unknown)}; known: {', '.join(SENSOR_NAMES)}")
+    missing = [s for s in wanted if s not in present]
+    if sensors and missing:
+        err_console.print(f"[yellow]warning:[/] the log has no {', '.join(missing)} messages")
+    use = [s for s in wanted if s in present]
+    if not use:
+        _fail(f"{log}: no usable sensor messages (log has {', '.join(sorted(present)) or 'nothing'})")
+    datum = None
+    buildings = []
+    if prior is not None:
+        try:
+            from priors import load_prior
+
+            pr = load_prior(prior)
+            datum = pr.datum
+            buildings = pr.outline_rings()
+        except Exception as exc:  # a bad prior file is a clear error, not a traceback
+            _fail(f"{prior}: cannot load prior ({exc})")
+    try:
+        pipe = OfflinePipeline(cfg, use, datum=datum)
+        with console.status(f"fusing {', '.join(use)} ..."):
+            result = pipe.run(msgs)
+        reference = read_trajectory(gt) if gt is not None else None
+    except (ValueError, LogReadError) as exc:
+        _fail(str(exc))
+    extra = {"log": str(log), "sensors": use, "reader": {"counts": dict(src.counts), "rejected": dict(src.rejections.counts)}}
+    summary = write_run_outputs(result, out, extra=extra, reference=reference, buildings=buildings)
+    fp = summary["final_position_enu"]
+    console.print(f"{summary['n_keyframes']} keyframes, final position ({fp[0]:.3f}, {fp[1]:.3f}, {fp[2]:.3f}) m")
+    for source, reasons in summary["rejected"].items():
+        for reason, n in reasons.items():
+            console.print(f"  rejected {source}: {reason} x{n}")
+    if "ate_rmse_m" in summary:
+        console.print(f"ATE RMSE {summary['ate_rmse_m']:.3f} m")
+    console.print(f"outputs in {out}/ (trajectory.tum, trajectory.kitti, summary.json, report.html)")
+
+
 @app.command("demo")
 def demo_cmd(out: Path = typer.Option(Path("out/demo"), "-o", "--out", help="output folder")) -> None:
     """The whole chain on the bundled samples in data/, no network."""

@@ -74,9 +74,10 @@ class WheelOdometryConfig(_Section):
 class ImuConfig(_Section):
     enabled: bool = True
     extrinsic: ExtrinsicConfig = ExtrinsicConfig()
-    orientation: Literal["none", "attitude", "attitude_relative_yaw", "full"] = Field(
-        "full", description="how a reported AHRS orientation is used: none, roll/pitch only, roll/pitch + yaw "
-        "change, or absolute roll/pitch/yaw")
+    orientation: Literal["auto", "none", "attitude", "attitude_relative_yaw", "full"] = Field(
+        "auto", description="how a reported AHRS orientation is used: none, roll/pitch only, roll/pitch + yaw "
+        "change, or absolute roll/pitch/yaw; auto: full without GNSS, attitude_relative_yaw with it (an AHRS's yaw "
+        "reference is rarely ENU north)")
     orientation_sigma_rad: Optional[float] = Field(None, gt=0.0, description="override the message's orientation covariance")
     orientation_sigma_min_rad: float = Field(0.005, gt=0.0)
     preintegration: bool = Field(False, description="CombinedImuFactor between keyframes (velocity and bias states)")

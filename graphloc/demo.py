@@ -68,23 +68,48 @@ def _step_husky(out: Path, console: Console) -> dict:
     return {"husky": {"reader": stats, "gnss_end_to_start_m": closure, "odom_vs_gnss": res}}
 
 
-def _step_prior(out: Path, console: Console) -> dict:
-    osm_dir = DATA_DIR / "osm"
-    candidates = sorted(osm_dir.glob("*.osm")) + sorted(osm_dir.glob("*.osm.bz2"))
-    if not candidates:
-        raise FileNotFoundError(f"no bundled OSM extract in {osm_dir}")
-    from priors.api import export_geojson, ingest, load_prior  # noqa: WPS433 (lazy: priors is optional at import)
+def _step_husky_fusion(out: Path, console: Console) -> dict:
+    from .config import load_config
+    from .io.source import open_source
+    from .pipeline import OfflinePipeline
+    from .run_outputs import write_run_outputs
 
-    src = candidates[0]
-    prior_path = ingest(src, out / f"{src.name.split('.')[0]}.prior")
-    export_geojson(prior_path, out / "prior_buildings.geojson")
+    cfg = load_config(DATA_DIR / "configs" / "husky.yaml")
+    msgs = open_source(HUSKY_BAG).read_all()
+    ekf = np.array([-40.0454, -76.9988, -2.6974])
+    res = OfflinePipeline(cfg, ["odom", "imu"]).run(msgs)
+    s1 = write_run_outputs(res, out / "husky_odom_imu", extra={"log": str(HUSKY_BAG), "sensors": ["odom", "imu"]})
+    d = float(np.linalg.norm(np.asarray(s1["final_position_enu"]) - ekf))
+    console.print(f"  odom+IMU: final position {np.round(s1['final_position_enu'], 3).tolist()}, "
+                  f"{d:.3f} m from robot_localization's EKF (tolerance 1.0452 m)")
+    res2 = OfflinePipeline(cfg, ["odom", "imu", "gnss"]).run(msgs)
+    s2 = write_run_outputs(res2, out / "husky_fused", extra={"log": str(HUSKY_BAG), "sensors": ["odom", "imu", "gnss"]})
+    tr = res2.trajectory
+    closure = float(np.linalg.norm(tr.positions[-1, :2] - tr.positions[0, :2]))
+    console.print(f"  odom+IMU+GNSS: end-to-start {closure:.2f} m, GNSS horizontal residual "
+                  f"{s2['gnss_residual_horizontal_rms_m']:.2f} m RMS, vertical range {np.ptp(tr.positions[:, 2]):.2f} m, "
+                  f"rejected {s2['rejected']['gnss']}; report: {out / 'husky_fused' / 'report.html'}")
+    return {"husky_fusion": {"odom_imu_to_ekf_m": d, "fused_closure_m": closure}}
+
+
+def _step_prior(out: Path, console: Console) -> dict:
+    from priors import ingest_file, load_prior
+    from priors.export import write_geojson
+
+    src = DATA_DIR / "osm" / "Helsinki.osm.pbf"
+    prior_path = out / "helsinki.prior"
+    data = ingest_file(src, prior_path)
+    write_geojson(data, out / "helsinki_buildings.geojson")
     prior = load_prior(prior_path)
-    console.print(f"  OSM prior from {src.name}: {prior.summary()}")
-    return {"prior": {"source": src.name, "file": str(prior_path)}}
+    c = data.counts()
+    console.print(f"  OSM prior from {src.name}: {c['footprints']} footprints, {c['edges']} facade lines after RDP, "
+                  f"datum {prior.datum.lat0:.5f}, {prior.datum.lon0:.5f}")
+    return {"prior": {"source": src.name, "file": str(prior_path), "counts": c}}
 
 
 STEPS: list[tuple[str, Callable[[Path, Console], dict]]] = [
     ("real log: Husky bag (wheel odometry, GNSS)", _step_husky),
+    ("batch fusion of the Husky bag (GTSAM, Levenberg-Marquardt)", _step_husky_fusion),
     ("OSM building prior from the bundled extract", _step_prior),
 ]
 

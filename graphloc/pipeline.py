@@ -62,9 +62,14 @@ class OfflinePipeline:
 
     def __init__(self, cfg: Optional[GraphlocConfig] = None, sensors: Optional[Sequence[str]] = None,
                  datum: Optional[Datum] = None) -> None:
-        self.cfg = cfg or GraphlocConfig()
+        self.cfg = (cfg or GraphlocConfig()).model_copy(deep=True)
+        sensors = tuple(sensors or ("odom", "imu", "gnss"))
+        imu = self.cfg.sensors.imu
+        if imu.orientation == "auto":
+            imu.orientation = "attitude_relative_yaw" if "gnss" in sensors and self.cfg.sensors.gnss.enabled else "full"
+        self.sensors = sensors
         self.ctx = FrontendContext(datum=datum)
-        self.frontends = build_frontends(self.cfg, self.ctx, sensors or ("odom", "imu", "gnss"))
+        self.frontends = build_frontends(self.cfg, self.ctx, sensors)
         if not self.frontends:
             raise ValueError("no sensor enabled: nothing to fuse")
         self.trigger = self._trigger_kind()

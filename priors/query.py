@@ -77,6 +77,11 @@ class BuildingPrior:
     def footprint_tree(self) -> shapely.STRtree:
         return shapely.STRtree(self.polygons)
 
+    def outline_rings(self) -> list[np.ndarray]:
+        """Exterior rings of every footprint as (K, 2) arrays, for plotting under a trajectory."""
+        parts = shapely.get_parts(self.polygons)
+        return [np.asarray(shapely.get_coordinates(shapely.get_exterior_ring(p))) for p in parts]
+
     def build_index(self) -> "BuildingPrior":
         """Build both trees now (they are otherwise built on first use)."""
         _ = self.edge_tree, self.footprint_tree, self.normals

@@ -138,6 +138,7 @@ class GnssFrontend(Frontend):
         k, dt = pg.nearest(fx.t)
         if abs(dt) > self.cfg.max_keyframe_dt_s:
             self.rejections.add("no_keyframe_within_dt", fx.origin)
+            self.accepted -= 1
             return
         model = self._noise_model(fx.cov)
         if np.any(self.lever != 0):

@@ -1,0 +1,120 @@
+"""report.html: what a person opens after a run — the route, its error, residuals, and every rejection.
+
+One self-contained file (plots embedded as PNG) so it can be mailed or attached to an issue.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import numpy as np
+
+from ..types import Trajectory
+
+__all__ = ["write_report", "factor_residuals"]
+
+
+def factor_residuals(pg, values) -> dict[str, np.ndarray]:
+    """Whitened residual norm sqrt(2 * error) of every live factor, grouped by sensor tag."""
+    out: dict[str, list[float]] = {}
+    for i in range(pg.graph.size()):
+        f = pg.graph.at(i)
+        if f is None or pg.tags[i].endswith(":removed"):
+            continue
+        out.setdefault(pg.tags[i], []).append(float(np.sqrt(max(0.0, 2.0 * f.error(values)))))
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def _png(fig) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def _route_figure(tracks: Sequence[tuple[str, np.ndarray]], buildings: Sequence[np.ndarray], fixes: Optional[np.ndarray]):
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 7))
+    for ring in buildings:
+        ax.fill(ring[:, 0], ring[:, 1], color="0.85", ec="0.55", lw=0.5)
+    if fixes is not None and len(fixes):
+        ax.scatter(fixes[:, 0], fixes[:, 1], s=4, c="tab:orange", label="GNSS fixes", zorder=2)
+    for label, xyz in tracks:
+        ax.plot(xyz[:, 0], xyz[:, 1], lw=1.3, label=label, zorder=3)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best")
+    fig.tight_layout()
+    return fig
+
+
+def _error_figure(t: np.ndarray, err: np.ndarray):
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 3))
+    ax.plot(t - t[0], err, lw=1)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("position error [m]")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def _residual_figure(res: dict[str, np.ndarray]):
+    import matplotlib.pyplot as plt
+
+    tags = [k for k in res if len(res[k]) > 1]
+    fig, axes = plt.subplots(1, max(1, len(tags)), figsize=(3.2 * max(1, len(tags)), 2.8), squeeze=False)
+    for ax, tag in zip(axes[0], tags):
+        ax.hist(res[tag], bins=40, color="tab:blue", alpha=0.8)
+        ax.set_title(f"{tag} (n={len(res[tag])})", fontsize=9)
+        ax.set_xlabel("whitened residual [sigma]", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def write_report(path: Path, summary: dict[str, Any], trajectory: Trajectory, residuals: dict[str, np.ndarray],
+                 buildings: Sequence[np.ndarray] = (), fixes: Optional[np.ndarray] = None,
+                 reference: Optional[Trajectory] = None, errors: Optional[tuple[np.ndarray, np.ndarray]] = None) -> Path:
+    tracks = [("optimised", trajectory.positions)]
+    if reference is not None:
+        tracks.insert(0, ("ground truth", reference.positions))
+    parts = [f"<h1>graphloc optimise report</h1><p>{html.escape(str(summary.get('log', '')))}</p>"]
+    parts.append("<h2>Summary</h2><table>")
+    for key in ("n_keyframes", "final_position_enu", "ate_rmse_m", "scans_per_s", "sensors"):
+        if key in summary:
+            parts.append(f"<tr><th>{key}</th><td>{html.escape(str(summary[key]))}</td></tr>")
+    parts.append("</table>")
+    parts.append(f"<h2>Route</h2><img src='data:image/png;base64,{_png(_route_figure(tracks, buildings, fixes))}'/>")
+    if errors is not None:
+        parts.append(f"<h2>Error along the route</h2><img src='data:image/png;base64,{_png(_error_figure(*errors))}'/>")
+    if residuals:
+        parts.append(f"<h2>Residuals</h2><img src='data:image/png;base64,{_png(_residual_figure(residuals))}'/>")
+    parts.append("<h2>Rejected measurements</h2><table><tr><th>source</th><th>reason</th><th>count</th></tr>")
+    n_rows = 0
+    for source, reasons in summary.get("rejected", {}).items():
+        for reason, n in sorted(reasons.items()):
+            parts.append(f"<tr><td>{html.escape(source)}</td><td>{html.escape(reason)}</td><td>{n}</td></tr>")
+            n_rows += 1
+    if not n_rows:
+        parts.append("<tr><td colspan=3>none</td></tr>")
+    parts.append("</table><h2>Factors</h2><table>")
+    for tag, n in sorted(summary.get("factors", {}).items()):
+        parts.append(f"<tr><td>{html.escape(tag)}</td><td>{n}</td></tr>")
+    parts.append("</table>")
+    style = "<style>body{font-family:sans-serif;max-width:900px;margin:auto}td,th{padding:2px 8px;text-align:left}</style>"
+    path.write_text(f"<!doctype html><html><head><meta charset='utf-8'><title>graphloc report</title>{style}</head>"
+                    f"<body>{''.join(parts)}</body></html>")
+    return path
