@@ -3,26 +3,21 @@
 Real extracts are clipped at their bounding box, so ways reference nodes that are not in the file
 (Helsinki.osm.pbf: 421 such ways); osmnx refuses those graphs. One pyosmium pass therefore writes a
 clean OSM XML (refs to absent nodes removed, ways left with fewer than two nodes dropped and counted),
-which also turns a .pbf into the XML that osmnx reads. osmnx then does what it is for:
-``features_from_xml`` for buildings and ``graph_from_xml`` for the street graph.
-
-:func:`load_osm_buildings` is the one place that reads buildings; it is where the priors package's
-reader takes over once a prior file is the input.
+which also turns a .pbf into the XML that osmnx reads. osmnx then builds the street graph
+(``graph_from_xml``). Buildings come from the priors package (``priors.ingest_file`` /
+``priors.read_prior``), the project's one OSM building reader.
 """
 
 from __future__ import annotations
 
 import logging
 import tempfile
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
-
 from ..io.errors import LogReadError, Rejections
 
-__all__ = ["DRIVABLE", "OsmBuildings", "clean_osm_xml", "load_osm_buildings", "load_drive_graph"]
+__all__ = ["DRIVABLE", "clean_osm_xml", "load_drive_graph"]
 
 log = logging.getLogger(__name__)
 
@@ -32,17 +27,6 @@ DRIVABLE = {"motorway", "motorway_link", "trunk", "trunk_link", "primary", "prim
             "service", "road"}
 _NO_SERVICE = {"parking_aisle", "driveway", "drive-through", "emergency_access"}
 _NO_ACCESS = {"no", "private"}
-
-
-@dataclass
-class OsmBuildings:
-    """Building footprints in WGS84 (lon, lat) with heights (m) and where the height came from."""
-
-    polygons: list  # shapely Polygon / MultiPolygon, lon/lat
-    heights: np.ndarray
-    height_source: list[str]
-    osm_ids: list[str]
-    rejections: Rejections = field(default_factory=Rejections)
 
 
 def clean_osm_xml(path: Path, out_dir: Path, rejections: Rejections, highways_only: bool = False) -> Path:
@@ -95,57 +79,6 @@ def _is_drivable(tags: dict) -> bool:
     if tags.get("access") in _NO_ACCESS or tags.get("motor_vehicle") in _NO_ACCESS:
         return False
     return tags.get("area") != "yes"
-
-
-def load_osm_buildings(path: Path, default_height: float, level_height: float,
-                       work_dir: Optional[Path] = None) -> OsmBuildings:
-    """Building footprints and heights from an OSM file (XML or PBF) via osmnx.features_from_xml.
-
-    Heights: ``height`` tag, else ``building:levels`` x ``level_height``, else ``default_height``
-    (the same order as the priors package, whose tag parser is used). Non-polygonal features
-    (node-mapped buildings, unclosed ways) are counted as rejections, never silently skipped.
-    """
-    import osmnx as ox
-
-    from priors.heights import tag_height
-
-    rej = Rejections()
-    with tempfile.TemporaryDirectory() as tmp:
-        clean = clean_osm_xml(Path(path), Path(work_dir or tmp), rej)
-        try:
-            gdf = ox.features_from_xml(clean, tags={"building": True})
-        except Exception as exc:  # osmnx raises InsufficientResponseError when there is nothing
-            if type(exc).__name__ == "InsufficientResponseError":  # no building in the extract
-                gdf = None
-            else:
-                raise LogReadError(path, f"osmnx could not read buildings: {exc}") from None
-    polys, heights, srcs, ids = [], [], [], []
-    if gdf is not None:
-        cols = set(gdf.columns)
-        for idx, row in gdf.iterrows():
-            g = row.geometry
-            where = f"{idx[0]} {idx[1]}" if isinstance(idx, tuple) else str(idx)
-            if g is None or g.geom_type not in ("Polygon", "MultiPolygon"):
-                rej.add(f"building is a {getattr(g, 'geom_type', 'None')}, not an area (skipped)", where)
-                continue
-            if not g.is_valid:
-                import shapely
-
-                g = shapely.make_valid(g)
-                g = max(shapely.get_parts(g), key=lambda p: p.area) if g.geom_type != "Polygon" else g
-                if g.geom_type != "Polygon":
-                    rej.add("building outline invalid and not repairable (skipped)", where)
-                    continue
-                rej.add("building outline repaired with make_valid", where)
-            tags = {k: str(row[k]) for k in ("height", "building:levels") if k in cols and isinstance(row[k], str)}
-            h, src = tag_height(tags, level_height, rej, where)
-            if h is None:
-                h, src = default_height, "default"
-            polys.append(g)
-            heights.append(float(h))
-            srcs.append(src)
-            ids.append(where)
-    return OsmBuildings(polys, np.asarray(heights, dtype=np.float64), srcs, ids, rej)
 
 
 def load_drive_graph(path: Path, rejections: Rejections, work_dir: Optional[Path] = None):

@@ -1,0 +1,51 @@
+import json
+
+import numpy as np
+from typer.testing import CliRunner
+
+from conftest import make_drive
+from graphloc.cli import app
+from graphloc.io.trajectory_files import write_trajectory
+
+runner = CliRunner()
+
+
+def test_eval_two_files_prints_and_writes_json(tmp_path):
+    gt, est = make_drive(3000, seed=5)  # 2.4 km: KITTI segments exist, RIT ones up to 2.3 km
+    write_trajectory(gt, tmp_path / "gt.tum")
+    write_trajectory(est, tmp_path / "est.csv")
+    r = runner.invoke(app, ["eval", str(tmp_path / "est.csv"), str(tmp_path / "gt.tum"), "--json", str(tmp_path / "r.json"),
+                            "--plot", str(tmp_path / "e.png")])
+    assert r.exit_code == 0, r.output
+    assert "ATE (se3) RMSE" in r.output and "KITTI rel. error" in r.output
+    res = json.loads((tmp_path / "r.json").read_text())
+    assert res["n_matched"] == 3000
+    assert 0.2 < res["ate_m"]["rmse"] < 2.0
+    assert res["kitti_relative"]["n_segments"] > 0 and res["rit_relative"]["n_segments"] > 0
+    assert (tmp_path / "e.png").stat().st_size > 10_000
+
+
+def test_eval_relations_on_the_aces_log(shared_data, tmp_path):
+    d = shared_data / "radish_2d_laser"
+    r = runner.invoke(app, ["eval", str(d / "aces.clf.bz2"), str(d / "aces.relations"), "--json", str(tmp_path / "r.json")])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "r.json").read_text())
+    # the wheel odometry of ACES against its 1279 relations: 0.549 ± 2.67 m as measured independently
+    assert res["n_used"] == 1279 and res["n_missing"] == 0
+    assert abs(res["translation_abs"]["mean"] - 0.549) < 0.005
+    assert abs(res["translation_abs"]["std"] - 2.67) < 0.01
+
+
+def test_eval_errors_are_one_line(tmp_path):
+    (tmp_path / "a.tum").write_text("0 0 0 0 0 0 0 1\n1 1 0 0 0 0 0 1\n")
+    (tmp_path / "b.tum").write_text("100 0 0 0 0 0 0 1\n101 1 0 0 0 0 0 1\n")
+    r = runner.invoke(app, ["eval", str(tmp_path / "a.tum"), str(tmp_path / "b.tum")])
+    assert r.exit_code == 2 and "match in time" in r.output
+    r = runner.invoke(app, ["eval", str(tmp_path / "a.tum"), str(tmp_path / "b.tum"), "--align", "foo"])
+    assert r.exit_code == 2 and "--align" in r.output
+
+
+def test_info_counts_and_rejections(shared_data):
+    r = runner.invoke(app, ["info", str(shared_data / "gnss_nmea_gpsd_testlogs" / "triton400.log")])
+    assert r.exit_code == 0, r.output
+    assert "bad_checksum" in r.output
