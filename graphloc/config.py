@@ -52,6 +52,8 @@ class KeyframeConfig(_Section):
     """When a new pose variable is made: on messages of ``trigger`` kind, at most every ``min_interval_s``."""
 
     trigger: Literal["auto", "lidar", "odom", "gnss", "imu"] = "auto"
+    also_on: list[Literal["gnss", "odom", "lidar"]] = Field(
+        default_factory=list, description="also make a keyframe at each message of these kinds (e.g. gnss: fixes land exactly on a pose)")
     min_interval_s: float = Field(0.0, ge=0.0)
     min_distance_m: float = Field(0.0, ge=0.0, description="with lidar: new keyframe after this much motion")
     min_angle_rad: float = Field(0.0, ge=0.0)
@@ -94,6 +96,9 @@ class ImuConfig(_Section):
     bias_prior_sigma_gyro: float = Field(5e-3, gt=0.0)
     velocity_prior_sigma: float = Field(1.0, gt=0.0)
     max_gap_s: float = Field(0.5, gt=0.0)
+    sample_hold: Literal["forward", "backward"] = Field(
+        "forward", description="a sample's reading holds until the next (forward) or since the previous one "
+        "(backward: logs whose dt column is the interval before the sample, as GTSAM's KITTI file)")
 
 
 class GnssConfig(_Section):

@@ -156,6 +156,8 @@ class OfflinePipeline:
             fe.push(msg)
             if msg.kind == self.trigger and self._want_keyframe(msg.t):
                 self._add_keyframe(msg.t)
+            elif msg.kind in self.cfg.keyframes.also_on and (not self.pg.times or msg.t > self.pg.times[-1]):
+                self._add_keyframe(msg.t)
 
         n = 0
         for raw in messages:
@@ -223,6 +225,9 @@ class OfflinePipeline:
             if "imu" in self.frontends and self._orientation(pg.times[0]) is not None:
                 sig[:3] = [0.5, 0.5, 0.5 if absolute_yaw else sc.prior_sigma_rot]  # the AHRS sets the attitude
         pg.add(gtsam.PriorFactorPose3(X(0), pg.pose(0), noise.from_sigmas(sig)), "prior")
+        if pg.has_nav_states:
+            pg.add(gtsam.PriorFactorVector(V(0), pg.values.atVector(V(0)),
+                                           noise.from_sigmas([self.cfg.sensors.imu.velocity_prior_sigma] * 3)), "prior")
 
     def _seed_from_fixes(self, gnss) -> None:
         """With no odometry, seed positions, headings and velocities from the fixes themselves."""
@@ -231,8 +236,18 @@ class OfflinePipeline:
         tf = np.array([f.t for f in fx])
         pf = np.stack([f.enu for f in fx])
         t = np.asarray(pg.times)
-        pos = np.column_stack([np.interp(t, tf, pf[:, k]) for k in range(3)])
-        vel = np.gradient(pos, t, axis=0) if len(t) > 1 else np.zeros_like(pos)
+        # a smooth curve through the fixes: its velocity agrees with the IMU far better than
+        # piecewise-linear interpolation, whose velocity jumps at every fix
+        from scipy.interpolate import make_smoothing_spline
+
+        if len(tf) >= 5:
+            splines = [make_smoothing_spline(tf, pf[:, k]) for k in range(3)]
+            tc = np.clip(t, tf[0], tf[-1])
+            pos = np.column_stack([sp(tc) for sp in splines])
+            vel = np.column_stack([sp.derivative()(tc) for sp in splines])
+        else:
+            pos = np.column_stack([np.interp(t, tf, pf[:, k]) for k in range(3)])
+            vel = np.gradient(pos, t, axis=0) if len(t) > 1 else np.zeros_like(pos)
         for i in range(len(pg)):
             R_ahrs = self._orientation(t[i])
             if R_ahrs is not None and any(fe.absolute_yaw() for fe in self.frontends.values()):

@@ -154,10 +154,15 @@ class ImuFrontend(Frontend):
         p.setIntegrationCovariance(np.eye(3) * max(c.integration_sigma, 1e-9) ** 2)
         p.setBiasAccCovariance(np.eye(3) * c.accel_bias_random_walk**2)
         p.setBiasOmegaCovariance(np.eye(3) * c.gyro_bias_random_walk**2)
-        p.setBiasAccOmegaInit(np.eye(6) * 1e-5)
         if not self.body_T_imu.equals(gtsam.Pose3(), 1e-12):
             p.setBodyPSensor(self.body_T_imu)
         return p
+
+    def _sample_for(self, k_interval: int) -> int:
+        """Which sample's reading holds over [times[k], times[k+1]): forward hold uses k, backward k+1."""
+        if self.cfg.sample_hold == "backward":
+            return min(k_interval + 1, len(self.times) - 1)
+        return k_interval
 
     def _preintegrate(self, t0: float, t1: float, bias: gtsam.imuBias.ConstantBias):
         pim = gtsam.PreintegratedCombinedMeasurements(self._pim_params, bias)
@@ -170,7 +175,8 @@ class ImuFrontend(Frontend):
             if seg > self.cfg.max_gap_s:
                 return None, n
             if seg > 0:
-                pim.integrateMeasurement(self.acc[k], self.gyro[k], seg)
+                j = self._sample_for(k)
+                pim.integrateMeasurement(self.acc[j], self.gyro[j], seg)
                 n += 1
             t = min(t1, t_next)
             k += 1
@@ -201,8 +207,6 @@ class ImuFrontend(Frontend):
                                                     noise.from_sigmas([s, s, s, _HUGE, _HUGE, _HUGE])), "imu_relative_rotation", t=t)
         if i == 0:
             if self.cfg.preintegration:
-                pg.add(gtsam.PriorFactorVector(V(0), pg.values.atVector(V(0)), noise.from_sigmas([self.cfg.velocity_prior_sigma] * 3)),
-                       "imu_prior")
                 pg.add(gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(),
                                                      noise.from_sigmas([self.cfg.bias_prior_sigma_accel] * 3 + [self.cfg.bias_prior_sigma_gyro] * 3)),
                        "imu_prior")

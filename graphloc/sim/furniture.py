@@ -45,7 +45,8 @@ def _footprint(kind: str, x: float, y: float, yaw: float, cfg: FurnitureConfig):
 def place_furniture(streets, building_union, road_union, route_xy: np.ndarray, corridor: float,
                     cfg: FurnitureConfig, rng: np.random.Generator) -> tuple[list[Furniture], dict[str, int]]:
     """Furniture near the route; returns the objects and refusal counts by reason."""
-    refused = {"touches a building": 0, "on the carriageway": 0, "touches other furniture": 0}
+    refused = {"touches a building": 0, "on the carriageway": 0, "touches other furniture": 0,
+               "on the driven path": 0}
     if not cfg.enabled:
         return [], refused
     route_tree = cKDTree(route_xy[:, :2])
@@ -85,6 +86,9 @@ def place_furniture(streets, building_union, road_union, route_xy: np.ndarray, c
                 y = py[j] + nrm[1] * off + d[j, 1] * jitter[j]
                 yaw = float(np.arctan2(d[j, 1], d[j, 0]))
                 fp = _footprint(kind, x, y, yaw, cfg)
+                if route_tree.query([x, y])[0] < 2.0 + (2.3 if kind == "car" else 0.5):
+                    refused["on the driven path"] += 1
+                    continue
                 if bu is not None and bu.intersects(fp):
                     refused["touches a building"] += 1
                     continue

@@ -8,7 +8,8 @@ The receiver is simulated at the pseudorange level, because that is where a cany
 - a satellite in view has a pseudorange error of a Gauss-Markov part (atmosphere, orbit) and white
   noise, both scaled by 1/sin(el); a blocked one is either lost or tracked through a reflection
   (NLOS) with a positive extra path drawn when it goes behind a building (a jump) and held while it
-  stays there;
+  stays there: twice the distance to the blocking facade times cos(el) (a reflection off a wall
+  about as far away) plus an exponential spread;
 - the fix is the weighted least-squares solution of the linearised pseudorange equations (east,
   north, up, clock) with elevation weights, so the position error is the real DOP-amplified
   mixture of these errors; with fewer than ``min_satellites`` tracked there is no fix (outage).
@@ -102,9 +103,10 @@ def simulate_gnss(world, antenna_fn, duration: float, cfg: GnssConfig, rng: np.r
     # line of sight for every epoch and satellite, one cast
     U = np.stack([sky.unit_vectors(ti) for ti in t])  # (n, ns, 3)
     if world is not None:
-        blocked = world.occluded(np.repeat(truth, ns, axis=0), U.reshape(-1, 3)).reshape(n, ns)
+        d_block = world.cast(np.repeat(truth, ns, axis=0), U.reshape(-1, 3)).t.reshape(n, ns)
     else:
-        blocked = np.zeros((n, ns), bool)
+        d_block = np.full((n, ns), np.inf)
+    blocked = np.isfinite(d_block)
     svf = sky_view_factor(world, truth, cfg)
     sig0 = np.sqrt(cfg.pseudorange_sigma ** 2 + cfg.pseudorange_gm_sigma ** 2)
     phi = np.exp(-dt / cfg.pseudorange_gm_tau_s)
@@ -116,7 +118,9 @@ def simulate_gnss(world, antenna_fn, duration: float, cfg: GnssConfig, rng: np.r
         g = phi * g + drive_noise[k]
     white = rng.standard_normal((n, ns)) * cfg.pseudorange_sigma
     recv_draw = rng.random((n, ns))
-    bias_draw = rng.exponential(cfg.nlos_bias_mean, (n, ns)) if cfg.nlos_bias_mean > 0 else np.zeros((n, ns))
+    # extra path of a reflection off a facade about as far as the blocker: 2 d cos(el), plus a spread
+    geo = 2.0 * np.where(blocked, d_block, 0.0) * np.cos(sky.elevation)[None, :]
+    bias_draw = geo + (rng.exponential(cfg.nlos_bias_mean, (n, ns)) if cfg.nlos_bias_mean > 0 else 0.0)
     inv_sin = 1.0 / np.sin(sky.elevation)
     enu = np.full((n, 3), np.nan)
     cov = np.full((n, 3, 3), np.nan)

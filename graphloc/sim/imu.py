@@ -2,8 +2,9 @@
 
 Sample k at time t_k stands for the interval [t_k, t_k + dt] (the convention of GTSAM's
 preintegration): the angular rate is the exact rotation over the interval, ``Log(R_k^T R_k+1) / dt``,
-and the specific force is ``R_k^T (a_k - g)`` with ``a_k`` the mean acceleration over the interval,
-``(v_k+1 - v_k) / dt``. Integrating noise-free samples therefore reproduces the ground truth up to
+and the specific force is ``R_mid^T (a_k - g)`` with ``a_k`` the mean acceleration over the interval,
+``(v_k+1 - v_k) / dt``, and ``R_mid`` the attitude at mid-interval (the average of a force held in
+the rotating sensor frame). Integrating noise-free samples therefore reproduces the ground truth up to
 the curvature of the path inside one 5 ms interval. The IMU frame is ``world_T_body @ body_T_imu``,
 so a lever arm adds its centripetal and tangential terms by construction, not by formula.
 
@@ -47,7 +48,10 @@ def simulate_imu(drive, cfg: ImuConfig, rng: np.random.Generator, duration: floa
     gyro = Rotation.from_matrix(dR).as_rotvec() / dt
     a = (V[1:] - V[:-1]) / dt
     g = np.array([0.0, 0.0, cfg.gravity])
-    acc = np.einsum("nji,nj->ni", R[:-1], a + g)
+    # a real accelerometer averages the specific force in its own (rotating) frame over the interval:
+    # the mid-interval attitude makes that average second-order exact, as preintegration assumes
+    R_mid = np.einsum("nij,njk->nik", R[:-1], Rotation.from_rotvec(0.5 * gyro * dt).as_matrix())
+    acc = np.einsum("nji,nj->ni", R_mid, a + g)
     n = len(t)
     ba0 = rng.standard_normal(3) * cfg.accel_bias_sigma
     bg0 = rng.standard_normal(3) * cfg.gyro_bias_sigma

@@ -45,7 +45,7 @@ def clean_osm_xml(path: Path, out_dir: Path, rejections: Rejections, highways_on
     except Exception as exc:  # pyosmium raises RuntimeError for unreadable input
         raise LogReadError(path, f"not readable as OSM data: {exc}") from None
     out = Path(out_dir) / (path.name.split(".")[0] + ("_drive" if highways_only else "_clean") + ".osm")
-    keep_ways: list = []
+    keep: dict[int, list[int]] = {}
     used: set[int] = set()
     for o in osmium.FileProcessor(str(path), osmium.osm.WAY):
         refs = [n.ref for n in o.nodes if n.ref in node_ids]
@@ -56,14 +56,15 @@ def clean_osm_xml(path: Path, out_dir: Path, rejections: Rejections, highways_on
             continue
         if highways_only and not _is_drivable(dict(o.tags)):
             continue
-        keep_ways.append(o.replace(nodes=refs))
+        keep[o.id] = refs
         used.update(refs)
     with osmium.SimpleWriter(str(out), overwrite=True) as w:
         for o in osmium.FileProcessor(str(path), osmium.osm.NODE):
             if not highways_only or o.id in used:
                 w.add_node(o)
-        for o in keep_ways:
-            w.add_way(o)
+        for o in osmium.FileProcessor(str(path), osmium.osm.WAY):
+            if o.id in keep:
+                w.add_way(o.replace(nodes=keep[o.id]))
         if not highways_only:
             for o in osmium.FileProcessor(str(path), osmium.osm.RELATION):
                 w.add_relation(o)

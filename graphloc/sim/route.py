@@ -37,6 +37,7 @@ class PlannedPath:
     stops_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     closed: bool = False
     nodes: list = field(default_factory=list)
+    turnarounds: int = 0
 
 
 def plan_street_route(streets, cfg: RouteConfig, rng: np.random.Generator) -> PlannedPath:
@@ -56,7 +57,7 @@ def plan_street_route(streets, cfg: RouteConfig, rng: np.random.Generator) -> Pl
         if j is None or len(streets.edge_xy[i]) and _plen(streets.edge_xy[i]) < _plen(streets.edge_xy[j]):
             edge_index[(u, v)] = i
     nodes = sorted(G.nodes)
-    junctions = [n for n in nodes if streets.node_degree[n] >= 3] or nodes
+    junctions = [n for n in nodes if streets.node_degree[n] != 2] or nodes
     start = junctions[int(rng.integers(len(junctions)))]
     target = cfg.length + (0.0 if cfg.mode == "loop" else 4 * cfg.smoothing + 20.0)
     seq = [start]
@@ -74,7 +75,7 @@ def plan_street_route(streets, cfg: RouteConfig, rng: np.random.Generator) -> Pl
         except nx.NetworkXNoPath:
             failures += 1
             continue
-        if len(seq) >= 2 and leg[1] == seq[-2] and failures < 150:
+        if len(seq) >= 2 and leg[1] == seq[-2] and streets.node_degree[cur] > 1 and failures < 150:
             failures += 1
             continue
         if cfg.mode == "loop":
@@ -89,9 +90,18 @@ def plan_street_route(streets, cfg: RouteConfig, rng: np.random.Generator) -> Pl
         raise ValueError("the street graph has no route: fewer than two connected junctions")
     pts, lim, node_s = [], [], []
     s_acc = 0.0
-    for a, b in zip(seq[:-1], seq[1:]):
+    n_turns = 0
+    for q, (a, b) in enumerate(zip(seq[:-1], seq[1:])):
         i = edge_index[(a, b)]
         xy = streets.edge_xy[i]
+        if q > 0 and seq[q - 1] == b:
+            # a dead end: turn round on a balloon loop (a turning circle) instead of reversing
+            cur = np.vstack(pts)
+            loop = turnaround_loop(cur[-1], cur[-1] - cur[-2], cfg.turn_radius)
+            pts.append(loop[1:])
+            lim.append(np.full(len(loop) - 1, min(streets.speed_limit[i], 15.0 / 3.6)))
+            s_acc += _plen(loop)
+            n_turns += 1
         node_s.append((a, s_acc))
         s_acc += _plen(xy)
         pts.append(xy if not pts else xy[1:])
@@ -99,7 +109,31 @@ def plan_street_route(streets, cfg: RouteConfig, rng: np.random.Generator) -> Pl
     node_s.append((seq[-1], s_acc))
     xy = np.vstack(pts)
     stops = np.array([s for n, s in node_s[1:-1] if streets.node_degree[n] >= 3 and rng.random() < cfg.stop_prob])
-    return PlannedPath(xy, np.concatenate(lim), stops, closed=(cfg.mode == "loop"), nodes=seq)
+    return PlannedPath(xy, np.concatenate(lim), stops, closed=(cfg.mode == "loop"), nodes=seq, turnarounds=n_turns)
+
+
+def turnaround_loop(p: np.ndarray, heading: np.ndarray, radius: float, step: float = 0.25) -> np.ndarray:
+    """A balloon turn at a dead end: right 60 deg, left 300 deg, right 60 deg on circles of ``radius``.
+
+    The three circle centres form an equilateral triangle, so the loop leaves from and returns to
+    ``p`` on the same line, heading back: what a car does in a turning circle.
+    """
+    h0 = float(np.arctan2(heading[1], heading[0]))
+    th = np.pi / 3
+    kap = np.concatenate([np.full(int(round(radius * th / step)), -1.0 / radius),
+                          np.full(int(round(radius * (np.pi + 2 * th) / step)), 1.0 / radius),
+                          np.full(int(round(radius * th / step)), -1.0 / radius)])
+    ds = np.full(len(kap), step)
+    # exact arc lengths so each arc turns exactly its angle
+    n1, n2 = int(round(radius * th / step)), int(round(radius * (np.pi + 2 * th) / step))
+    ds[:n1] = radius * th / n1
+    ds[n1:n1 + n2] = radius * (np.pi + 2 * th) / n2
+    ds[n1 + n2:] = radius * th / (len(kap) - n1 - n2)
+    yaw = h0 + np.concatenate([[0.0], np.cumsum(kap * ds)])
+    mid = 0.5 * (yaw[:-1] + yaw[1:])
+    # chord of each small arc: heading at the arc midpoint, length 2 r sin(dphi/2) ~ ds
+    xy = np.vstack([[0.0, 0.0], np.cumsum(np.column_stack([np.cos(mid), np.sin(mid)]) * ds[:, None], axis=0)])
+    return xy + p
 
 
 def _plen(xy: np.ndarray) -> float:
@@ -191,14 +225,15 @@ class Drive:
         v[-1] = min(v[-1], end_speed)
         stop_idx = np.clip(np.round(stops / h).astype(int), 1, len(s) - 2) if len(stops) else np.zeros(0, int)
         v[stop_idx] = 0.0
+        ds = np.diff(s)  # the knots are evenly spaced, a little under STEP
         for i in range(1, len(v)):
-            v[i] = min(v[i], np.sqrt(v[i - 1] ** 2 + 2 * cfg.max_accel * h))
+            v[i] = min(v[i], np.sqrt(v[i - 1] ** 2 + 2 * cfg.max_accel * ds[i - 1]))
         for i in range(len(v) - 2, -1, -1):
-            v[i] = min(v[i], np.sqrt(v[i + 1] ** 2 + 2 * cfg.max_brake * h))
+            v[i] = min(v[i], np.sqrt(v[i + 1] ** 2 + 2 * cfg.max_brake * ds[i]))
         if np.any((v[:-1] + v[1:]) <= 0):
             raise ValueError("speed profile stalls: two consecutive knots at zero speed")
         # knot times, with the dwell of each stop inserted as a zero-speed segment
-        dt = 2 * h / (v[:-1] + v[1:])
+        dt = 2 * ds / (v[:-1] + v[1:])
         seg_s0 = list(s[:-1])
         seg_v0, seg_v1, seg_dt = list(v[:-1]), list(v[1:]), list(dt)
         if cfg.stop_duration_s > 0 and len(stop_idx):
