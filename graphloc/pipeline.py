@@ -63,7 +63,7 @@ class OfflinePipeline:
     def __init__(self, cfg: Optional[GraphlocConfig] = None, sensors: Optional[Sequence[str]] = None,
                  datum: Optional[Datum] = None) -> None:
         self.cfg = (cfg or GraphlocConfig()).model_copy(deep=True)
-        sensors = tuple(sensors or ("odom", "imu", "gnss"))
+        sensors = tuple(sensors or ("lidar", "odom", "imu", "gnss"))
         imu = self.cfg.sensors.imu
         if imu.orientation == "auto":
             imu.orientation = "attitude_relative_yaw" if "gnss" in sensors and self.cfg.sensors.gnss.enabled else "full"
@@ -72,6 +72,8 @@ class OfflinePipeline:
         self.frontends = build_frontends(self.cfg, self.ctx, sensors)
         if not self.frontends:
             raise ValueError("no sensor enabled: nothing to fuse")
+        if "lidar" in self.frontends and "odom" in self.frontends:
+            self.frontends["lidar"].motion_hint = self.frontends["odom"].predict  # type: ignore[attr-defined]
         self.trigger = self._trigger_kind()
         self.pg = PoseGraph()
 

@@ -13,6 +13,12 @@ from .base import Frontend, FrontendContext
 __all__ = ["build_frontends", "SENSOR_NAMES"]
 
 
+def _lidar(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
+    from .lidar_odometry import LidarOdometryFrontend
+
+    return LidarOdometryFrontend(cfg.sensors.lidar, ctx)
+
+
 def _wheel(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
     from .wheel_odometry import WheelOdometryFrontend
 
@@ -32,6 +38,7 @@ def _gnss(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
 
 
 _FACTORIES: dict[str, Callable[[GraphlocConfig, FrontendContext], Frontend]] = {
+    "lidar": _lidar,
     "odom": _wheel,
     "imu": _imu,
     "gnss": _gnss,

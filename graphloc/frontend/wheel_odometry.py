@@ -99,7 +99,7 @@ class WheelOdometryFrontend(Frontend):
         if tb - ta > self.cfg.max_gap_s:
             return None
         a = (t - ta) / (tb - ta)
-        return self.poses[k - 1].interpolateRt(self.poses[k], a)
+        return self.poses[k - 1].slerp(a, self.poses[k])
 
     def predict(self, t0: float, t1: float) -> Optional[gtsam.Pose3]:
         if not self.times or t0 < self.times[0] - self.cfg.max_gap_s:

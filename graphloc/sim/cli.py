@@ -67,7 +67,7 @@ def _summary(res) -> None:
     for k, v in res.files.items():
         out.print(f"  {k:<22} {v}")
     st = res.stats
-    out.print(f"  topics: " + ", ".join(f"{k} {v}" for k, v in st["topics"].items()))
+    out.print("  topics: " + ", ".join(f"{k} {v}" for k, v in st["topics"].items()))
     g = st.get("gnss")
     if g:
         out.print(f"  gnss: {g['fixes']}/{g['epochs']} fixes, horizontal RMS {g['horizontal_error_rms_m'] or float('nan'):.2f} m,"

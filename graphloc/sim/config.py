@@ -322,7 +322,7 @@ class TrackSimConfig(_SimBase):
     lidar_2d: Optional[LidarConfig] = Field(default_factory=lambda: lidar_preset(
         "rplidar-a2", mount=Extrinsic(xyz=(1.5, 0.0, 0.18))))
     lidar_3d: Optional[LidarConfig] = Field(default_factory=lambda: lidar_preset(
-        "vlp16", mount=Extrinsic(xyz=(0.0, 0.0, 1.2)), columns=900))
+        "vlp16", mount=Extrinsic(xyz=(0.0, 0.0, 1.2))))
     camera: CameraConfig = Field(default_factory=CameraConfig)
     terrain: TerrainConfig = Field(default_factory=lambda: TerrainConfig(
         relief_amplitude=0.15, relief_min_wavelength=30.0, relief_max_wavelength=200.0, camber=0.0,

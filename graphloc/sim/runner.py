@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Optional
 
 import numpy as np
 
@@ -56,9 +56,11 @@ def run_sensors(cfg, sc, out: Path, outage: Optional[tuple[float, float, float]]
         if outage is not None:
             s0, s1, _ = outage
 
-            def denied(t):
+            def _in_outage(t: np.ndarray) -> np.ndarray:
                 s, _, _ = drive.arc_length(t)
                 return (s >= s0) & (s <= s1)
+
+            denied = _in_outage
         gnss = simulate_gnss(world, lambda t: drive.sensor_poses(t, M)[:, :3, 3], drive.duration, cfg.gnss,
                              rng_for(cfg.seed, "gnss"), denied)
         events += [(to_ns(T0 + t), _ORDER["gnss"], "gnss", i) for i, t in enumerate(gnss.t)]

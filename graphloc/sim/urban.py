@@ -137,7 +137,7 @@ def build_urban_scene(cfg: UrbanSimConfig, osm: Optional[Path] = None, prior: Op
     world = World(mesh)
     kinds = {k: sum(1 for f in furn if f.kind == k) for k in ("pole", "tree", "car")}
     info = {
-        "source": str(osm or prior), "street_source": str(street_src),
+        "source": str(Path(osm or prior).resolve()), "street_source": str(street_src.resolve()),
         "buildings_osm": len(buildings), "buildings_true": len(maps.true), "buildings_published": len(maps.published),
         "buildings_missing_from_map": maps.missing, "buildings_extra_in_map": maps.extra,
         "discrepancy_pivot_enu": list(maps.pivot),

@@ -1,0 +1,188 @@
+"""LiDAR odometry: KISS-ICP as a library, one between factor per keyframe pair.
+
+KISS-ICP registers every scan against its local map (deskewed with per-point times); this
+frontend keeps the pose history KISS-ICP does not, predicts motion for keyframing, and gives
+each between factor a covariance from the registration geometry (registration_covariance.py),
+so degenerate places are uncertain along their axis. 2D laser scans (CARMEN) go through the same
+code as planar point sets: z, roll and pitch are then held by the plane.
+"""
+
+from __future__ import annotations
+
+import bisect
+from typing import Callable, Optional
+
+import gtsam
+import numpy as np
+
+from ..config import LidarConfig
+from ..graph import noise
+from ..graph.pose_graph import PoseGraph, X
+from ..types import LidarScan, Stamped
+from .base import Frontend, FrontendContext
+from .imu import extrinsic_pose
+from .registration_covariance import point_to_plane_information
+
+__all__ = ["LidarOdometryFrontend"]
+
+
+class LidarOdometryFrontend(Frontend):
+    kind = "lidar"
+    tag = "lidar"
+    is_motion_source = True
+
+    def __init__(self, cfg: LidarConfig, context: FrontendContext) -> None:
+        super().__init__(context)
+        from kiss_icp.config import load_config as kiss_load_config
+        from kiss_icp.kiss_icp import KissICP
+
+        self.cfg = cfg
+        kc = kiss_load_config(None)
+        kc.data.max_range = cfg.max_range
+        kc.data.min_range = cfg.min_range
+        kc.data.deskew = cfg.deskew
+        kc.mapping.voxel_size = cfg.voxel_size or cfg.max_range / 100.0
+        kc.mapping.max_points_per_voxel = cfg.max_points_per_voxel
+        if cfg.fixed_threshold is not None:
+            kc.adaptive_threshold.fixed_threshold = cfg.fixed_threshold
+        self.kiss_config = kc
+        self.odom = KissICP(kc)
+        self.body_T_lidar = extrinsic_pose(cfg.extrinsic.xyz, cfg.extrinsic.rpy)
+        self._T_bl = self.body_T_lidar.matrix()
+        self._T_lb = np.linalg.inv(self._T_bl)
+        self.times: list[float] = []
+        self.poses: list[np.ndarray] = []  # KISS-ICP world_T_lidar per registered scan
+        self.keyframe_points: dict[int, np.ndarray] = {}  # keyframe index -> keypoints (sensor frame, float32)
+        self.motion_hint: Optional[Callable[[float, float], Optional[gtsam.Pose3]]] = None
+        self._last_msg: Optional[LidarScan] = None
+        self._last_source: Optional[np.ndarray] = None
+        self._planar: Optional[bool] = None
+        self.register_s = 0.0
+        self.covariance_s = 0.0
+
+    # -- registration ------------------------------------------------------------------------
+
+    def _use_odometry_prior(self) -> bool:
+        mp = self.cfg.motion_prior
+        return mp == "odometry" or (mp == "auto" and (self.motion_hint is not None))
+
+    def _prior_delta(self, msg: LidarScan) -> Optional[np.ndarray]:
+        """Odometry motion since the last scan, in the lidar frame, for KISS-ICP's initial guess."""
+        if self._last_msg is None:
+            return None
+        prev_odom = getattr(self._last_msg, "odom_pose", None)
+        cur_odom = getattr(msg, "odom_pose", None)
+        if prev_odom is not None and cur_odom is not None:
+            d_body = np.linalg.inv(prev_odom) @ cur_odom
+        elif self.motion_hint is not None:
+            d = self.motion_hint(self._last_msg.t, msg.t)
+            if d is None:
+                return None
+            d_body = d.matrix()
+        else:
+            return None
+        return self._T_lb @ d_body @ self._T_bl
+
+    def push(self, msg: Stamped) -> None:
+        import time
+
+        if not isinstance(msg, LidarScan):
+            return
+        pts = msg.points
+        finite = np.all(np.isfinite(pts), axis=1)
+        if not finite.all():
+            self.rejections.add("nan_points_dropped", msg.origin)
+            pts = pts[finite]
+        if len(pts) < 10:
+            self.rejections.add("empty_scan", msg.origin)
+            return
+        if self.times and msg.t <= self.times[-1]:
+            self.rejections.add("time_not_increasing", msg.origin)
+            return
+        if self._planar is None:
+            self._planar = self.cfg.planar == "yes" or (self.cfg.planar == "auto" and bool(np.all(pts[:, 2] == 0.0)))
+        ts = np.zeros(0)
+        if self.cfg.deskew and msg.point_times is not None:
+            pt = np.asarray(msg.point_times, dtype=np.float64)[finite]
+            span = pt.max() - pt.min()
+            ts = (pt - pt.min()) / span if span > 0 else np.zeros(0)  # KISS-ICP wants [0, 1] within the sweep
+        if self._use_odometry_prior():
+            d = self._prior_delta(msg)
+            if d is not None:
+                self.odom.last_delta = d
+        t0 = time.perf_counter()
+        frame, source = self.odom.register_frame(pts, ts)
+        self.register_s += time.perf_counter() - t0
+        from kiss_icp.voxelization import voxel_down_sample
+
+        # the registration keypoints are few on a 2D scan: the covariance uses the denser frame
+        dense = voxel_down_sample(np.asarray(frame), 0.5 * self.kiss_config.mapping.voxel_size)
+        self.times.append(msg.t)
+        self.poses.append(self.odom.last_pose.copy())
+        self._last_msg = msg
+        self._last_source = np.asarray(source)
+        self._last_dense = np.asarray(dense)
+        self.accepted += 1
+
+    # -- motion and factors ------------------------------------------------------------------
+
+    def _lidar_pose_at(self, t: float) -> Optional[np.ndarray]:
+        if not self.times or t < self.times[0] or t > self.times[-1]:
+            return None
+        k = bisect.bisect_left(self.times, t)
+        if k < len(self.times) and self.times[k] == t:
+            return self.poses[k]
+        a, b = gtsam.Pose3(self.poses[k - 1]), gtsam.Pose3(self.poses[k])
+        alpha = (t - self.times[k - 1]) / (self.times[k] - self.times[k - 1])
+        return a.slerp(alpha, b).matrix()
+
+    def predict(self, t0: float, t1: float) -> Optional[gtsam.Pose3]:
+        a, b = self._lidar_pose_at(t0), self._lidar_pose_at(t1)
+        if a is None or b is None:
+            return None
+        return gtsam.Pose3(self._T_bl @ np.linalg.inv(a) @ b @ self._T_lb)
+
+    def on_keyframe(self, pg: PoseGraph, i: int) -> None:
+        import time
+
+        t = pg.times[i]
+        if not self.times or self.times[-1] != t or self._last_source is None:
+            return  # keyframe made by another sensor: this frontend has no scan exactly here
+        self.keyframe_points[i] = self._last_source.astype(np.float32)
+        self._keyframe_scan = getattr(self, "_keyframe_scan", {})
+        self._keyframe_scan[i] = len(self.times) - 1
+        if i == 0:
+            return
+        prev_kf = next((k for k in range(i - 1, -1, -1) if k in self._keyframe_scan), None)
+        if prev_kf is None:
+            return
+        j = self._keyframe_scan[prev_kf]
+        t_start = time.perf_counter()
+        geo = point_to_plane_information(self._last_dense, self.poses[-1], self.odom.local_map.point_cloud(),
+                                         k=self.cfg.cov_neighbours, max_points=self.cfg.cov_max_points,
+                                         max_distance=2.5 * self.kiss_config.mapping.voxel_size,
+                                         sigma_floor=self.cfg.cov_sigma_floor_m, planar=bool(self._planar))
+        self.covariance_s += time.perf_counter() - t_start
+        delta_l = np.linalg.inv(self.poses[j]) @ self.poses[-1]
+        delta_b = gtsam.Pose3(self._T_bl @ delta_l @ self._T_lb)
+        if geo.n_used < 6:
+            self.rejections.add("degenerate_registration", f"keyframe {i} t={t:.3f}")
+            cov_l = np.diag([0.1] * 3 + [1.0] * 3) ** 2
+        else:
+            cov_l = self.cfg.cov_scale * geo.covariance()
+        # lidar tangent -> body tangent: Ad(body_T_lidar) cov Ad^T
+        Ad = self.body_T_lidar.AdjointMap()
+        cov_b = Ad @ cov_l @ Ad.T
+        if self._planar:
+            for k in (0, 1, 5):  # roll, pitch, z
+                cov_b[k, :] = cov_b[:, k] = 0.0
+                cov_b[k, k] = self.cfg.planar_sigma**2
+        cov_b = 0.5 * (cov_b + cov_b.T) + np.eye(6) * 1e-10
+        pg.add(gtsam.BetweenFactorPose3(X(prev_kf), X(i), delta_b, noise.from_covariance(cov_b)), self.tag, t=t,
+               residual_rms=geo.residual_rms, n_points=geo.n_used)
+
+    def summary(self) -> dict:
+        s = super().summary()
+        s.update({"register_s": self.register_s, "covariance_s": self.covariance_s, "scans": len(self.times),
+                  "planar": bool(self._planar)})
+        return s
