@@ -14,6 +14,10 @@ from rich.table import Table
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Factor-graph localization with OpenStreetMap building priors.")
 console = Console()
+
+from .sim.cli import app as _simulate_app  # noqa: E402  (a light sub-app: heavy imports stay inside commands)
+
+app.add_typer(_simulate_app, name="simulate", help="simulated drives with ground truth: urban (OSM) and cone track")
 err_console = Console(stderr=True)
 
 

@@ -12,6 +12,9 @@ from typing import Literal, Optional
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from .frontend.buildings_config import BuildingLinesConfig
+from .frontend.landmarks_config import LandmarkConfig
+
 __all__ = ["GraphlocConfig", "load_config", "ConfigError"]
 
 
@@ -145,6 +148,8 @@ class SensorsConfig(_Section):
     odom: WheelOdometryConfig = WheelOdometryConfig()
     imu: ImuConfig = ImuConfig()
     gnss: GnssConfig = GnssConfig()
+    buildings: BuildingLinesConfig = BuildingLinesConfig()
+    landmarks: LandmarkConfig = LandmarkConfig()
 
 
 class SmootherConfig(_Section):

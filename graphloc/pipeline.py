@@ -14,8 +14,8 @@ import gtsam
 import numpy as np
 
 from .config import GraphlocConfig
-from .frontend.base import Frontend, FrontendContext
-from .frontend.registry import build_frontends
+from .estimator import GraphBuilder
+from .frontend.base import Frontend
 from .geo import Datum
 from .graph import noise
 from .graph.pose_graph import B, PoseGraph, V, X
@@ -58,91 +58,18 @@ class PipelineResult:
 
 
 class OfflinePipeline:
-    """Batch fusion of a whole log."""
+    """Batch fusion of a whole log: a GraphBuilder fed every message, then Levenberg-Marquardt."""
 
     def __init__(self, cfg: Optional[GraphlocConfig] = None, sensors: Optional[Sequence[str]] = None,
                  datum: Optional[Datum] = None) -> None:
-        self.cfg = (cfg or GraphlocConfig()).model_copy(deep=True)
-        sensors = tuple(sensors or ("lidar", "odom", "imu", "gnss"))
-        imu = self.cfg.sensors.imu
-        if imu.orientation == "auto":
-            imu.orientation = "attitude_relative_yaw" if "gnss" in sensors and self.cfg.sensors.gnss.enabled else "full"
-        self.sensors = sensors
-        self.ctx = FrontendContext(datum=datum)
-        self.frontends = build_frontends(self.cfg, self.ctx, sensors)
-        if not self.frontends:
-            raise ValueError("no sensor enabled: nothing to fuse")
-        if "lidar" in self.frontends and "odom" in self.frontends:
-            self.frontends["lidar"].motion_hint = self.frontends["odom"].predict  # type: ignore[attr-defined]
-        self.trigger = self._trigger_kind()
-        self.pg = PoseGraph()
-
-    # -- keyframing --------------------------------------------------------------------------
-
-    def _trigger_kind(self) -> str:
-        want = self.cfg.keyframes.trigger
-        if want != "auto":
-            if want not in self.frontends:
-                raise ValueError(f"keyframes.trigger={want!r} but that sensor is not enabled")
-            return want
-        for kind in ("lidar", "odom", "imu", "gnss"):
-            if kind in self.frontends:
-                return kind
-        raise ValueError("no sensor can trigger keyframes")
-
-    def _motion(self, t0: float, t1: float) -> Optional[gtsam.Pose3]:
-        for kind in ("lidar", "odom"):
-            fe = self.frontends.get(kind)
-            if fe is not None:
-                d = fe.predict(t0, t1)
-                if d is not None:
-                    return d
-        return None
+        self.builder = GraphBuilder(cfg, sensors, datum)
+        self.cfg = self.builder.cfg
+        self.ctx = self.builder.ctx
+        self.frontends = self.builder.frontends
+        self.pg = self.builder.pg
 
     def _orientation(self, t: float) -> Optional[np.ndarray]:
-        imu = self.frontends.get("imu")
-        return imu.initial_rotation(t) if imu is not None else None  # type: ignore[attr-defined]
-
-    def _want_keyframe(self, t: float) -> bool:
-        kc = self.cfg.keyframes
-        if not self.pg.times:
-            return True
-        dt = t - self.pg.times[-1]
-        if dt <= 0 or dt < kc.min_interval_s:
-            return False
-        if dt >= kc.max_interval_s or (kc.min_distance_m <= 0 and kc.min_angle_rad <= 0):
-            return True
-        d = self._motion(self.pg.times[-1], t)
-        if d is None:
-            return True
-        return (np.linalg.norm(d.translation()) >= kc.min_distance_m > 0) or (
-            np.linalg.norm(gtsam.Rot3.Logmap(d.rotation())) >= kc.min_angle_rad > 0)
-
-    def _nav_states(self) -> bool:
-        return any(getattr(fe, "needs_nav_states", False) for fe in self.frontends.values())
-
-    def _add_keyframe(self, t: float) -> None:
-        pg = self.pg
-        R_ahrs = self._orientation(t)
-        if not pg.times:
-            R = gtsam.Rot3(R_ahrs) if R_ahrs is not None else gtsam.Rot3()
-            pose = gtsam.Pose3(R, gtsam.Point3(0, 0, 0))
-            vel = np.zeros(3)
-        else:
-            prev = pg.pose(len(pg) - 1)
-            d = self._motion(pg.times[-1], t)
-            step = d.translation() if d is not None else np.zeros(3)
-            if R_ahrs is not None:
-                R_prev_ahrs = self._orientation(pg.times[-1])
-                dR = gtsam.Rot3(R_prev_ahrs.T @ R_ahrs) if R_prev_ahrs is not None else (d.rotation() if d else gtsam.Rot3())
-            else:
-                dR = d.rotation() if d is not None else gtsam.Rot3()
-            pose = gtsam.Pose3(prev.rotation().compose(dR), prev.transformFrom(step))
-            vel = (pose.translation() - prev.translation()) / (t - pg.times[-1])
-        nav = self._nav_states()
-        i = pg.add_keyframe(t, pose, vel if nav else None, gtsam.imuBias.ConstantBias() if nav else None)
-        for fe in self.frontends.values():
-            fe.on_keyframe(pg, i)
+        return self.builder._orientation(t)
 
     # -- run ---------------------------------------------------------------------------------
 
@@ -151,15 +78,7 @@ class OfflinePipeline:
         stream_rej = Rejections()
         guard = TimeOrderGuard(stream_rej, window_s=self.cfg.input.reorder_window_s)
 
-        def handle(msg: Stamped) -> None:
-            fe = self.frontends.get(msg.kind)
-            if fe is None:
-                return
-            fe.push(msg)
-            if msg.kind == self.trigger and self._want_keyframe(msg.t):
-                self._add_keyframe(msg.t)
-            elif msg.kind in self.cfg.keyframes.also_on and (not self.pg.times or msg.t > self.pg.times[-1]):
-                self._add_keyframe(msg.t)
+        handle = self.builder.push
 
         n = 0
         for raw in messages:
@@ -171,9 +90,8 @@ class OfflinePipeline:
         for msg in guard.flush():
             handle(msg)
         if len(self.pg) < 2:
-            raise ValueError(f"only {len(self.pg)} keyframes from {n} messages: is the {self.trigger!r} sensor in the log?")
-        for fe in self.frontends.values():
-            fe.finalize(self.pg)
+            raise ValueError(f"only {len(self.pg)} keyframes from {n} messages: is the {self.builder.trigger!r} sensor in the log?")
+        self.builder.finish()
         t_front = time.perf_counter()
 
         self._seed_and_anchor()

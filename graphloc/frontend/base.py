@@ -31,12 +31,15 @@ class FrontendContext:
 
 class Frontend(abc.ABC):
     kind: ClassVar[str] = ""  # message kind consumed (Stamped.kind)
+    kinds: ClassVar[tuple[str, ...]] = ()  # several kinds; empty means (kind,)
     tag: ClassVar[str] = ""  # sensor tag on the factors it adds
     is_motion_source: ClassVar[bool] = False  # can predict relative motion between two times
     is_absolute: ClassVar[bool] = False  # ties the graph to the world (GNSS, map)
     needs_nav_states: ClassVar[bool] = False  # wants velocity and bias variables on keyframes
 
     def __init__(self, context: FrontendContext) -> None:
+        if not type(self).kinds:
+            type(self).kinds = (type(self).kind,)
         self.context = context
         self.rejections = Rejections()
         self.accepted = 0

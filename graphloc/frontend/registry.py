@@ -37,17 +37,31 @@ def _gnss(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
     return GnssFrontend(cfg.sensors.gnss, ctx)
 
 
+def _buildings(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
+    from .buildings import BuildingLinesFrontend
+
+    return BuildingLinesFrontend(cfg.sensors.buildings, ctx)
+
+
+def _landmarks(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
+    from .landmarks import LandmarkFrontend
+
+    return LandmarkFrontend(cfg.sensors.landmarks, ctx)
+
+
 _FACTORIES: dict[str, Callable[[GraphlocConfig, FrontendContext], Frontend]] = {
     "lidar": _lidar,
     "odom": _wheel,
     "imu": _imu,
     "gnss": _gnss,
+    "buildings": _buildings,
+    "landmarks": _landmarks,
 }
 SENSOR_NAMES = tuple(_FACTORIES)
 
 
 def build_frontends(cfg: GraphlocConfig, ctx: FrontendContext, sensors: Iterable[str]) -> dict[str, Frontend]:
-    """Frontends keyed by the message kind they consume, for the sensors asked for and enabled."""
+    """Frontends keyed by sensor name, for the sensors asked for and enabled (several may read one kind)."""
     out: dict[str, Frontend] = {}
     for name in sensors:
         if name not in _FACTORIES:
@@ -56,5 +70,5 @@ def build_frontends(cfg: GraphlocConfig, ctx: FrontendContext, sensors: Iterable
         if section is not None and not section.enabled:
             continue
         fe = _FACTORIES[name](cfg, ctx)
-        out[fe.kind] = fe
+        out[name] = fe
     return out

@@ -1,0 +1,133 @@
+"""The streaming core shared by the offline pipeline and the daemon: frontends, keyframes, one pose graph.
+
+Messages go in one at a time (time-ordered); when the keyframe policy fires, a pose variable is
+made with a predicted initial value and every frontend adds its factors for the interval that
+closed. Which smoother then runs (batch LM, iSAM2, fixed-lag) is the driver's business.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import gtsam
+import numpy as np
+
+from .config import GraphlocConfig
+from .frontend.base import Frontend, FrontendContext
+from .frontend.registry import build_frontends
+from .geo import Datum
+from .graph.pose_graph import PoseGraph
+from .types import Stamped
+
+__all__ = ["GraphBuilder"]
+
+
+class GraphBuilder:
+    """Frontends (by sensor name) feeding one PoseGraph, with the keyframe policy of the config."""
+
+    def __init__(self, cfg: Optional[GraphlocConfig] = None, sensors: Optional[Sequence[str]] = None,
+                 datum: Optional[Datum] = None) -> None:
+        self.cfg = (cfg or GraphlocConfig()).model_copy(deep=True)
+        sensors = tuple(sensors or ("lidar", "odom", "imu", "gnss"))
+        imu = self.cfg.sensors.imu
+        if imu.orientation == "auto":
+            imu.orientation = "attitude_relative_yaw" if "gnss" in sensors and self.cfg.sensors.gnss.enabled else "full"
+        self.sensors = sensors
+        self.ctx = FrontendContext(datum=datum)
+        self.frontends: dict[str, Frontend] = build_frontends(self.cfg, self.ctx, sensors)
+        if not self.frontends:
+            raise ValueError("no sensor enabled: nothing to fuse")
+        self._by_kind: dict[str, list[Frontend]] = {}
+        for fe in self.frontends.values():
+            for kind in fe.kinds:
+                self._by_kind.setdefault(kind, []).append(fe)
+        if "lidar" in self.frontends and "odom" in self.frontends:
+            self.frontends["lidar"].motion_hint = self.frontends["odom"].predict  # type: ignore[attr-defined]
+        self.trigger = self._trigger_kind()
+        self.pg = PoseGraph()
+
+    def push(self, msg: Stamped) -> Optional[int]:
+        """Hand one message to its frontends; the index of the keyframe it made, if it made one."""
+        fes = self._by_kind.get(msg.kind)
+        if not fes:
+            return None
+        for fe in fes:
+            fe.push(msg)
+        if msg.kind == self.trigger and self._want_keyframe(msg.t):
+            return self._add_keyframe(msg.t)
+        if msg.kind in self.cfg.keyframes.also_on and (not self.pg.times or msg.t > self.pg.times[-1]):
+            return self._add_keyframe(msg.t)
+        return None
+
+    def finish(self) -> None:
+        for fe in self.frontends.values():
+            fe.finalize(self.pg)
+
+    # -- keyframing --------------------------------------------------------------------------
+
+    def _trigger_kind(self) -> str:
+        want = self.cfg.keyframes.trigger
+        if want != "auto":
+            if want not in self._by_kind:
+                raise ValueError(f"keyframes.trigger={want!r} but that sensor is not enabled")
+            return want
+        for kind in ("lidar", "odom", "imu", "gnss"):
+            if kind in self._by_kind:
+                return kind
+        raise ValueError("no sensor can trigger keyframes")
+
+    def _motion(self, t0: float, t1: float) -> Optional[gtsam.Pose3]:
+        for kind in ("lidar", "odom"):
+            fe = self.frontends.get(kind)
+            if fe is not None:
+                d = fe.predict(t0, t1)
+                if d is not None:
+                    return d
+        return None
+
+    def _orientation(self, t: float) -> Optional[np.ndarray]:
+        imu = self.frontends.get("imu")
+        return imu.initial_rotation(t) if imu is not None else None  # type: ignore[attr-defined]
+
+    def _want_keyframe(self, t: float) -> bool:
+        kc = self.cfg.keyframes
+        if not self.pg.times:
+            return True
+        dt = t - self.pg.times[-1]
+        if dt <= 0 or dt < kc.min_interval_s:
+            return False
+        if dt >= kc.max_interval_s or (kc.min_distance_m <= 0 and kc.min_angle_rad <= 0):
+            return True
+        d = self._motion(self.pg.times[-1], t)
+        if d is None:
+            return True
+        return (np.linalg.norm(d.translation()) >= kc.min_distance_m > 0) or (
+            np.linalg.norm(gtsam.Rot3.Logmap(d.rotation())) >= kc.min_angle_rad > 0)
+
+    def _nav_states(self) -> bool:
+        return any(getattr(fe, "needs_nav_states", False) for fe in self.frontends.values())
+
+    def _add_keyframe(self, t: float) -> int:
+        pg = self.pg
+        R_ahrs = self._orientation(t)
+        if not pg.times:
+            R = gtsam.Rot3(R_ahrs) if R_ahrs is not None else gtsam.Rot3()
+            pose = gtsam.Pose3(R, gtsam.Point3(0, 0, 0))
+            vel = np.zeros(3)
+        else:
+            prev = pg.pose(len(pg) - 1)
+            d = self._motion(pg.times[-1], t)
+            step = d.translation() if d is not None else np.zeros(3)
+            if R_ahrs is not None:
+                R_prev_ahrs = self._orientation(pg.times[-1])
+                dR = gtsam.Rot3(R_prev_ahrs.T @ R_ahrs) if R_prev_ahrs is not None else (d.rotation() if d else gtsam.Rot3())
+            else:
+                dR = d.rotation() if d is not None else gtsam.Rot3()
+            pose = gtsam.Pose3(prev.rotation().compose(dR), prev.transformFrom(step))
+            vel = (pose.translation() - prev.translation()) / (t - pg.times[-1])
+        nav = self._nav_states()
+        i = pg.add_keyframe(t, pose, vel if nav else None, gtsam.imuBias.ConstantBias() if nav else None)
+        for fe in self.frontends.values():
+            fe.on_keyframe(pg, i)
+        return i
+
