@@ -145,7 +145,7 @@ def _load_messages(log: Path, cfg) -> tuple[list, object]:
 
     from .io.source import open_source
 
-    opts = {}
+    opts = dict(cfg.input.options)
     if cfg.input.topics.as_dict():
         opts["topics"] = cfg.input.topics.as_dict()
     src = open_source(log, cfg.input.format, **opts)

@@ -7,7 +7,7 @@ unknown key or a value out of range is an error that names the field, never a si
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Any, Literal, Optional
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -37,6 +37,7 @@ class TopicsConfig(_Section):
 class InputConfig(_Section):
     format: Optional[str] = Field(None, description="reader name (rosbag, kitti_raw, carmen, nmea); None = detect")
     topics: TopicsConfig = TopicsConfig()
+    options: dict[str, Any] = Field(default_factory=dict, description="reader options, e.g. carmen scan_odometry")
     reorder_window_s: float = Field(0.05, ge=0.0, le=10.0, description="messages later than this are rejected, not reordered")
 
 
@@ -70,9 +71,14 @@ class WheelOdometryConfig(_Section):
     sigma_translation_min: float = Field(0.005, gt=0.0)
     sigma_lateral_per_m: float = Field(0.02, gt=0.0, description="sideways and vertical slip of a wheeled base, per metre")
     sigma_rotation_per_rad: float = Field(0.1, gt=0.0, description="yaw noise per radian turned")
+    sigma_rotation_per_m: float = Field(0.0, ge=0.0, description="yaw noise per metre travelled (uneven wheels); "
+                                        "gmapping's str")
+    sigma_translation_per_rad: float = Field(0.0, ge=0.0, description="translation noise per radian turned; gmapping's srt")
     sigma_rotation_min: float = Field(0.002, gt=0.0)
     sigma_roll_pitch: float = Field(0.05, gt=0.0, description="wheels know nothing of tilt: loose per step")
     use_rotation: bool = Field(True, description="False: translation only (skid-steer yaw rates are poor; let the IMU turn)")
+    robust: RobustName = Field("none", description="kernel for slip and bumps (huber, cauchy, ...)")
+    robust_k: float = Field(3.0, gt=0.0)
     max_gap_s: float = Field(1.0, gt=0.0, description="longer gaps in odometry are rejected, not bridged")
 
 
@@ -141,6 +147,8 @@ class LidarConfig(_Section):
     cov_sigma_floor_m: float = Field(0.02, gt=0.0, description="floor on the point-to-plane residual RMS")
     cov_scale: float = Field(2.0, gt=0.0, description="between-keyframe covariance = scale x scan-to-map covariance")
     planar_sigma: float = Field(1e-3, gt=0.0, description="sigma of z, roll, pitch between planar keyframes")
+    robust: RobustName = Field("none", description="kernel against failed registrations")
+    robust_k: float = Field(3.0, gt=0.0)
 
 
 class SensorsConfig(_Section):

@@ -37,6 +37,16 @@ class PipelineResult:
     timings: dict[str, float] = field(default_factory=dict)
     smoother: dict[str, Any] = field(default_factory=dict)
 
+    def dense_trajectory(self) -> Trajectory:
+        """A pose per LiDAR scan (keyframes plus the scans between them), or the keyframes when no LiDAR."""
+        lidar = self.frontends.get("lidar")
+        if lidar is None:
+            return self.trajectory
+        t, P = lidar.dense_poses(self.graph, self.values)  # type: ignore[attr-defined]
+        if len(t) < 2:
+            return self.trajectory
+        return Trajectory(t, P, datum=self.trajectory.datum)
+
     def rejected(self) -> dict[str, dict[str, int]]:
         out = {"stream": dict(self.stream_rejections.counts)}
         for kind, fe in self.frontends.items():

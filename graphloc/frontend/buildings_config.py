@@ -1,11 +1,119 @@
-"""Config of the OSM building-line frontend (virtual 2D scan, RDP lines, matching, factors)."""
+"""Config of the OSM building-line frontend (virtual 2D scan, RDP lines, matching, factors).
+
+Defaults work on the simulator's VLP-16 / OS1-64 drives through real OSM geometry and on the real
+Ouster / fast_gicp scans in ../shared/data (see tests/test_lines_*.py and bench/bench_lines_*.py).
+Every threshold that decides whether a measurement is used lives here, never in the code.
+"""
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
+from typing import Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+__all__ = ["BuildingLinesConfig", "VirtualScanConfig", "SegmentConfig", "AssociationConfig", "LineFactorConfig",
+           "OffsetConfig"]
 
 
-class BuildingLinesConfig(BaseModel):
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class VirtualScanConfig(_Model):
+    """3D sweep -> one range per azimuth bin: nearest return in a height band above the ground.
+
+    The band starts above car roofs and heads (1.5-1.9 m) so facades win over traffic and people;
+    the ground is a robust plane through the lowest return of each polar cell.
+    """
+
+    azimuth_bins: int = Field(1440, ge=36, le=16384, description="bins over 360 deg (0.25 deg)")
+    min_range: float = Field(1.5, ge=0.0, description="returns nearer than this are the vehicle itself")
+    max_range: float = Field(60.0, gt=0.0)
+    band_min: float = Field(2.2, description="band bottom, m above the ground")
+    band_max: float = Field(12.0, description="band top, m above the ground")
+    ground_cell_sectors: int = Field(32, ge=4, le=720, description="polar cells for the ground estimate")
+    ground_cell_m: float = Field(4.0, gt=0.0, description="radial size of a ground cell")
+    ground_max_range: float = Field(30.0, gt=0.0, description="cells beyond this do not vote on the ground plane")
+    ground_inlier_m: float = Field(0.25, gt=0.0, description="cell minimum this close to the plane is ground")
+    planar_z_tol: float = Field(1e-3, ge=0.0, description="all |z| below this: a 2D scan, no virtual-scan step")
+
+    @model_validator(mode="after")
+    def _check(self) -> "VirtualScanConfig":
+        if self.band_max <= self.band_min:
+            raise ValueError(f"band_max ({self.band_max}) must be > band_min ({self.band_min})")
+        if self.max_range <= self.min_range:
+            raise ValueError(f"max_range ({self.max_range}) must be > min_range ({self.min_range})")
+        return self
+
+
+class SegmentConfig(_Model):
+    """Virtual scan -> polylines (split at gaps) -> RDP -> segments that pass length, count, linearity."""
+
+    rdp_epsilon: float = Field(0.35, gt=0.0, description="Douglas-Peucker tolerance, m (facades are flat)")
+    max_gap: float = Field(1.5, gt=0.0, description="break the polyline where neighbours are farther apart, m")
+    max_gap_rel: float = Field(0.08, ge=0.0, description="... or farther than this fraction of their range")
+    min_length: float = Field(4.0, gt=0.0, description="shortest kept segment, m")
+    min_points: int = Field(10, ge=3)
+    max_rms: float = Field(0.08, gt=0.0, description="RMS distance of its points to the fitted line, m")
+
+
+class AssociationConfig(_Model):
+    """Scan segment <-> prior edge, near the predicted pose: gates, one-to-one, ambiguity."""
+
+    search_radius: float = Field(60.0, gt=0.0, description="prior edges this close to the pose are candidates")
+    max_distance: float = Field(2.5, gt=0.0, description="segment endpoints to the edge line, m (gate)")
+    max_angle_deg: float = Field(8.0, gt=0.0, le=90.0, description="segment vs edge direction (gate)")
+    min_overlap: float = Field(0.5, ge=0.0, le=1.0, description="fraction of the segment that must lie along the edge")
+    overlap_margin: float = Field(1.0, ge=0.0, description="edge extended by this much at both ends for the overlap")
+    ambiguity_margin: float = Field(1.0, ge=0.0, description="a second, non-collinear candidate within this many "
+                                                            "metres of the best one makes the match ambiguous")
+    collinear_tol: float = Field(0.5, ge=0.0, description="two edges on one line within this: not ambiguous")
+    check_facing: bool = Field(True, description="the sensor must be on the outward side of the edge")
+    one_to_one: bool = Field(True, description="each prior edge takes at most one segment per keyframe")
+
+
+class LineFactorConfig(_Model):
+    """How matches become factors: point-to-line (one CustomFactor per keyframe) or RIT pose correction."""
+
+    mode: Literal["point_to_line", "pose_correction"] = Field(
+        "point_to_line", description="point_to_line: residuals of segment points against the OSM lines; "
+                                     "pose_correction: align the lines (RIT study) and add the pose as a prior")
+    residual_points: Literal["endpoints", "points"] = Field("points")
+    points_per_segment: int = Field(8, ge=2, le=200, description="'points': evenly chosen points of each segment")
+    sigma: float = Field(0.3, gt=0.0, description="per-endpoint sigma, m: map tracing error + scan noise; "
+                                                  "'points' inflate it by sqrt(n/2) (one wall, one error)")
+    robust: Literal["none", "huber", "cauchy"] = Field("cauchy")
+    robust_k: float = Field(2.0, gt=0.0, description="kernel width in sigmas")
+    min_matches: int = Field(1, ge=1, description="fewer matched segments at a keyframe: no factor")
+    correction_min_matches: int = Field(2, ge=1, description="pose_correction needs this many non-parallel lines")
+    correction_loose_sigma: float = Field(10.0, gt=0.0, description="z, roll, pitch sigma of the correction prior")
+
+
+class OffsetConfig(_Model):
+    """The published map's offset from the true world: one Pose2 per area, with a prior."""
+
+    enabled: bool = True
+    tile_m: float = Field(0.0, ge=0.0, description="0: one variable for the whole prior; else square tiles")
+    prior_sigma: float = Field(3.0, gt=0.0, description="offset prior sigma per axis, m")
+    rotation: bool = Field(True, description="estimate a rotation about the area centre too")
+    prior_sigma_rot_deg: float = Field(2.0, gt=0.0)
+    fixed_rot_sigma_deg: float = Field(1e-4, gt=0.0, description="rotation off: held to 0 this tightly")
+
+
+class BuildingLinesConfig(_Model):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
     enabled: bool = True
+    prior_path: Optional[str] = Field(None, description="prior file (priors.load_prior); context.extras['prior'] wins")
+    extrinsic_xyz: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="body_T_lidar translation, m")
+    extrinsic_rpy: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="body_T_lidar roll/pitch/yaw, rad")
+    scan_time_tol_s: float = Field(1e-4, ge=0.0, description="keyframe time must equal the scan time this closely")
+    associate_on_keyframe: Literal["auto", "always", "never"] = Field(
+        "auto", description="associate as each keyframe arrives (online daemon): 'auto' does it when "
+                            "context.extras['world_anchored'] is true; batch runs associate in after_optimise")
+    reassociate: bool = Field(True, description="after each batch optimisation, redo every keyframe's matches")
+    scan: VirtualScanConfig = Field(default_factory=VirtualScanConfig)
+    segments: SegmentConfig = Field(default_factory=SegmentConfig)
+    association: AssociationConfig = Field(default_factory=AssociationConfig)
+    factor: LineFactorConfig = Field(default_factory=LineFactorConfig)
+    offset: OffsetConfig = Field(default_factory=OffsetConfig)

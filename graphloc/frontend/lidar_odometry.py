@@ -158,13 +158,20 @@ class LidarOdometryFrontend(Frontend):
             return
         j = self._keyframe_scan[prev_kf]
         t_start = time.perf_counter()
-        geo = point_to_plane_information(self._last_dense, self.poses[-1], self.odom.local_map.point_cloud(),
+        from kiss_icp.voxelization import voxel_down_sample
+
+        # one point per voxel: a neighbourhood of k then spans several voxels and shows the surface,
+        # not the blob of up to max_points_per_voxel repeated hits of one spot
+        map_pts = voxel_down_sample(self.odom.local_map.point_cloud(), self.kiss_config.mapping.voxel_size)
+        geo = point_to_plane_information(self._last_dense, self.poses[-1], map_pts,
                                          k=self.cfg.cov_neighbours, max_points=self.cfg.cov_max_points,
-                                         max_distance=2.5 * self.kiss_config.mapping.voxel_size,
+                                         max_distance=4.0 * self.kiss_config.mapping.voxel_size,
                                          sigma_floor=self.cfg.cov_sigma_floor_m, planar=bool(self._planar))
         self.covariance_s += time.perf_counter() - t_start
         delta_l = np.linalg.inv(self.poses[j]) @ self.poses[-1]
         delta_b = gtsam.Pose3(self._T_bl @ delta_l @ self._T_lb)
+        self.n_used_hist = getattr(self, "n_used_hist", [])
+        self.n_used_hist.append(geo.n_used)
         if geo.n_used < 6:
             self.rejections.add("degenerate_registration", f"keyframe {i} t={t:.3f}")
             cov_l = np.diag([0.1] * 3 + [1.0] * 3) ** 2
@@ -178,8 +185,30 @@ class LidarOdometryFrontend(Frontend):
                 cov_b[k, :] = cov_b[:, k] = 0.0
                 cov_b[k, k] = self.cfg.planar_sigma**2
         cov_b = 0.5 * (cov_b + cov_b.T) + np.eye(6) * 1e-10
-        pg.add(gtsam.BetweenFactorPose3(X(prev_kf), X(i), delta_b, noise.from_covariance(cov_b)), self.tag, t=t,
+        model = noise.robust(noise.from_covariance(cov_b), self.cfg.robust, self.cfg.robust_k)
+        pg.add(gtsam.BetweenFactorPose3(X(prev_kf), X(i), delta_b, model), self.tag, t=t,
                residual_rms=geo.residual_rms, n_points=geo.n_used)
+
+    def dense_poses(self, pg: PoseGraph, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+        """world_T_body at every registered scan: each placed relative to the last keyframe before it.
+
+        Keyframes keep the graph small; users and benchmarks still want a pose per scan.
+        """
+        kf_scans = sorted((scan_idx, kf) for kf, scan_idx in getattr(self, "_keyframe_scan", {}).items())
+        if not kf_scans:
+            return np.zeros(0), np.zeros((0, 4, 4))
+        out_t, out_p = [], []
+        c = 0
+        for j, t in enumerate(self.times):
+            while c + 1 < len(kf_scans) and kf_scans[c + 1][0] <= j:
+                c += 1
+            sj, kf = kf_scans[c]
+            if sj > j:
+                continue  # scans before the first keyframe
+            rel = self._T_bl @ np.linalg.inv(self.poses[sj]) @ self.poses[j] @ self._T_lb
+            out_t.append(t)
+            out_p.append(values.atPose3(X(kf)).matrix() @ rel)
+        return np.asarray(out_t), np.asarray(out_p)
 
     def summary(self) -> dict:
         s = super().summary()

@@ -52,7 +52,8 @@ def point_to_plane_information(source: np.ndarray, world_T_sensor: np.ndarray, m
     dims = 2 if planar else 3
     tree = cKDTree(mp[:, :dims])
     dist, nn = tree.query(pw[:, :dims], k=k)
-    ok = dist[:, -1] <= max_distance  # the whole neighbourhood is local: one surface, not two walls
+    # a close first neighbour (a correspondence), and a neighbourhood still local enough to be one surface
+    ok = (dist[:, 0] <= 0.4 * max_distance) & (dist[:, -1] <= max_distance)
     pw, src, nn = pw[ok], src[ok], nn[ok]
     if len(pw) < 6:
         return RegistrationGeometry(np.zeros((6, 6)), float("nan"), int(len(pw)))

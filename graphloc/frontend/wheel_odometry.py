@@ -118,12 +118,15 @@ class WheelOdometryFrontend(Frontend):
         c = self.cfg
         dist = float(np.linalg.norm(delta.translation()))
         dyaw = abs(float(delta.rotation().yaw()))
-        s_fwd = max(c.sigma_translation_min, c.sigma_translation_per_m * dist)
-        s_lat = max(c.sigma_translation_min, c.sigma_lateral_per_m * dist)
-        s_yaw = max(c.sigma_rotation_min, c.sigma_rotation_per_rad * dyaw)
+        # the motion model of gmapping/AMCL: each noise grows with both distance and angle
+        s_fwd = max(c.sigma_translation_min, c.sigma_translation_per_m * dist + c.sigma_translation_per_rad * dyaw)
+        s_lat = max(c.sigma_translation_min, c.sigma_lateral_per_m * dist + c.sigma_translation_per_rad * dyaw)
+        s_yaw = max(c.sigma_rotation_min, c.sigma_rotation_per_rad * dyaw + c.sigma_rotation_per_m * dist)
         if not c.use_rotation:
-            return noise.from_sigmas([1e3, 1e3, 1e3, s_fwd, s_lat, s_lat])
-        return noise.from_sigmas([c.sigma_roll_pitch, c.sigma_roll_pitch, s_yaw, s_fwd, s_lat, s_lat])
+            base = noise.from_sigmas([1e3, 1e3, 1e3, s_fwd, s_lat, s_lat])
+        else:
+            base = noise.from_sigmas([c.sigma_roll_pitch, c.sigma_roll_pitch, s_yaw, s_fwd, s_lat, s_lat])
+        return noise.robust(base, c.robust, c.robust_k)
 
     def on_keyframe(self, pg: PoseGraph, i: int) -> None:
         if i == 0:

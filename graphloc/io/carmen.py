@@ -181,8 +181,12 @@ class CarmenLog(LogSource):
         no_return_margin: float = 0.1,
         scan_odometry: Literal["auto", "always", "never"] = "auto",
         time_order: Literal["file", "reject"] = "file",
+        odom_lines: bool = True,
     ) -> None:
+        """``odom_lines=False`` with ``scan_odometry="always"`` gives one odometry stream, at the scan stamps
+        (the benchmark relations are keyed on them), instead of the ODOM lines' own clock."""
         super().__init__(path)
+        self.odom_lines = bool(odom_lines)
         if scan_odometry not in ("auto", "always", "never"):
             raise ValueError(f"scan_odometry must be auto, always or never, got {scan_odometry!r}")
         if time_order not in ("file", "reject"):
@@ -377,6 +381,8 @@ class CarmenLog(LogSource):
         v, n, m = rec.values, rec.n, rec.m
         origin = self._where(rec.lineno)
         if rec.name == "ODOM":
+            if not self.odom_lines:
+                return
             yield WheelOdometry(
                 t=rec.t, frame_id="odom", origin=origin, pose=planar_pose(v[0], v[1], v[2]),
                 twist=np.array([v[3], 0.0, 0.0, 0.0, 0.0, v[4]]), child_frame_id="base_link",

@@ -7,6 +7,7 @@ the four message types graphloc uses onto its Stamped types:
 ROS type                     graphloc type    notes
 ===========================  ===============  ==============================================
 sensor_msgs/PointCloud2      LidarScan        x,y,z (+intensity, ring, per-point time)
+sensor_msgs/LaserScan        LidarScan        planar: z = 0, ranges/angles, per-beam time
 sensor_msgs/NavSatFix        GnssFix          status -1 rejected as ``no_fix``
 sensor_msgs/Imu              ImuSample        orientation kept unless cov[0] == -1
 nav_msgs/Odometry            WheelOdometry    pose 4x4, twist [v, w], ROS-order covariances
@@ -53,6 +54,9 @@ MSGTYPES: dict[str, str] = {
 }
 # Per-point time field names, first match wins: Ouster `t` (uint32 ns offset), Velodyne `time`
 # (float32 s offset), Hesai `timestamp` (float64 absolute s), Livox `offset_time` (uint32 ns).
+# A 2D scanner (sensor_msgs/LaserScan) also feeds "lidar": chosen when named in ``topics`` or
+# when the bag has no PointCloud2 topic.
+LASERSCAN = "sensor_msgs/msg/LaserScan"
 POINT_TIME_FIELDS: tuple[str, ...] = ("t", "time", "timestamp", "offset_time")
 INTENSITY_FIELDS: tuple[str, ...] = ("intensity",)
 RING_FIELDS: tuple[str, ...] = ("ring",)
@@ -178,7 +182,7 @@ class RosbagSource(LogSource):
                         self.path, f"topic {topic!r} (wanted for {kind}) is not in the bag; available: {self._available_text()}"
                     )
                 msgtype = self._available[topic][0]
-                if msgtype != MSGTYPES[kind]:
+                if msgtype != MSGTYPES[kind] and not (kind == "lidar" and msgtype == LASERSCAN):
                     raise LogReadError(
                         self.path, f"topic {topic!r} has type {msgtype}, but {kind} needs {MSGTYPES[kind]}"
                     )
@@ -191,6 +195,9 @@ class RosbagSource(LogSource):
             cands = sorted(
                 ((n, t) for t, (ty, n) in self._available.items() if ty == msgtype), key=lambda x: (-x[0], x[1])
             )
+            if not cands and kind == "lidar":
+                cands = sorted(((n, t) for t, (ty, n) in self._available.items() if ty == LASERSCAN),
+                               key=lambda x: (-x[0], x[1]))
             if not cands:
                 continue
             out[kind] = cands[0][1]
@@ -279,7 +286,7 @@ class RosbagSource(LogSource):
     # -- conversions ---------------------------------------------------------------------------
     def _convert(self, kind: str, msg: Any, t: float, origin: str) -> Stamped:
         if kind == "lidar":
-            return self._lidar(msg, t, origin)
+            return self._laserscan(msg, t, origin) if hasattr(msg, "ranges") else self._lidar(msg, t, origin)
         if kind == "gnss":
             return self._gnss(msg, t, origin)
         if kind == "imu":
@@ -317,6 +324,23 @@ class RosbagSource(LogSource):
             point_times=None if times is None else times[ok],
             intensity=None if fi is None else cloud[fi][ok].astype(np.float64),
             ring=None if fr is None else cloud[fr][ok].astype(np.int32),
+        )
+
+    def _laserscan(self, msg: Any, t: float, origin: str) -> LidarScan:
+        """A planar scan: beams with a finite range inside [range_min, range_max] as z = 0 points."""
+        r = np.asarray(msg.ranges, dtype=np.float64)
+        i = np.arange(len(r))
+        ang = float(msg.angle_min) + i * float(msg.angle_increment)
+        ok = np.isfinite(r) & (r >= float(msg.range_min)) & (r <= float(msg.range_max))
+        if not ok.any():
+            raise _Reject("empty_scan", f"{len(r)} beams, none in [{msg.range_min}, {msg.range_max}] m")
+        inten = np.asarray(msg.intensities, dtype=np.float64)
+        pts = np.column_stack([r[ok] * np.cos(ang[ok]), r[ok] * np.sin(ang[ok]), np.zeros(int(ok.sum()))])
+        return LidarScan(
+            t=t, frame_id=self.lidar_frame or msg.header.frame_id, origin=origin, points=pts,
+            point_times=t + i[ok] * float(msg.time_increment),
+            intensity=inten[ok] if len(inten) == len(r) else None,
+            ranges=r[ok], angles=ang[ok], max_range=float(msg.range_max),
         )
 
     def _gnss(self, msg: Any, t: float, origin: str) -> GnssFix:

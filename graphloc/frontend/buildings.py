@@ -1,0 +1,330 @@
+"""OSM building lines: facade segments from each keyframe's LiDAR scan, matched to a prior, as factors.
+
+Extraction (virtual scan -> RDP -> segments, :mod:`graphloc.lines`) runs in ``on_keyframe`` for the
+scan whose time equals the keyframe's. Association needs the pose in the world frame, so:
+
+- batch (``OfflinePipeline``): the pipeline moves the dead-reckoned guess into the world only after
+  the whole stream, so matching happens in ``after_optimise`` against the current estimate; every
+  round re-matches every keyframe (``reassociate``) and swaps the factors whose matches changed;
+- online (the daemon): with ``associate_on_keyframe="always"``, or ``"auto"`` while the driver
+  sets ``context.extras["world_anchored"] = True`` (GNSS has tied the graph to the world), the new
+  keyframe is matched at once against its predicted pose ``pg.values[X(i)]``.
+
+The prior is ``context.extras["prior"]`` (a :class:`priors.BuildingPrior`, set by the CLI's
+``--prior``) or else ``cfg.prior_path``; its datum must be the world datum. The published map's
+offset from the true world is one Pose2 variable per area (``cfg.offset``) with a prior, so a map
+drawn a few metres off moves the offset, not the trajectory.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any, Optional
+
+import gtsam
+import numpy as np
+
+from ..graph import noise
+from ..graph.pose_graph import PoseGraph, X
+from ..lines.association import AssociationResult, associate
+from ..lines.factor import LineMeasurements, line_factor, pose_correction
+from ..lines.segments import Segments, extract_segments
+from ..lines.virtual_scan import virtual_scan
+from ..types import LidarScan, Stamped
+from .base import Frontend, FrontendContext
+from .buildings_config import BuildingLinesConfig
+from .imu import extrinsic_pose
+
+__all__ = ["BuildingLinesFrontend", "KeyframeLines", "O"]
+
+O = gtsam.symbol_shorthand.O  # map offset variable per area
+
+
+@dataclass
+class KeyframeLines:
+    """What one keyframe holds: its segments (sensor frame), current matches and factor slot."""
+
+    segments: Segments
+    pts_body: np.ndarray  # (K, 3) the virtual scan in the body frame
+    matches: Optional[AssociationResult] = None
+    factor_index: Optional[int] = None
+    areas: tuple[int, ...] = ()
+
+
+class BuildingLinesFrontend(Frontend):
+    kind = "lidar"
+    tag = "buildings"
+    is_absolute = True
+
+    def __init__(self, cfg: BuildingLinesConfig, context: FrontendContext) -> None:
+        super().__init__(context)
+        self.cfg = cfg
+        self.body_T_sensor = extrinsic_pose(cfg.extrinsic_xyz, cfg.extrinsic_rpy)
+        self._Tbs = self.body_T_sensor.matrix()
+        self._last: Optional[LidarScan] = None
+        self.keyframes: dict[int, KeyframeLines] = {}
+        self.segment_counts: Counter = Counter()
+        self.match_counts: Counter = Counter()
+        self.timing_s: Counter = Counter()
+        self.n_timed = Counter()
+        self._prior = None
+        self._areas: dict[tuple[int, int], int] = {}  # tile -> area id (O(id))
+        self._area_centre: dict[int, np.ndarray] = {}
+        self._last_values: Optional[gtsam.Values] = None
+        self._last_pg: Optional[PoseGraph] = None
+
+    # -- prior -------------------------------------------------------------------------------
+
+    @property
+    def prior(self):
+        """The building prior (context.extras['prior'] first, then cfg.prior_path), loaded once, datum checked."""
+        if self._prior is None:
+            p = self.context.extras.get("prior")
+            if p is None and self.cfg.prior_path:
+                from priors import load_prior
+
+                p = load_prior(self.cfg.prior_path)
+            if p is None:
+                return None
+            d = self.context.datum
+            if d is not None and (abs(d.lat0 - p.datum.lat0) > 1e-9 or abs(d.lon0 - p.datum.lon0) > 1e-9
+                                  or abs(d.h0 - p.datum.h0) > 1e-6):
+                raise ValueError(f"building prior datum {p.datum} is not the world datum {d}: pass the prior's "
+                                 "datum to the pipeline (prior.datum)")
+            p.build_index()
+            self._prior = p
+        return self._prior
+
+    # -- stream ------------------------------------------------------------------------------
+
+    def push(self, msg: Stamped) -> None:
+        if not isinstance(msg, LidarScan):
+            self.rejections.add("not a LidarScan", msg.origin)
+            return
+        if msg.n_points == 0:
+            self.rejections.add("empty scan", msg.origin)
+            return
+        self._last = msg
+
+    def on_keyframe(self, pg: PoseGraph, i: int) -> None:
+        s = self._last
+        if s is None or abs(s.t - pg.times[i]) > self.cfg.scan_time_tol_s:
+            return  # keyframe made by another sensor: no scan of its own
+        t0 = time.perf_counter()
+        vs = virtual_scan(s.points, self.cfg.scan)
+        t1 = time.perf_counter()
+        seg = extract_segments(vs, self.cfg.segments)
+        t2 = time.perf_counter()
+        self.timing_s["virtual_scan"] += t1 - t0
+        self.timing_s["segments"] += t2 - t1
+        self.n_timed["extract"] += 1
+        self.segment_counts.update(seg.counts)
+        pts_body = vs.points @ self._Tbs[:3, :3].T + self._Tbs[:3, 3]
+        self.keyframes[i] = KeyframeLines(seg, pts_body)
+        self.accepted += 1
+        self._last = None
+        mode = self.cfg.associate_on_keyframe
+        if mode == "always" or (mode == "auto" and self.context.extras.get("world_anchored")):
+            self._match_keyframe(pg, i, pg.values, insert_into=None)
+
+    def after_optimise(self, pg: PoseGraph, values: gtsam.Values, covariances) -> bool:
+        self._last_values, self._last_pg = values, pg
+        if self.prior is None:
+            return False
+        changed = False
+        for i, kf in self.keyframes.items():
+            if kf.matches is not None and not self.cfg.reassociate:
+                continue
+            changed |= self._match_keyframe(pg, i, values, insert_into=values)
+        return changed
+
+    # -- matching ----------------------------------------------------------------------------
+
+    def _area_of(self, xy: np.ndarray) -> np.ndarray:
+        """Area id of each world point (tiles of cfg.offset.tile_m; one area when 0)."""
+        t = self.cfg.offset.tile_m
+        keys = [(0, 0)] * len(xy) if t <= 0 else [tuple(v) for v in np.floor(xy / t).astype(np.int64).tolist()]
+        out = np.empty(len(xy), np.int64)
+        for j, k in enumerate(keys):
+            if k not in self._areas:
+                a = len(self._areas)
+                self._areas[k] = a
+                e = self.prior.edges
+                self._area_centre[a] = (e[:, :2].mean(0) + e[:, 2:].mean(0)) / 2 if t <= 0 else (np.array(k) + 0.5) * t
+            out[j] = self._areas[k]
+        return out
+
+    def _ensure_offset(self, pg: PoseGraph, a: int, extra: Optional[gtsam.Values]) -> None:
+        if pg.values.exists(O(a)):
+            if extra is not None and not extra.exists(O(a)):
+                extra.insert(O(a), pg.values.atPose2(O(a)))
+            return
+        oc = self.cfg.offset
+        rot = np.radians(oc.prior_sigma_rot_deg if oc.rotation else oc.fixed_rot_sigma_deg)
+        pg.values.insert(O(a), gtsam.Pose2())
+        if extra is not None and not extra.exists(O(a)):
+            extra.insert(O(a), gtsam.Pose2())
+        pg.add(gtsam.PriorFactorPose2(O(a), gtsam.Pose2(), noise.from_sigmas([oc.prior_sigma, oc.prior_sigma, rot])),
+               "buildings_offset", area=a)
+
+    def _offset(self, values: gtsam.Values, a: int) -> gtsam.Pose2:
+        return values.atPose2(O(a)) if values.exists(O(a)) else gtsam.Pose2()
+
+    def _edges_in_world(self, idx: np.ndarray, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+        """Prior edges idx moved into the world by their area's offset (inverse of m = c + R_D (w - c) + t_D)."""
+        e = self.prior.edges[idx]
+        mid = 0.5 * (e[:, :2] + e[:, 2:])
+        area = self._area_of(mid)
+        out = e.copy()
+        if self.cfg.offset.enabled and self.cfg.factor.mode == "point_to_line":
+            for a in np.unique(area):
+                D = self._offset(values, int(a))
+                c = self._area_centre[int(a)]
+                RD = D.rotation().matrix()
+                tD = np.array([D.x(), D.y()])
+                sel = area == a
+                for k in (0, 2):
+                    out[sel, k:k + 2] = (e[sel, k:k + 2] - c - tD) @ RD + c
+        return out, area
+
+    def _match_keyframe(self, pg: PoseGraph, i: int, values: gtsam.Values, insert_into: Optional[gtsam.Values]) -> bool:
+        """(Re)match keyframe i against the estimate in ``values``; swap its factor if the matches changed."""
+        kf = self.keyframes[i]
+        prior = self.prior
+        if prior is None or not values.exists(X(i)):
+            return False
+        t0 = time.perf_counter()
+        seg = kf.segments
+        T = values.atPose3(X(i)).compose(self.body_T_sensor)
+        M = T.matrix()
+        a3, b3 = seg.endpoints3()
+        a_w = a3 @ M[:2, :3].T + M[:2, 3]
+        b_w = b3 @ M[:2, :3].T + M[:2, 3]
+        sensor = M[:2, 3]
+        cand = prior.edges_within(sensor, self.cfg.association.search_radius + self.cfg.offset.prior_sigma)
+        ew, _ = self._edges_in_world(cand, values)
+        res = associate(a_w, b_w, sensor, ew, cand, self.cfg.association)
+        self.timing_s["association"] += time.perf_counter() - t0
+        self.n_timed["association"] += 1
+        old = kf.matches
+        kf.matches = res
+        if old is not None and old.pairs() == res.pairs():
+            return False
+        if kf.factor_index is not None:
+            pg.remove(kf.factor_index)
+            kf.factor_index = None
+        t1 = time.perf_counter()
+        added = self._add_factor(pg, i, kf, values, insert_into)
+        self.timing_s["factor"] += time.perf_counter() - t1
+        self.n_timed["factor"] += 1
+        return added or old is not None
+
+    def measurements(self, kf: KeyframeLines) -> Optional[LineMeasurements]:
+        """The point-to-line measurements of a keyframe's current matches (None if there are none)."""
+        res, seg, fc = kf.matches, kf.segments, self.cfg.factor
+        if res is None or len(res) < fc.min_matches:
+            return None
+        pts, nrm, anc, sig, area, sid = [], [], [], [], [], []
+        e = self.prior.edges
+        normals = self.prior.normals
+        for j, (s, k) in enumerate(zip(res.segment, res.edge)):
+            if fc.residual_points == "endpoints":
+                p0, p1 = seg.endpoints3()
+                p = np.stack([p0[s], p1[s]]) @ self._Tbs[:3, :3].T + self._Tbs[:3, 3]
+                sg = fc.sigma
+            else:
+                body = kf.pts_body[seg.first[s]: seg.last[s] + 1]
+                pick = np.unique(np.linspace(0, len(body) - 1, fc.points_per_segment).round().astype(int))
+                p = body[pick]
+                sg = fc.sigma * np.sqrt(len(p) / 2.0)
+            pts.append(p)
+            nrm.append(np.repeat(normals[k][None], len(p), 0))
+            anc.append(np.repeat(e[k, :2][None], len(p), 0))
+            sig.append(np.full(len(p), sg))
+            area.append(np.full(len(p), k))
+            sid.append(np.full(len(p), j))
+        edge_of_point = np.concatenate(area)
+        mid = 0.5 * (e[edge_of_point, :2] + e[edge_of_point, 2:])
+        return LineMeasurements(np.concatenate(pts), np.concatenate(nrm), np.concatenate(anc), np.concatenate(sig),
+                                self._area_of(mid), np.concatenate(sid))
+
+    def _add_factor(self, pg: PoseGraph, i: int, kf: KeyframeLines, values: gtsam.Values,
+                    insert_into: Optional[gtsam.Values]) -> bool:
+        m = self.measurements(kf)
+        if m is None:
+            return False
+        fc = self.cfg.factor
+        areas = tuple(int(a) for a in np.unique(m.area))
+        if fc.mode == "pose_correction":
+            offs = [self._offset(values, a) for a in areas] if self.cfg.offset.enabled else []
+            local = np.searchsorted(np.array(areas), m.area)
+            mm = LineMeasurements(m.points, m.normal, m.anchor, m.sigma, local, m.segment)
+            centres = np.stack([self._area_centre[a] for a in areas])
+            out = pose_correction(values.atPose3(X(i)), offs, centres, mm, fc.correction_loose_sigma)
+            if out is None or len(kf.matches) < fc.correction_min_matches:
+                self.match_counts["correction: lines do not fix x, y, yaw"] += 1
+                return False
+            pose, cov = out
+            nm = noise.robust(noise.from_covariance(cov), fc.robust if fc.robust != "none" else "none", fc.robust_k)
+            kf.factor_index = pg.add(gtsam.PriorFactorPose3(X(i), pose, nm), self.tag, keyframe=i,
+                                     matches=len(kf.matches))
+            return True
+        if self.cfg.offset.enabled:
+            for a in areas:
+                self._ensure_offset(pg, a, insert_into)
+            local = np.searchsorted(np.array(areas), m.area)
+            keys = [O(a) for a in areas]
+            centres = np.stack([self._area_centre[a] for a in areas])
+        else:
+            local, keys, centres = np.zeros(len(m), np.int64), [], np.zeros((0, 2))
+        mm = LineMeasurements(m.points, m.normal, m.anchor, m.sigma, local, m.segment)
+        f = line_factor(X(i), keys, centres, mm, fc.robust, fc.robust_k)
+        kf.factor_index = pg.add(f, self.tag, keyframe=i, matches=len(kf.matches), residuals=len(mm))
+        kf.areas = areas
+        return True
+
+    # -- outputs -----------------------------------------------------------------------------
+
+    def offsets(self, values: Optional[gtsam.Values] = None, pg: Optional[PoseGraph] = None) -> list[dict[str, Any]]:
+        """Per area: centre, offset estimate (published minus true, m; rotation deg) and its 3x3 covariance."""
+        values = values if values is not None else self._last_values
+        pg = pg if pg is not None else self._last_pg
+        if values is None:
+            return []
+        marg = None
+        if pg is not None and self._areas:
+            try:
+                marg = gtsam.Marginals(pg.graph, values)
+            except RuntimeError:
+                marg = None
+        out = []
+        for a in sorted(self._area_centre):
+            if not values.exists(O(a)):
+                continue
+            D = values.atPose2(O(a))
+            cov = marg.marginalCovariance(O(a)).tolist() if marg is not None else None
+            out.append({"area": a, "centre_enu": [float(v) for v in self._area_centre[a]],
+                        "offset_m": [D.x(), D.y()], "rotation_deg": float(np.degrees(D.theta())),
+                        "covariance_xy_theta": cov})
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        n_kf = len(self.keyframes)
+        matched = [len(k.matches) for k in self.keyframes.values() if k.matches is not None]
+        ms = {k: 1e3 * v / max(1, self.n_timed["extract" if k in ("virtual_scan", "segments") else k])
+              for k, v in self.timing_s.items()}
+        return {
+            "accepted": self.accepted,
+            "rejected": self.rejections.to_dict(),
+            "keyframes_with_scan": n_kf,
+            "segments": dict(self.segment_counts),
+            "matches": dict(sum((k.matches.counts for k in self.keyframes.values() if k.matches is not None),
+                                Counter()) + self.match_counts),
+            "matched_per_keyframe_mean": float(np.mean(matched)) if matched else 0.0,
+            "keyframes_with_factor": sum(1 for k in self.keyframes.values() if k.factor_index is not None),
+            "ms_per_keyframe": ms,
+            "offsets": self.offsets(),
+            "mode": self.cfg.factor.mode,
+        }

@@ -1,0 +1,99 @@
+"""Cone colour from the LiDAR alone: the intensity of the stripes.
+
+FSG cones carry a stripe of another material (graphloc.sim.cones): blue and orange a white one
+(bright returns over a dark or medium body), yellow a black one (dark band over a bright body), the
+big orange cone two white ones on a taller body. A 2D scanner sees one height: at 0.18 m it cuts the
+stripe band, so dark means yellow and bright means blue or orange (the rule below). A 3D LiDAR sees
+intensity against height above the ground; a small MLP (torch) classifies the normalised
+(height, intensity) histogram of a cluster, trained by ``scripts/train_cone_classifier.py``.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from . import CLASSES
+
+__all__ = ["planar_probs", "profile_features", "IntensityClassifier", "DEFAULT_INTENSITY_WEIGHTS", "N_FEATURES",
+           "combine"]
+
+MODELS = Path(__file__).resolve().parents[2] / "data" / "models"
+DEFAULT_INTENSITY_WEIGHTS = MODELS / "cone_intensity_mlp.pt"
+H_EDGES = np.linspace(0.0, 0.56, 9)
+I_EDGES = np.linspace(0.0, 256.0, 9)
+N_FEATURES = (len(H_EDGES) - 1) * (len(I_EDGES) - 1) + 2
+
+
+def planar_probs(intensity: Optional[np.ndarray], dark: float, bright: float) -> Optional[np.ndarray]:
+    """2D scan at stripe height: mean intensity below ``dark`` -> yellow, above ``bright`` -> blue or
+    orange (equal odds), in between -> unknown (None)."""
+    if intensity is None or len(intensity) == 0:
+        return None
+    m = float(np.mean(intensity))
+    if m < dark:
+        return np.array([0.05, 0.85, 0.05, 0.05])
+    if m > bright:
+        return np.array([0.45, 0.05, 0.40, 0.10])
+    return None
+
+
+def profile_features(heights: np.ndarray, intensity: np.ndarray) -> np.ndarray:
+    """Normalised 8x8 (height above ground, intensity) histogram, the top height and log point count."""
+    hgt = np.asarray(heights, dtype=np.float64)
+    inten = np.asarray(intensity, dtype=np.float64)
+    hist, _, _ = np.histogram2d(np.clip(hgt, 0, H_EDGES[-1] - 1e-6), np.clip(inten, 0, 255.9), bins=(H_EDGES, I_EDGES))
+    hist = hist.ravel() / max(1, len(hgt))
+    return np.concatenate([hist, [float(hgt.max()) if len(hgt) else 0.0, np.log1p(len(hgt))]]).astype(np.float32)
+
+
+def _mlp(n_in: int, n_hidden: int, n_out: int):
+    import torch.nn as nn
+
+    return nn.Sequential(nn.Linear(n_in, n_hidden), nn.ReLU(), nn.Linear(n_hidden, n_hidden), nn.ReLU(),
+                         nn.Linear(n_hidden, n_out))
+
+
+class IntensityClassifier:
+    """The 3D intensity-profile MLP: features of :func:`profile_features` -> probabilities over CLASSES."""
+
+    def __init__(self, weights: Path | str = DEFAULT_INTENSITY_WEIGHTS) -> None:
+        import torch
+
+        path = Path(weights)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no intensity classifier weights (run scripts/train_cone_classifier.py)")
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        meta = json.loads(path.with_suffix(".json").read_text()) if path.with_suffix(".json").is_file() else {}
+        self.hidden = int(meta.get("hidden", 32))
+        self.net = _mlp(N_FEATURES, self.hidden, len(CLASSES))
+        self.net.load_state_dict(state)
+        self.net.eval()
+        self.meta = meta
+
+    @staticmethod
+    def build(hidden: int = 32):
+        return _mlp(N_FEATURES, hidden, len(CLASSES))
+
+    def predict(self, feats: np.ndarray) -> np.ndarray:
+        import torch
+
+        with torch.no_grad():
+            x = torch.as_tensor(np.atleast_2d(feats), dtype=torch.float32)
+            return torch.softmax(self.net(x), dim=1).numpy()
+
+
+@lru_cache(maxsize=4)
+def load_intensity_classifier(path: str) -> IntensityClassifier:
+    return IntensityClassifier(path)
+
+
+def combine(log_evidence: np.ndarray) -> np.ndarray:
+    """Probabilities from summed log-probabilities (independent sightings of one landmark)."""
+    e = log_evidence - np.max(log_evidence)
+    p = np.exp(e)
+    return p / p.sum()

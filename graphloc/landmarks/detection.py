@@ -1,0 +1,203 @@
+"""Cone detections from one LiDAR sweep: ground removal (3D), Euclidean clusters, size gates, centroids.
+
+Why the centroid is not the mean of the returns: a beam hits the cone's surface, which lies a radius
+in front of the axis. Returns spread evenly across the visible half (the lateral offset of a hit is
+uniform in [-r, r]), so their mean depth lies r*pi/4 in front of the axis; the centre is that far
+behind along the line of sight, with r the body radius at the height the beam hit
+(:meth:`ConeGeometry.radius_at`). Without it every cone sits 4-7 cm short, more than the error budget.
+
+Each detection keeps the mean time of its returns: at 15 m/s a sweep spans a metre of travel, so
+the frontend places each detection at its own time between keyframes, not at the sweep stamp.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from ..frontend.landmarks_config import ConeGeometry, DetectionConfig
+from ..io.errors import Rejections
+from ..types import LidarScan
+
+__all__ = ["Detection", "euclidean_clusters", "remove_ground", "detect_planar", "detect_3d", "detect", "is_planar"]
+
+_DEPTH_FACTOR = np.pi / 4  # mean depth of returns spread evenly across the visible half of a circle
+
+
+@dataclass
+class Detection:
+    """A cone candidate in the sensor frame at time ``t``: reference point, its 3x3 covariance."""
+
+    t: float
+    position: np.ndarray
+    covariance: np.ndarray
+    n_points: int
+    width: float
+    intensity: Optional[np.ndarray] = None  # intensities of its returns
+    heights: Optional[np.ndarray] = None  # their heights above the ground (3D) or the scan height (2D)
+    probs: Optional[np.ndarray] = None  # class probabilities over graphloc.landmarks.CLASSES, None: unknown
+    origin: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+def euclidean_clusters(points: np.ndarray, tolerance: float) -> np.ndarray:
+    """Cluster label per point: points joined by any chain of neighbours closer than ``tolerance``.
+
+    A radius graph from scipy's KD-tree and its connected components (PCL's EuclideanClusterExtraction,
+    without PCL).
+    """
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    pairs = cKDTree(points).query_pairs(tolerance, output_type="ndarray")
+    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, labels = connected_components(g, directed=False)
+    return labels
+
+
+def remove_ground(points: np.ndarray, cfg: DetectionConfig, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Ground plane by RANSAC (open3d's ``segment_plane``) -> (height above it per point, plane abcd).
+
+    The plane is fitted to the points below the sensor within the detection range only: tarmac
+    relief over 10 m is a few centimetres, over 50 m it is not a plane.
+    """
+    import open3d as o3d
+
+    r = np.hypot(points[:, 0], points[:, 1])
+    cand = (r < cfg.max_range + 2.0) & (points[:, 2] < 0.0)
+    if cand.sum() < 3:
+        raise ValueError("fewer than 3 points below the sensor: no ground to fit")
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[cand]))
+    o3d.utility.random.seed(seed)
+    plane, _ = pcd.segment_plane(cfg.ground_distance_m, 3, cfg.ground_iterations)
+    a, b, c, d = plane
+    if c < 0:
+        a, b, c, d = -a, -b, -c, -d
+    n = np.linalg.norm([a, b, c])
+    h = (points @ np.array([a, b, c]) + d) / n
+    return h, np.array([a, b, c, d]) / n
+
+
+def _gates(xy: np.ndarray, labels: np.ndarray, cfg: DetectionConfig, rej: Rejections, origin: str):
+    """Yield index arrays of the clusters that pass the count, width and isolation gates."""
+    tree = cKDTree(xy) if cfg.isolation_m > 0 else None
+    for lab in np.unique(labels):
+        idx = np.flatnonzero(labels == lab)
+        if len(idx) < cfg.min_points:
+            rej.add("too_few_points", origin)
+            continue
+        if len(idx) > cfg.max_points:
+            rej.add("too_many_points", origin)
+            continue
+        p = xy[idx]
+        width = float(np.max(np.linalg.norm(p[:, None] - p[None], axis=-1))) if len(idx) > 1 else 0.0
+        if width > cfg.max_width_m:
+            rej.add("too_wide", origin)
+            continue
+        if tree is not None:
+            near = tree.query_ball_point(p.mean(axis=0), r=width / 2 + cfg.isolation_m)
+            if len(near) > len(idx):
+                rej.add("not_isolated", origin)
+                continue
+        yield idx, width
+
+
+def _covariance(centre_xy: np.ndarray, n: int, cfg: DetectionConfig) -> np.ndarray:
+    """Centroid covariance: radial (range noise) and tangential (bearing noise) per point over n, plus a floor."""
+    rng = float(np.hypot(*centre_xy))
+    u = centre_xy / max(rng, 1e-9)
+    s_r = max(cfg.range_sigma_min, cfg.range_sigma_rel * rng)
+    s_t = rng * cfg.bearing_sigma_rad
+    R = np.array([[u[0], -u[1]], [u[1], u[0]]])
+    c2 = R @ np.diag([s_r ** 2 / n + cfg.centroid_sigma_floor_m ** 2, s_t ** 2 / n + cfg.centroid_sigma_floor_m ** 2]) @ R.T
+    cov = np.zeros((3, 3))
+    cov[:2, :2] = c2
+    cov[2, 2] = cfg.z_sigma_m ** 2
+    return cov
+
+
+def is_planar(scan: LidarScan) -> bool:
+    return scan.ranges is not None or (scan.n_points > 0 and float(np.ptp(scan.points[:, 2])) < 1e-6)
+
+
+def _times(scan: LidarScan) -> np.ndarray:
+    if scan.point_times is not None and len(scan.point_times) == scan.n_points:
+        return np.asarray(scan.point_times, dtype=np.float64)
+    return np.full(scan.n_points, scan.t)
+
+
+def detect_planar(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, scan_height: float,
+                  rej: Rejections) -> list[Detection]:
+    """Cones in a 2D scan (z = 0 plane of the sensor, ``scan_height`` above the ground)."""
+    xy = scan.points[:, :2]
+    r = np.hypot(xy[:, 0], xy[:, 1])
+    ok = np.isfinite(r) & (r <= cfg.max_range + cfg.isolation_m + cfg.max_width_m) & (r >= cfg.min_range)
+    xy, r = xy[ok], r[ok]
+    times = _times(scan)[ok]
+    inten = None if scan.intensity is None else np.asarray(scan.intensity, dtype=np.float64)[ok]
+    labels = euclidean_clusters(xy, cfg.cluster_tolerance_m)
+    out = []
+    depth = _DEPTH_FACTOR * float(cone.radius_at(scan_height))
+    for idx, width in _gates(xy, labels, cfg, rej, scan.origin):
+        m = xy[idx].mean(axis=0)
+        rm = float(np.hypot(*m))
+        if rm > cfg.max_range:
+            rej.add("beyond_max_range", scan.origin)
+            continue
+        c = m + depth * m / rm
+        out.append(Detection(float(times[idx].mean()), np.array([c[0], c[1], 0.0]), _covariance(c, len(idx), cfg),
+                             len(idx), width, None if inten is None else inten[idx],
+                             np.full(len(idx), scan_height), origin=scan.origin))
+    return out
+
+
+def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Rejections) -> list[Detection]:
+    """Cones in a 3D sweep: RANSAC ground, points between min and max height, clusters, gates."""
+    pts = scan.points
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    try:
+        h, plane = remove_ground(pts, cfg)
+    except ValueError:
+        rej.add("no_ground", scan.origin)
+        return []
+    keep = (h > cfg.min_height_m) & (h < cfg.max_height_m + 0.3) & (r >= cfg.min_range) & (
+        r <= cfg.max_range + cfg.isolation_m + cfg.max_width_m)
+    idx_keep = np.flatnonzero(keep)
+    p, hk = pts[idx_keep], h[idx_keep]
+    times = _times(scan)[idx_keep]
+    inten = None if scan.intensity is None else np.asarray(scan.intensity, dtype=np.float64)[idx_keep]
+    labels = euclidean_clusters(p, cfg.cluster_tolerance_m)
+    out = []
+    for idx, width in _gates(p[:, :2], labels, cfg, rej, scan.origin):
+        if hk[idx].max() > cfg.max_height_m:
+            rej.add("too_tall", scan.origin)
+            continue
+        q = p[idx, :2]
+        u = q / np.linalg.norm(q, axis=1, keepdims=True)
+        c = (q + _DEPTH_FACTOR * cone.radius_at(hk[idx])[:, None] * u).mean(axis=0)
+        rc = float(np.hypot(*c))
+        if rc > cfg.max_range:
+            rej.add("beyond_max_range", scan.origin)
+            continue
+        a, b, cc, d = plane
+        z0 = -(a * c[0] + b * c[1] + d) / cc  # ground under the cone: its reference point is the base
+        out.append(Detection(float(times[idx].mean()), np.array([c[0], c[1], z0]), _covariance(c, len(idx), cfg),
+                             len(idx), width, None if inten is None else inten[idx], hk[idx], origin=scan.origin))
+    return out
+
+
+def detect(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, scan_height: float,
+           rej: Rejections) -> list[Detection]:
+    """Planar or 3D detection by ``cfg.mode`` (auto: planar when the scan is a 2D range scan)."""
+    if scan.n_points == 0:
+        rej.add("empty_scan", scan.origin)
+        return []
+    planar = cfg.mode == "planar" or (cfg.mode == "auto" and is_planar(scan))
+    if planar:
+        return detect_planar(scan, cfg, cone, scan_height, rej)
+    return detect_3d(scan, cfg, cone, rej)

@@ -1,0 +1,102 @@
+"""3D sweep -> virtual 2D scan: per azimuth bin, the nearest return in a height band above the ground.
+
+Why a band above a fitted ground and the *nearest* return: the band starts above car roofs and
+heads, so parked cars and people fall below it, and a facade is the nearest thing that reaches
+into it; a tree crown or a pole also does, but only over a few bins, which the segment thresholds
+drop later. The ground is a plane fitted robustly to the lowest return of each polar cell near the
+sensor (cells whose lowest return is a wall or a car sit above the plane and are voted out), so a
+sloped street or a pitched vehicle does not tilt the band. Planar (2D) scans skip all of this.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from ..frontend.buildings_config import VirtualScanConfig
+
+__all__ = ["VirtualScan", "virtual_scan", "ground_plane", "is_planar"]
+
+
+@dataclass(frozen=True)
+class VirtualScan:
+    """Returns ordered by azimuth: sensor-frame points (K, 3), range (K,), azimuth bin (K,).
+
+    ``ground`` is the plane (a, b, c) with z = a x + b y + c in the sensor frame (None for 2D scans).
+    """
+
+    points: np.ndarray
+    range: np.ndarray
+    bin: np.ndarray
+    n_bins: int
+    ground: Optional[np.ndarray]
+    n_input: int
+
+    def __len__(self) -> int:
+        return int(len(self.points))
+
+
+def is_planar(points: np.ndarray, tol: float) -> bool:
+    """A 2D scan: every point has |z| <= tol (CARMEN, the simulator's LaserScan as points)."""
+    return bool(len(points) and np.all(np.abs(points[:, 2]) <= tol))
+
+
+def ground_plane(points: np.ndarray, cfg: VirtualScanConfig) -> Optional[np.ndarray]:
+    """Plane (a, b, c), z = a x + b y + c, through the lowest return of each polar cell; None if too few cells."""
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    r = np.hypot(x, y)
+    m = (r >= cfg.min_range) & (r <= cfg.ground_max_range)
+    if m.sum() < 10:
+        return None
+    x, y, z, r = x[m], y[m], z[m], r[m]
+    n_ring = int(np.ceil(cfg.ground_max_range / cfg.ground_cell_m))
+    sector = ((np.arctan2(y, x) + np.pi) * (cfg.ground_cell_sectors / (2 * np.pi))).astype(np.int64)
+    sector = np.minimum(sector, cfg.ground_cell_sectors - 1)
+    cell = sector * n_ring + np.minimum((r / cfg.ground_cell_m).astype(np.int64), n_ring - 1)
+    span = float(z.max() - z.min()) + 1.0
+    order = np.argsort(cell * span + (z - z.min()), kind="stable")  # by cell, then by height
+    first = np.unique(cell[order], return_index=True)[1]
+    low = order[first]  # the lowest return of every occupied cell
+    if len(low) < 3:
+        return None
+    gx, gy, gz = x[low], y[low], z[low]
+    A = np.column_stack([gx, gy, np.ones_like(gx)])
+    plane = np.array([0.0, 0.0, float(np.percentile(gz, 20))])  # most cells are ground; walls sit above
+    for tol in (1.0, 0.5, cfg.ground_inlier_m):
+        inl = np.abs(gz - A @ plane) <= tol
+        if inl.sum() < 3:
+            break
+        plane = np.linalg.lstsq(A[inl], gz[inl], rcond=None)[0]
+    return plane
+
+
+def virtual_scan(points: np.ndarray, cfg: VirtualScanConfig) -> VirtualScan:
+    """The virtual 2D scan of an (N, 3) sensor-frame sweep (see the module docstring)."""
+    pts = np.asarray(points, dtype=np.float64)
+    n_in = len(pts)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must be Nx3, got shape {pts.shape}")
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    keep = (r >= cfg.min_range) & (r <= cfg.max_range)
+    B = cfg.azimuth_bins
+    if is_planar(pts, cfg.planar_z_tol):
+        p, rr = pts[keep], r[keep]
+        az = np.arctan2(p[:, 1], p[:, 0])
+        b = np.minimum(((az + np.pi) * (B / (2 * np.pi))).astype(np.int64), B - 1)
+        o = np.argsort(az, kind="stable")
+        return VirtualScan(p[o], rr[o], b[o], B, None, n_in)
+    plane = ground_plane(pts, cfg)
+    if plane is None:
+        return VirtualScan(np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), B, None, n_in)
+    h = pts[:, 2] - (plane[0] * pts[:, 0] + plane[1] * pts[:, 1] + plane[2])
+    keep &= (h >= cfg.band_min) & (h <= cfg.band_max)
+    p, rr = pts[keep], r[keep]
+    b = np.minimum(((np.arctan2(p[:, 1], p[:, 0]) + np.pi) * (B / (2 * np.pi))).astype(np.int64), B - 1)
+    # nearest per bin: sort by (bin, range) in one float key, take the first of each bin
+    o = np.argsort(b * (2.0 * cfg.max_range + 1.0) + rr)
+    first = np.unique(b[o], return_index=True)[1]
+    sel = o[first]
+    return VirtualScan(p[sel], rr[sel], b[sel], B, plane, n_in)

@@ -1,0 +1,363 @@
+"""The causal estimator: the batch pipeline's GraphBuilder and frontends, an iSAM2 fixed-lag smoother.
+
+Messages go in one at a time; at each keyframe the factors and values the frontends added since
+the last update go to the smoother (graph/incremental.py), and the newest pose comes out with
+its marginal covariance. What the batch pipeline does after the whole log, this does causally:
+
+* world alignment (mapping mode): the dead-reckoned start is held in the odometry frame until
+  the GNSS frontend can give ``initial_alignment`` (a first fix and one ``course_min_distance_m``
+  away); then every pending value is rotated and translated into the world, the prior on X(0)
+  is added with the pipeline's sigmas, and the smoother starts. With no GNSS the odometry frame
+  is the world (the pipeline's unanchored prior).
+* localization mode: the world is a saved map's (datum, trajectory); the start comes from a
+  relocalization (a given pose, or a GNSS fix with the heading the map trajectory had there).
+* GNSS gating: the pipeline gates fixes after optimising the whole log; online each new fix is
+  gated once, before it enters, against the predicted pose and the last marginal covariance.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import gtsam
+import numpy as np
+from scipy.stats import chi2
+
+from ..config import GraphlocConfig
+from ..estimator import GraphBuilder
+from ..geo import Datum
+from ..graph import noise
+from ..graph.incremental import IncrementalSmoother
+from ..graph.pose_graph import B, V, X
+from ..io.errors import Rejections
+from ..types import GnssFix, ImuSample, LocalPositionFix, Stamped, Trajectory
+from .config import OnlineConfig
+from .propagator import ImuPropagator
+from .retention import prune_history
+from .state import PoseOut, TrajectoryLog
+
+__all__ = ["OnlineEstimator", "SavedMap", "load_saved_map"]
+
+
+@dataclass
+class SavedMap:
+    """A map for localization mode: the trajectory and datum ``graphloc optimise`` wrote."""
+
+    trajectory: Trajectory
+    datum: Optional[Datum]
+    source: str = ""
+
+    def heading_near(self, xy: np.ndarray) -> tuple[float, float]:
+        """Yaw of the map trajectory's nearest pose to ``xy`` and the distance to it."""
+        p = self.trajectory.positions[:, :2]
+        k = int(np.argmin(np.linalg.norm(p - xy[None, :2], axis=1)))
+        R = self.trajectory.rotations[k]
+        return float(math.atan2(R[1, 0], R[0, 0])), float(np.linalg.norm(p[k] - xy[:2]))
+
+
+def load_saved_map(folder) -> SavedMap:
+    """Read an optimise output folder (trajectory.tum + summary.json's datum) or a daemon /map export."""
+    import json
+    from pathlib import Path
+
+    from ..io.errors import LogReadError
+    from ..io.trajectory_files import read_trajectory
+
+    d = Path(folder)
+    tum = d / "trajectory.tum"
+    if not tum.is_file():
+        raise LogReadError(d, "no trajectory.tum: not a graphloc optimise output folder", field="trajectory.tum")
+    traj = read_trajectory(tum)
+    if len(traj) < 2:
+        raise LogReadError(tum, f"map trajectory has {len(traj)} poses; need at least 2")
+    datum = None
+    s = d / "summary.json"
+    if s.is_file():
+        try:
+            dd = json.loads(s.read_text()).get("datum")
+        except json.JSONDecodeError as exc:
+            raise LogReadError(s, f"not valid JSON ({exc})") from None
+        if dd:
+            datum = Datum(float(dd["lat"]), float(dd["lon"]), float(dd.get("h", dd.get("alt", 0.0))))
+    return SavedMap(traj, datum, str(d))
+
+
+class OnlineEstimator:
+    """GraphBuilder + IncrementalSmoother, with causal world alignment; ``push`` answers with poses."""
+
+    def __init__(self, cfg: Optional[GraphlocConfig] = None, sensors: Optional[Sequence[str]] = None,
+                 datum: Optional[Datum] = None, online: Optional[OnlineConfig] = None, mode: str = "mapping",
+                 saved_map: Optional[SavedMap] = None, predict: bool = True, prior=None) -> None:
+        if mode not in ("mapping", "localization"):
+            raise ValueError(f"mode must be mapping or localization, not {mode!r}")
+        if mode == "localization" and saved_map is None:
+            raise ValueError("localization mode needs a saved map (graphloc optimise output folder)")
+        self.online = online or OnlineConfig()
+        self.mode = mode
+        self.saved_map = saved_map
+        if datum is None and saved_map is not None:
+            datum = saved_map.datum
+        self.builder = GraphBuilder(cfg, sensors, datum)
+        if prior is not None:
+            self.builder.ctx.extras["prior"] = prior
+        self.cfg = self.builder.cfg
+        self.pg = self.builder.pg
+        self.frontends = self.builder.frontends
+        self.smoother = self._new_smoother()
+        self.rejections = Rejections()  # the estimator's own (smoother, gating, relocalization)
+        self.aligned = False
+        self.frame = "odom"
+        self.published = TrajectoryLog(self.online.trajectory_keep)
+        self.last: Optional[PoseOut] = None
+        self._cov: Optional[np.ndarray] = None
+        self._reloc: Optional[tuple[gtsam.Pose3, np.ndarray]] = None
+        self._prune_i = 0
+        self._prune_f = 0
+        self._kf_since_prune = 0
+        self.keyframe_s: list[float] = []
+        imu = self.frontends.get("imu")
+        self.propagator = ImuPropagator(self.cfg.sensors.imu) if (predict and imu is not None) else None
+        self.messages = 0
+
+    def _new_smoother(self) -> IncrementalSmoother:
+        o = self.online
+        return IncrementalSmoother(o.lag_s, o.relinearize_threshold, o.relinearize_skip)
+
+    # -- input -------------------------------------------------------------------------------
+
+    def push(self, msg: Stamped) -> list[PoseOut]:
+        """One time-ordered message in; the poses it produced out (keyframe and/or IMU prediction)."""
+        self.messages += 1
+        out: list[PoseOut] = []
+        if self.mode == "localization" and not self.aligned and self._reloc is None and isinstance(msg, (GnssFix, LocalPositionFix)):
+            self._relocalize_from_fix(msg)
+        i = self.builder.push(msg)
+        if i is not None:
+            t0 = time.perf_counter()
+            p = self._on_keyframe(i)
+            self.keyframe_s.append(time.perf_counter() - t0)
+            if len(self.keyframe_s) > 5000:
+                del self.keyframe_s[:2500]
+            if p is not None:
+                out.append(p)
+                if self.propagator is not None:
+                    self.propagator.reset(p)
+        if isinstance(msg, ImuSample) and self.propagator is not None:
+            pr = self.propagator.add(msg)
+            if pr is not None:
+                out.append(pr)
+        return out
+
+    def relocalize(self, pose: np.ndarray, sigmas: Sequence[float] = (0.05, 0.05, 0.2, 2.0, 2.0, 2.0)) -> None:
+        """Start (or restart) from a given world_T_body at the next keyframe: a prior with these sigmas."""
+        P = np.asarray(pose, float)
+        if P.shape != (4, 4) or not np.all(np.isfinite(P)):
+            raise ValueError("relocalization pose must be a finite 4x4 matrix")
+        self._reloc = (gtsam.Pose3(P), np.asarray(sigmas, float))
+
+    def _relocalize_from_fix(self, msg: Stamped) -> None:
+        gnss = self.frontends.get("gnss")
+        datum = self.builder.ctx.datum
+        if isinstance(msg, GnssFix):
+            if datum is None or not (math.isfinite(msg.lat) and math.isfinite(msg.lon)):
+                return
+            enu = datum.to_enu(msg.lat, msg.lon, msg.alt if math.isfinite(msg.alt) else 0.0)
+        else:
+            enu = np.asarray(msg.position, float)
+        if gnss is None or not np.all(np.isfinite(enu)):
+            return
+        yaw, dist = self.saved_map.heading_near(enu)
+        if dist > 30.0:
+            self.rejections.add("relocalization_fix_off_map", f"{msg.origin} {dist:.1f} m from the map trajectory")
+            return
+        P = gtsam.Pose3(gtsam.Rot3.Yaw(yaw), gtsam.Point3(*enu)).matrix()
+        sig = float(np.sqrt(gnss._covariance(msg.covariance_enu if isinstance(msg, GnssFix) else msg.covariance)[0, 0]))
+        self.relocalize(P, (0.05, 0.05, 0.3, sig, sig, 3 * sig))
+
+    # -- keyframes ---------------------------------------------------------------------------
+
+    def _dead_reckoned(self, i: int) -> PoseOut:
+        return PoseOut(self.pg.times[i], self.pg.pose(i).matrix(), None, source="dead_reckoning", frame="odom", keyframe=i)
+
+    def _on_keyframe(self, i: int) -> Optional[PoseOut]:
+        if not self.aligned and not self._try_align(i):
+            p = self._dead_reckoned(i)
+            self.last = p
+            return p
+        if self.aligned and self._reloc is not None:
+            P, sig = self._reloc
+            self._reloc = None
+            self.pg.add(gtsam.PriorFactorPose3(X(i), P, noise.from_sigmas(sig)), "relocalization")
+            self.pg.values.update(X(i), P)
+        self._gate_new_fixes()
+        try:
+            self.smoother.sync(self.pg)
+        except RuntimeError as exc:  # IndeterminateSystem and friends: restart from the last estimate
+            self.rejections.add("smoother_update_failed", f"keyframe {i}: {type(exc).__name__}: {str(exc)[:120]}")
+            self._restart_smoother(i)
+        return self._publish(i)
+
+    def _publish(self, i: int) -> PoseOut:
+        sm = self.smoother
+        est = sm.estimate()
+        pose = est.atPose3(X(i))
+        self.pg.values.update(X(i), pose)  # the next keyframe is predicted from the estimate, not the guess
+        vel = np.zeros(3)
+        bias = np.zeros(6)
+        if self.pg.has_nav_states and est.exists(V(i)):
+            vel = np.asarray(est.atVector(V(i)))
+            self.pg.values.update(V(i), vel)
+            if est.exists(B(i)):
+                b = est.atConstantBias(B(i))
+                self.pg.values.update(B(i), b)
+                bias = np.asarray(b.vector())
+        elif i > 0 and est.exists(X(i - 1)):
+            dt = self.pg.times[i] - self.pg.times[i - 1]
+            vel = (pose.translation() - est.atPose3(X(i - 1)).translation()) / dt
+        if self._cov is None or i % self.online.covariance_every == 0:
+            try:
+                self._cov = sm.covariance(X(i))
+            except RuntimeError:
+                self.rejections.add("covariance_failed", f"keyframe {i}")
+        p = PoseOut(self.pg.times[i], pose.matrix(), None if self._cov is None else self._cov.copy(), vel, bias,
+                    source="keyframe", frame=self.frame, keyframe=i)
+        self.last = p
+        self.published.add(p)
+        self._kf_since_prune += 1
+        if self._kf_since_prune >= self.online.prune_every:
+            self._prune(i)
+        return p
+
+    # -- alignment ---------------------------------------------------------------------------
+
+    def _absolute_yaw(self) -> bool:
+        return any(fe.absolute_yaw() for fe in self.frontends.values())
+
+    def _try_align(self, i: int) -> bool:
+        pg, sc = self.pg, self.cfg.smoother
+        gnss = self.frontends.get("gnss")
+        T: Optional[gtsam.Pose3] = None
+        anchored = False
+        if self.mode == "localization":
+            if self._reloc is None:
+                return False
+            P, sig = self._reloc
+            self._reloc = None
+            T = P.compose(pg.pose(i).inverse())
+            prior_key, prior_pose, prior_sig = X(i), P, list(sig)
+            anchored = True
+        else:
+            has_relative = any(k in self.frontends for k in ("lidar", "odom"))
+            if gnss is not None:
+                fx = gnss.attached()
+                ready = False
+                if len(fx) >= 2:
+                    f0 = fx[0]
+                    ready = any(np.linalg.norm(f.enu[:2] - f0.enu[:2]) >= gnss.cfg.course_min_distance_m for f in fx[1:])
+                timed_out = pg.times[i] - pg.times[0] >= self.online.align_timeout_s
+                if not (ready or timed_out):
+                    return False
+                if len(fx) >= 1 and has_relative:
+                    if len(fx) < 2:
+                        T = gtsam.Pose3(gtsam.Rot3(), gtsam.Point3(*(fx[0].enu - pg.pose(fx[0].key_index).translation())))
+                    else:
+                        T = gnss.initial_alignment(pg, rotate=ready and not self._absolute_yaw())
+                    anchored = T is not None
+                if timed_out and not ready:
+                    self.rejections.add("aligned_without_gnss_course", f"keyframe {i} after {self.online.align_timeout_s:g} s")
+            absolute_yaw = self._absolute_yaw()
+            prior_key = X(0)
+            if anchored:
+                prior_sig = [0.5, 0.5, np.pi if not absolute_yaw else 0.5, 100.0, 100.0, 100.0]
+            else:
+                prior_sig = [sc.prior_sigma_rot] * 3 + [sc.prior_sigma_trans] * 3
+                if "imu" in self.frontends and self.builder._orientation(pg.times[0]) is not None:
+                    prior_sig[:3] = [0.5, 0.5, 0.5 if absolute_yaw else sc.prior_sigma_rot]
+            prior_pose = None
+        if T is not None:
+            for k in range(len(pg)):
+                if pg.values.exists(X(k)):
+                    pg.values.update(X(k), T.compose(pg.pose(k)))
+                if pg.has_nav_states and pg.values.exists(V(k)):
+                    pg.values.update(V(k), T.rotation().rotate(pg.values.atVector(V(k))))
+        if prior_pose is None:
+            prior_pose = pg.values.atPose3(prior_key)
+        pg.add(gtsam.PriorFactorPose3(prior_key, prior_pose, noise.from_sigmas(prior_sig)), "prior")
+        if pg.has_nav_states:
+            k = 0 if prior_key == X(0) else i
+            pg.add(gtsam.PriorFactorVector(V(k), pg.values.atVector(V(k)),
+                                           noise.from_sigmas([self.cfg.sensors.imu.velocity_prior_sigma] * 3)), "prior")
+        self.aligned = True
+        self.frame = "world" if (anchored or gnss is None) else "odom"
+        return True
+
+    # -- gating, restart, pruning ------------------------------------------------------------
+
+    def _gate_new_fixes(self) -> None:
+        gnss = self.frontends.get("gnss")
+        if gnss is None or self.online.gate_probability is None or self._cov is None:
+            return
+        start = self.smoother.next_factor
+        dof = 3 if gnss.cfg.vertical == "full" else 2
+        thr = float(chi2.ppf(self.online.gate_probability, dof))
+        for fx in reversed(gnss.fixes):
+            if fx.factor is None:
+                continue  # not attached (pending, too far from a keyframe) or already gated
+            if fx.factor < start:
+                break
+            pose = self.pg.pose(fx.key_index)
+            r = pose.transformFrom(gnss.lever) - fx.enu
+            Rm = pose.rotation().matrix()
+            S = fx.cov + Rm @ self._cov[3:, 3:] @ Rm.T
+            d2 = float(r[:dof] @ np.linalg.solve(S[:dof, :dof], r[:dof]))
+            if d2 > thr:
+                self.pg.remove(fx.factor)
+                fx.factor = None
+                gnss.rejections.add("gated_chi2_online", fx.origin)
+                gnss.accepted -= 1
+
+    def _restart_smoother(self, i: int) -> None:
+        """A fresh smoother anchored at the newest estimate; older factors are not re-sent."""
+        self.smoother = self._new_smoother()
+        self.smoother.next_factor = self.pg.graph.size()
+        self.rejections.add("smoother_restarted", f"keyframe {i}")
+        cov = self._cov if self._cov is not None else np.diag([0.05] * 3 + [1.0] * 3) ** 2
+        sig = np.sqrt(np.maximum(np.diag(cov), 1e-8))
+        self.pg.add(gtsam.PriorFactorPose3(X(i), self.pg.pose(i), noise.from_sigmas(sig)), "prior")
+        if self.pg.has_nav_states:
+            self.pg.add(gtsam.PriorFactorVector(V(i), self.pg.values.atVector(V(i)), noise.from_sigmas([1.0] * 3)), "prior")
+            ic = self.cfg.sensors.imu
+            self.pg.add(gtsam.PriorFactorConstantBias(B(i), self.pg.values.atConstantBias(B(i)),
+                                                      noise.from_sigmas([ic.bias_prior_sigma_accel] * 3 + [ic.bias_prior_sigma_gyro] * 3)),
+                        "prior")
+        self.smoother.sync(self.pg)
+
+    def _prune(self, i: int) -> None:
+        self._kf_since_prune = 0
+        window = self.smoother.window_keys()
+        t_keep = self.pg.times[i] - self.smoother.lag_s - 2.0
+        i_keep = max(0, next((k for k in range(self._prune_i, i + 1) if self.pg.times[k] >= t_keep), i) - 1)
+        _, self._prune_f = prune_history(self.builder, t_keep, self._prune_i, i_keep, self._prune_f,
+                                         self.smoother.next_factor, window)
+        self._prune_i = i_keep
+
+    # -- reading -----------------------------------------------------------------------------
+
+    def rejected(self) -> dict[str, dict[str, int]]:
+        out = {"estimator": dict(self.rejections.counts), "smoother": dict(self.smoother.rejections.counts)}
+        for k, fe in self.frontends.items():
+            out[k] = dict(fe.rejections.counts)
+        return out
+
+    def status(self) -> dict:
+        return {"mode": self.mode, "aligned": self.aligned, "frame": self.frame, "keyframes": len(self.pg),
+                "messages": self.messages, "window_keys": len(self.smoother.window_keys()),
+                "smoother_updates": self.smoother.updates,
+                "keyframe_ms_p50": float(np.median(self.keyframe_s) * 1e3) if self.keyframe_s else None}
+
+    def trajectory(self) -> Trajectory:
+        """The causal trajectory: each keyframe's pose as published when it was made."""
+        return self.published.trajectory(self.builder.ctx.datum)

@@ -1,0 +1,94 @@
+"""What the daemon publishes: one pose estimate with its covariance, and the causal trajectory so far.
+
+A PoseOut is the answer to a message: a keyframe estimate from the smoother, or an IMU-rate
+prediction between keyframes. Its JSON form is the wire form of a pose (docs/online.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ..types import Trajectory
+
+__all__ = ["PoseOut", "TrajectoryLog"]
+
+
+@dataclass
+class PoseOut:
+    """world_T_body at ``t`` (4x4), covariance 6x6 in GTSAM's [rot, trans] tangent order (or None)."""
+
+    t: float
+    pose: np.ndarray
+    cov: Optional[np.ndarray] = None
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    bias: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    source: str = "keyframe"  # keyframe | imu | dead_reckoning
+    frame: str = "world"  # world once aligned; odom while waiting for the GNSS course
+    keyframe: int = -1
+    seq: Optional[int] = None  # the message this answers (set by the server)
+
+    def to_json(self) -> dict[str, Any]:
+        q = Rotation.from_matrix(self.pose[:3, :3]).as_quat()
+        return {
+            "type": "pose", "t": float(self.t), "seq": self.seq, "source": self.source, "frame": self.frame,
+            "keyframe": int(self.keyframe), "xyz": [float(v) for v in self.pose[:3, 3]],
+            "q_xyzw": [float(v) for v in q], "velocity": [float(v) for v in self.velocity],
+            "cov": None if self.cov is None else [float(v) for v in np.asarray(self.cov).reshape(-1)],
+        }
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> "PoseOut":
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat(d["q_xyzw"]).as_matrix()
+        T[:3, 3] = d["xyz"]
+        cov = None if d.get("cov") is None else np.asarray(d["cov"], float).reshape(6, 6)
+        return cls(float(d["t"]), T, cov, np.asarray(d.get("velocity", [0, 0, 0]), float), source=d.get("source", ""),
+                   frame=d.get("frame", "world"), keyframe=int(d.get("keyframe", -1)), seq=d.get("seq"))
+
+
+class TrajectoryLog:
+    """Published keyframe poses (t, xyz, quaternion) in compact float arrays, capped at ``keep`` rows.
+
+    Kept small on purpose (8 floats a keyframe, about 2 MB an hour at 10 Hz): it feeds /map and
+    the live page, while the smoother itself forgets everything older than its lag.
+    """
+
+    def __init__(self, keep: int = 200_000) -> None:
+        self.keep = int(keep)
+        self.rows = np.zeros((0, 8))
+        self._buf: list[np.ndarray] = []
+        self.frames: list[str] = []
+
+    def add(self, p: PoseOut) -> None:
+        q = Rotation.from_matrix(p.pose[:3, :3]).as_quat()
+        self._buf.append(np.concatenate([[p.t], p.pose[:3, 3], q]))
+        if len(self._buf) >= 256:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._buf:
+            self.rows = np.vstack([self.rows, np.asarray(self._buf)])[-self.keep:]
+            self._buf = []
+
+    def array(self) -> np.ndarray:
+        self._flush()
+        return self.rows
+
+    def __len__(self) -> int:
+        return len(self.rows) + len(self._buf)
+
+    def trajectory(self, datum=None) -> Trajectory:
+        a = self.array()
+        T = np.tile(np.eye(4), (len(a), 1, 1))
+        if len(a):
+            T[:, :3, :3] = Rotation.from_quat(a[:, 4:8]).as_matrix()
+            T[:, :3, 3] = a[:, 1:4]
+        return Trajectory(a[:, 0].copy(), T, datum=datum)
+
+    def reset_to(self, rows: np.ndarray) -> None:
+        self._buf = []
+        self.rows = np.asarray(rows, float).reshape(-1, 8)
