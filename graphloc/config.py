@@ -121,10 +121,14 @@ class GnssConfig(_Section):
     robust: RobustName = "huber"
     robust_k: float = Field(1.345, gt=0.0)
     gate_probability: float = Field(0.999, gt=0.5, lt=1.0, description="chi-square innovation gate; fixes outside are rejected")
-    max_keyframe_dt_s: float = Field(0.06, gt=0.0, description="fix must be this close in time to a keyframe")
+    max_keyframe_dt_s: float = Field(0.06, gt=0.0, description="fixes this close to a keyframe attach to it directly")
+    max_motion_dt_s: float = Field(1.0, gt=0.0, description="farther fixes attach through the predicted motion, up to this")
     max_age_s: float = Field(3600.0, gt=0.0, description="fixes this far before the log start are rejected as 'far past'")
     initial_heading_from_course: bool = Field(True, description="rotate the dead-reckoned start onto the GNSS course (haversine)")
     course_min_distance_m: float = Field(5.0, gt=0.0)
+    initial_alignment: Literal["course", "robust_fit"] = Field(
+        "robust_fit", description="course: heading from the first fixes only; robust_fit: then refined on every fix "
+        "(Cauchy-weighted planar Procrustes), for canyons where the first fixes are off")
 
 
 class LidarConfig(_Section):
@@ -142,7 +146,7 @@ class LidarConfig(_Section):
         "auto", description="initial guess per scan: odometry when the driver has one (needed on 2D logs with "
         "irregular timing and turns on the spot), else KISS-ICP's constant velocity")
     planar: Literal["auto", "yes", "no"] = Field("auto", description="2D scans: z, roll, pitch held by the plane")
-    cov_max_points: int = Field(1500, ge=50, description="points used for the registration covariance")
+    cov_max_points: int = Field(600, ge=50, description="points used for the registration covariance (cost is linear)")
     cov_neighbours: int = Field(8, ge=3)
     cov_sigma_floor_m: float = Field(0.02, gt=0.0, description="floor on the point-to-plane residual RMS")
     cov_scale: float = Field(2.0, gt=0.0, description="between-keyframe covariance = scale x scan-to-map covariance")

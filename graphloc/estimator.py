@@ -43,6 +43,8 @@ class GraphBuilder:
                 self._by_kind.setdefault(kind, []).append(fe)
         if "lidar" in self.frontends and "odom" in self.frontends:
             self.frontends["lidar"].motion_hint = self.frontends["odom"].predict  # type: ignore[attr-defined]
+        if "gnss" in self.frontends:
+            self.frontends["gnss"].motion_hint = self._motion  # type: ignore[attr-defined]
         self.trigger = self._trigger_kind()
         self.pg = PoseGraph()
 
@@ -53,8 +55,11 @@ class GraphBuilder:
             return None
         for fe in fes:
             fe.push(msg)
-        if msg.kind == self.trigger and self._want_keyframe(msg.t):
-            return self._add_keyframe(msg.t)
+        if msg.kind == self.trigger:
+            t_kf = self.frontends.get(msg.kind, fes[0]).keyframe_time(msg)
+            if self._want_keyframe(t_kf):
+                return self._add_keyframe(t_kf)
+            return None
         if msg.kind in self.cfg.keyframes.also_on and (not self.pg.times or msg.t > self.pg.times[-1]):
             return self._add_keyframe(msg.t)
         return None

@@ -48,6 +48,10 @@ class Frontend(abc.ABC):
     def push(self, msg: Stamped) -> None:
         """Validate and buffer one message; a bad one is counted in ``rejections``, never raised."""
 
+    def keyframe_time(self, msg: Stamped) -> float:
+        """The time a keyframe made on ``msg`` stands for (a deskewed sweep stands for its middle)."""
+        return msg.t
+
     def predict(self, t0: float, t1: float) -> Optional[gtsam.Pose3]:
         """Body motion body(t0)_T_body(t1), or None when this frontend cannot tell."""
         return None

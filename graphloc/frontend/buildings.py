@@ -145,8 +145,10 @@ class BuildingLinesFrontend(Frontend):
     def _area_of(self, xy: np.ndarray) -> np.ndarray:
         """Area id of each world point (tiles of cfg.offset.tile_m; one area when 0)."""
         t = self.cfg.offset.tile_m
-        keys = [(0, 0)] * len(xy) if t <= 0 else [tuple(v) for v in np.floor(xy / t).astype(np.int64).tolist()]
-        out = np.empty(len(xy), np.int64)
+        if t <= 0 and (0, 0) in self._areas:
+            return np.zeros(len(xy), np.int64)
+        keys = [(0, 0)] * min(len(xy), 1) if t <= 0 else [tuple(v) for v in np.floor(xy / t).astype(np.int64).tolist()]
+        out = np.zeros(len(xy), np.int64)
         for j, k in enumerate(keys):
             if k not in self._areas:
                 a = len(self._areas)

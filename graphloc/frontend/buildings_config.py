@@ -34,6 +34,7 @@ class VirtualScanConfig(_Model):
     ground_cell_sectors: int = Field(32, ge=4, le=720, description="polar cells for the ground estimate")
     ground_cell_m: float = Field(4.0, gt=0.0, description="radial size of a ground cell")
     ground_max_range: float = Field(30.0, gt=0.0, description="cells beyond this do not vote on the ground plane")
+    ground_sample: int = Field(8000, ge=100, description="at most about this many returns vote on the ground")
     ground_inlier_m: float = Field(0.25, gt=0.0, description="cell minimum this close to the plane is ground")
     planar_z_tol: float = Field(1e-3, ge=0.0, description="all |z| below this: a 2D scan, no virtual-scan step")
 

@@ -27,12 +27,13 @@ __all__ = ["GnssFrontend"]
 
 
 class _Fix:
-    __slots__ = ("t", "enu", "cov", "origin", "latlon", "factor", "key_index")
+    __slots__ = ("t", "enu", "cov", "origin", "latlon", "factor", "key_index", "lever")
 
     def __init__(self, t: float, enu: np.ndarray, cov: np.ndarray, origin: str, latlon: Optional[tuple[float, float]]):
         self.t, self.enu, self.cov, self.origin, self.latlon = t, enu, cov, origin, latlon
         self.factor: Optional[int] = None
         self.key_index: Optional[int] = None
+        self.lever: Optional[np.ndarray] = None  # antenna in the keyframe's body frame, motion to the fix time included
 
 
 class GnssFrontend(Frontend):
@@ -48,6 +49,8 @@ class GnssFrontend(Frontend):
         self._last_t: Optional[float] = None
         self._t_first_msg: Optional[float] = None
         self.lever = np.asarray(cfg.lever_arm, dtype=np.float64)
+        # set by the driver: body(t0)_T_body(t1) from the best motion source, to place fixes between keyframes
+        self.motion_hint = None
 
     # -- input -------------------------------------------------------------------------------
 
@@ -135,18 +138,33 @@ class GnssFrontend(Frontend):
         return noise.robust(noise.from_covariance(c), self.cfg.robust, self.cfg.robust_k)
 
     def _attach(self, pg: PoseGraph, fx: _Fix) -> None:
+        """Tie a fix to the nearest keyframe; between keyframes, through the predicted motion to the fix time.
+
+        The antenna at the fix time is X(k) * delta * lever, so the factor is a GPSFactorArm on X(k)
+        with lever arm delta.transformFrom(lever): exact up to the few centimetres delta is off.
+        """
         k, dt = pg.nearest(fx.t)
+        lever = self.lever
         if abs(dt) > self.cfg.max_keyframe_dt_s:
-            self.rejections.add("no_keyframe_within_dt", fx.origin)
-            self.accepted -= 1
-            return
+            delta = None
+            if self.motion_hint is not None and abs(dt) <= self.cfg.max_motion_dt_s:
+                tk = pg.times[k]
+                d = self.motion_hint(tk, fx.t) if dt > 0 else self.motion_hint(fx.t, tk)
+                if d is not None:
+                    delta = d if dt > 0 else d.inverse()
+            if delta is None:
+                self.rejections.add("no_keyframe_within_dt", fx.origin)
+                self.accepted -= 1
+                return
+            lever = np.asarray(delta.transformFrom(self.lever))
         model = self._noise_model(fx.cov)
-        if np.any(self.lever != 0):
-            f = gtsam.GPSFactorArm(X(k), fx.enu, self.lever, model)
+        if np.any(lever != 0):
+            f = gtsam.GPSFactorArm(X(k), fx.enu, lever, model)
         else:
             f = gtsam.GPSFactor(X(k), fx.enu, model)
         fx.factor = pg.add(f, self.tag, t=fx.t, origin=fx.origin)
         fx.key_index = k
+        fx.lever = lever
 
     def on_keyframe(self, pg: PoseGraph, i: int) -> None:
         t = pg.times[i]
@@ -197,7 +215,40 @@ class GnssFrontend(Frontend):
                 dyaw = yaw_fix - math.atan2(dp[1], dp[0])
         R = gtsam.Rot3.Yaw(dyaw)
         t = f0.enu - R.rotate(p0)
-        return gtsam.Pose3(R, gtsam.Point3(*t))
+        T = gtsam.Pose3(R, gtsam.Point3(*t))
+        if rotate and self.cfg.initial_alignment == "robust_fit" and len(fx) >= 10:
+            T = self._robust_fit(pg, fx, T)
+        return T
+
+    def _robust_fit(self, pg: PoseGraph, fx: list, T0: gtsam.Pose3) -> gtsam.Pose3:
+        """Refine world_T_odom on every fix: planar Procrustes, Cauchy-reweighted (NLOS fixes lose weight).
+
+        Over a long drive one heading from two fixes tens of metres apart can be off by tens of
+        degrees in a canyon; the whole track pins it. Starts from the course-based guess.
+        """
+        src = np.stack([pg.pose(f.key_index).transformFrom(f.lever) for f in fx])[:, :2]
+        dst = np.stack([f.enu for f in fx])[:, :2]
+        yaw = T0.rotation().yaw()
+        tr = np.asarray(T0.translation())[:2]
+        w = np.ones(len(src))
+        for _ in range(30):
+            c = np.cos(yaw), np.sin(yaw)
+            Rm = np.array([[c[0], -c[1]], [c[1], c[0]]])
+            r = np.linalg.norm(src @ Rm.T + tr - dst, axis=1)
+            scale = max(1.0, 1.4826 * float(np.median(r)))
+            w = 1.0 / (1.0 + (r / (2.385 * scale)) ** 2)  # Cauchy weights
+            ms, md = (w[:, None] * src).sum(0) / w.sum(), (w[:, None] * dst).sum(0) / w.sum()
+            H = ((src - ms) * w[:, None]).T @ (dst - md)
+            yaw_new = math.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
+            c = np.cos(yaw_new), np.sin(yaw_new)
+            Rm = np.array([[c[0], -c[1]], [c[1], c[0]]])
+            tr_new = md - Rm @ ms
+            done = abs(yaw_new - yaw) < 1e-7 and np.linalg.norm(tr_new - tr) < 1e-5
+            yaw, tr = yaw_new, tr_new
+            if done:
+                break
+        z = float(np.asarray(T0.translation())[2])
+        return gtsam.Pose3(gtsam.Rot3.Yaw(yaw), gtsam.Point3(float(tr[0]), float(tr[1]), z))
 
     # -- gating ------------------------------------------------------------------------------
 
@@ -207,7 +258,7 @@ class GnssFrontend(Frontend):
         changed = False
         for fx in self.attached():
             pose = values.atPose3(X(fx.key_index))
-            pred = pose.transformFrom(self.lever)
+            pred = pose.transformFrom(fx.lever)
             r = pred - fx.enu
             S = fx.cov.copy()
             if covariances is not None:
@@ -227,5 +278,5 @@ class GnssFrontend(Frontend):
 
     def residuals(self, values: gtsam.Values) -> np.ndarray:
         """Per attached fix: east, north, up residual (estimate - fix) in metres."""
-        rows = [values.atPose3(X(f.key_index)).transformFrom(self.lever) - f.enu for f in self.attached()]
+        rows = [values.atPose3(X(f.key_index)).transformFrom(f.lever) - f.enu for f in self.attached()]
         return np.asarray(rows).reshape(-1, 3)

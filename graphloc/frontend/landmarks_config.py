@@ -98,6 +98,8 @@ class AssociationConfig(_M):
     gate_probability: float = Field(0.99, gt=0.5, lt=1.0, description="chi-square gate of the Mahalanobis distance")
     pose_sigma_xy_m: float = Field(0.10, ge=0.0, description="pose uncertainty added to every innovation (relative to the map)")
     pose_sigma_yaw_rad: float = Field(0.01, ge=0.0)
+    use_marginals: bool = Field(False, description="gate with the iSAM2 marginals of pose and landmark (long loops "
+                                "with big drift, Victoria Park) instead of the fixed pose sigmas (cone tracks: fast)")
     jcbb_max_nodes: int = Field(5000, ge=10, description="branch-and-bound budget per keyframe; best so far is kept")
     use_colour: bool = Field(True, description="colour is a constraint: incompatible colours never associate")
     min_colour_agreement: float = Field(0.2, ge=0.0, le=1.0, description="P(same colour) below this forbids a pairing")
@@ -145,8 +147,8 @@ class LandmarkConfig(_M):
     robust: Literal["none", "huber", "cauchy", "tukey"] = "huber"
     robust_k: float = Field(2.0, gt=0.0)
     anchor_sigma: float = Field(1e-3, gt=0.0, description="prior on the first pose of the frontend's own iSAM2 estimate")
-    isam_relinearize_threshold: float = Field(0.01, gt=0.0)
-    isam_relinearize_skip: int = Field(1, ge=1)
+    isam_relinearize_threshold: float = Field(0.05, gt=0.0)
+    isam_relinearize_skip: int = Field(10, ge=1, description="relinearize every this many updates: latency")
     datum: Optional[tuple[float, float, float]] = Field(
         None, description="lat, lon, h of the world origin for the GeoJSON map when the run has no datum")
 

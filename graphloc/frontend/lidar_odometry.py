@@ -96,7 +96,7 @@ class LidarOdometryFrontend(Frontend):
         if len(pts) < 10:
             self.rejections.add("empty_scan", msg.origin)
             return
-        if self.times and msg.t <= self.times[-1]:
+        if self.times and self._pose_time(msg, finite) <= self.times[-1]:
             self.rejections.add("time_not_increasing", msg.origin)
             return
         if self._planar is None:
@@ -117,12 +117,26 @@ class LidarOdometryFrontend(Frontend):
 
         # the registration keypoints are few on a 2D scan: the covariance uses the denser frame
         dense = voxel_down_sample(np.asarray(frame), 0.5 * self.kiss_config.mapping.voxel_size)
-        self.times.append(msg.t)
+        self.times.append(self._pose_time(msg, finite))
         self.poses.append(self.odom.last_pose.copy())
         self._last_msg = msg
         self._last_source = np.asarray(source)
         self._last_dense = np.asarray(dense)
         self.accepted += 1
+
+    def _pose_time(self, msg: LidarScan, finite: Optional[np.ndarray] = None) -> float:
+        """KISS-ICP deskews to the middle of the sweep, so its pose is the pose at mid-sweep time."""
+        if self.cfg.deskew and msg.point_times is not None and len(msg.point_times):
+            pt = np.asarray(msg.point_times, dtype=np.float64)
+            if finite is not None:
+                pt = pt[finite]
+            return float(0.5 * (pt.min() + pt.max()))
+        return msg.t
+
+    def keyframe_time(self, msg: Stamped) -> float:
+        if isinstance(msg, LidarScan) and self.times and self._last_msg is msg:
+            return self.times[-1]
+        return msg.t
 
     # -- motion and factors ------------------------------------------------------------------
 

@@ -41,8 +41,12 @@ class IncrementalSmoother:
     """``gtsam.IncrementalFixedLagSmoother`` over a PoseGraph that grows at its end."""
 
     def __init__(self, lag_s: float = 10.0, relinearize_threshold: float = 0.05, relinearize_skip: int = 1,
-                 extra_iterations: int = 0) -> None:
+                 extra_iterations: int = 0, factorization: str = "QR") -> None:
         p = gtsam.ISAM2Params()
+        # QR, not GTSAM's default Cholesky: IMU bias random walks make the information matrix span
+        # ~1e14 (bias steps 1e12, a loose X(0) prior 1e-4), where Cholesky finds a negative pivot and
+        # throws IndeterminateLinearSystem on a well-posed problem; QR never forms H = A^T A.
+        p.setFactorization(factorization)
         p.setRelinearizeThreshold(relinearize_threshold)
         p.relinearizeSkip = int(relinearize_skip)
         self.lag_s = float(lag_s)

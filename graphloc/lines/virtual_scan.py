@@ -56,9 +56,9 @@ def ground_plane(points: np.ndarray, cfg: VirtualScanConfig) -> Optional[np.ndar
     sector = np.minimum(sector, cfg.ground_cell_sectors - 1)
     cell = sector * n_ring + np.minimum((r / cfg.ground_cell_m).astype(np.int64), n_ring - 1)
     span = float(z.max() - z.min()) + 1.0
-    order = np.argsort(cell * span + (z - z.min()), kind="stable")  # by cell, then by height
-    first = np.unique(cell[order], return_index=True)[1]
-    low = order[first]  # the lowest return of every occupied cell
+    order = np.argsort(cell * span + (z - z.min()))  # by cell, then by height
+    cs = cell[order]
+    low = order[np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])]  # the lowest return of every occupied cell
     if len(low) < 3:
         return None
     gx, gy, gz = x[low], y[low], z[low]
@@ -78,7 +78,8 @@ def virtual_scan(points: np.ndarray, cfg: VirtualScanConfig) -> VirtualScan:
     n_in = len(pts)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must be Nx3, got shape {pts.shape}")
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if not np.isfinite(pts).all():
+        pts = pts[np.isfinite(pts).all(axis=1)]
     r = np.hypot(pts[:, 0], pts[:, 1])
     keep = (r >= cfg.min_range) & (r <= cfg.max_range)
     B = cfg.azimuth_bins
@@ -88,15 +89,16 @@ def virtual_scan(points: np.ndarray, cfg: VirtualScanConfig) -> VirtualScan:
         b = np.minimum(((az + np.pi) * (B / (2 * np.pi))).astype(np.int64), B - 1)
         o = np.argsort(az, kind="stable")
         return VirtualScan(p[o], rr[o], b[o], B, None, n_in)
-    plane = ground_plane(pts, cfg)
+    plane = ground_plane(pts[:: max(1, len(pts) // cfg.ground_sample)], cfg)
     if plane is None:
         return VirtualScan(np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), B, None, n_in)
-    h = pts[:, 2] - (plane[0] * pts[:, 0] + plane[1] * pts[:, 1] + plane[2])
-    keep &= (h >= cfg.band_min) & (h <= cfg.band_max)
     p, rr = pts[keep], r[keep]
+    h = p[:, 2] - (plane[0] * p[:, 0] + plane[1] * p[:, 1] + plane[2])
+    band = (h >= cfg.band_min) & (h <= cfg.band_max)
+    p, rr = p[band], rr[band]
     b = np.minimum(((np.arctan2(p[:, 1], p[:, 0]) + np.pi) * (B / (2 * np.pi))).astype(np.int64), B - 1)
     # nearest per bin: sort by (bin, range) in one float key, take the first of each bin
     o = np.argsort(b * (2.0 * cfg.max_range + 1.0) + rr)
-    first = np.unique(b[o], return_index=True)[1]
-    sel = o[first]
+    bs = b[o]
+    sel = o[np.flatnonzero(np.r_[True, bs[1:] != bs[:-1]])]
     return VirtualScan(p[sel], rr[sel], b[sel], B, plane, n_in)

@@ -34,7 +34,8 @@ class OnlineConfig(BaseModel):
     lidar_queue_max: int = Field(3, ge=1, description="scans waiting for the estimator before new scans are shed")
     send_window: int = Field(256, ge=1, description="replay client: unacknowledged messages in flight")
     fsync: Literal["none", "batch", "every"] = Field(
-        "batch", description="journal durability: flush to the OS always; fsync each message, per batch, or never")
+        "batch", description="journal durability: every record reaches the OS before its ack (survives kill -9); "
+        "fsync to disk before each ack (every), every 0.2 s in the background (batch), or never (none)")
     latency_window: int = Field(20000, ge=100, description="latency samples kept for the quantiles")
     trajectory_keep: int = Field(200_000, ge=100, description="published keyframe poses kept for /map and the page")
 

@@ -292,7 +292,21 @@ class OnlineEstimator:
                                            noise.from_sigmas([self.cfg.sensors.imu.velocity_prior_sigma] * 3)), "prior")
         self.aligned = True
         self.frame = "world" if (anchored or gnss is None) else "odom"
+        self._batch_initialise()
         return True
+
+    def _batch_initialise(self) -> None:
+        """Levenberg-Marquardt over the window gathered before alignment, so iSAM2 starts near the optimum.
+
+        iSAM2 takes Gauss-Newton steps from the initial values; from a dead-reckoned start with
+        unknown attitude and velocities the first linear system can be indeterminate (GTSAM 4.3,
+        as its own IMUKittiExampleGPS shows). The batch pipeline never meets this: it runs LM.
+        """
+        from ..graph.smoother import BatchSmoother
+
+        sc = self.cfg.smoother
+        res = BatchSmoother(sc.max_iterations, sc.relative_error_tol).optimise(self.pg)
+        self.pg.values.update(res.values)
 
     # -- gating, restart, pruning ------------------------------------------------------------
 

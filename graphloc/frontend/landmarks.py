@@ -1,0 +1,674 @@
+"""Landmark frontend: cones (or trees) as variables L(j) seen from keyframe poses X(i).
+
+What it does per keyframe, and why:
+
+1. Detections (from LiDAR scans via ``graphloc.landmarks.detection``, or LandmarkObservation
+   messages from an upstream detector) wait until the keyframe after their own time exists, then
+   are moved into the frame of the keyframe before it by interpolating the odometry between the
+   two (a sweep spans a metre at racing speed: the sweep stamp is not the detection's time).
+2. Association needs the current estimate, not the dead-reckoned guess (after a lap the odometry is
+   metres off), so the frontend keeps its own iSAM2 over every factor in the PoseGraph plus its own;
+   each keyframe costs one incremental update. Detections are associated (ICNN, JCBB or the hybrid,
+   ``graphloc.landmarks.association``) against confirmed landmarks with colour as a constraint.
+3. An unmatched detection starts or extends a tentative landmark; after ``confirm_after``
+   sightings it becomes a variable with all its sightings as factors (a single spurious return
+   never enters the graph). The loop-closure class (big orange start cones) is re-found with a
+   wider gate, which closes the lap when drift exceeds the normal gate.
+4. Localize mode loads a saved cone map as landmarks with priors of their covariance and never adds
+   one: what does not match the map is counted, not mapped.
+
+Factors are ``gtsam.BearingRangeFactor3D`` (C++; thousands per lap) with the detection covariance
+carried into the bearing/range space of each measurement, under a robust kernel against the wrong
+associations that slip through.
+"""
+
+from __future__ import annotations
+
+import bisect
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L
+
+from ..graph import noise
+from ..graph.pose_graph import PoseGraph, X
+from ..landmarks import CLASSES
+from ..landmarks.association import AssociationProblem, associate
+from ..landmarks.colour import combine, load_intensity_classifier, planar_probs, profile_features, DEFAULT_INTENSITY_WEIGHTS
+from ..landmarks.cone_map import ConeMap, read_cone_map
+from ..landmarks.detection import detect, is_planar
+from ..types import LandmarkObservation, LidarScan, Stamped
+from .base import Frontend, FrontendContext
+from .landmarks_config import LandmarkConfig
+
+__all__ = ["LandmarkFrontend"]
+
+
+@dataclass
+class _Obs:
+    """One detection in the body frame at its own time."""
+
+    t: float
+    p: np.ndarray
+    cov: np.ndarray
+    probs: Optional[np.ndarray]
+    truth: Optional[int]
+    origin: str
+
+
+@dataclass
+class _Lm:
+    j: int
+    xyz: np.ndarray
+    info: np.ndarray  # 2x2 world information accumulated from sightings
+    logp: np.ndarray
+    n: int = 0
+    last_k: int = -1
+    confirmed: bool = False
+    from_map: bool = False
+    truth: Counter = field(default_factory=Counter)
+    pending: list = field(default_factory=list)  # tentative: (k, p_k, cov_k, world xyz, true id)
+
+    @property
+    def cov2(self) -> np.ndarray:
+        return np.linalg.inv(self.info + np.eye(2) * 1e-9)
+
+    @property
+    def probs(self) -> np.ndarray:
+        return combine(self.logp)
+
+
+def _yaw(R: np.ndarray) -> float:
+    return float(np.arctan2(R[1, 0], R[0, 0]))
+
+
+class LandmarkFrontend(Frontend):
+    kind = "lidar"
+    tag = "landmarks"
+    is_absolute = False
+
+    def __init__(self, cfg: LandmarkConfig, context: FrontendContext) -> None:
+        super().__init__(context)
+        self.cfg = cfg
+        self.kinds = tuple(cfg.inputs)
+        self.is_absolute = cfg.mode == "localize"
+        self.M = cfg.mount.matrix()
+        self.M_obs = cfg.observation_mount.matrix()
+        self.scan_height = cfg.detection.scan_height_m if cfg.detection.scan_height_m is not None else cfg.mount.xyz[2]
+        self.pending: list[_Obs] = []
+        self.lms: dict[int, _Lm] = {}
+        self.tentative: dict[int, _Lm] = {}
+        self._next_j = 0
+        self._truth_to_j: dict[int, int] = {}
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(cfg.isam_relinearize_threshold)
+        p.relinearizeSkip = cfg.isam_relinearize_skip
+        p.setFactorization("QR")  # Cholesky fails on near-degenerate steps (Victoria Park, x1561)
+        self.isam = gtsam.ISAM2(p)
+        self._in_isam: set[int] = set()
+        self._synced = 0
+        self._anchored = False
+        self._est_pose: dict[int, gtsam.Pose3] = {}
+        self._est_hist: dict[int, gtsam.Pose3] = {}
+        self._odom_rel: dict[int, gtsam.Pose3] = {}
+        self._new_f = gtsam.NonlinearFactorGraph()
+        self._new_v = gtsam.Values()
+        self.stats: Counter = Counter()
+        self.det_ms: list[float] = []
+        self.update_ms: list[float] = []
+        self._det_acc = 0.0
+        self.associations: list[tuple[int, int, np.ndarray, Optional[int]]] = []  # (keyframe, j, body xy, true id)
+        self._values: Optional[gtsam.Values] = None
+        self._map_cov: dict[int, np.ndarray] = {}
+        self._classifier = None
+        self.map: Optional[ConeMap] = read_cone_map(cfg.map_path) if cfg.mode == "localize" else None
+        self._map_loaded = False
+        if self.map is not None:
+            self._next_j = int(self.map.ids.max()) + 1 if len(self.map) else 0
+
+    # -- input -------------------------------------------------------------------------------------
+    def push(self, msg: Stamped) -> None:
+        if isinstance(msg, LidarScan) and "lidar" in self.kinds:
+            t0 = time.perf_counter()
+            dets = detect(msg, self.cfg.detection, self.cfg.cone, self.scan_height, self.rejections)
+            for d in dets:
+                probs = self._colour(d, is_planar(msg))
+                p = self.M[:3, :3] @ d.position + self.M[:3, 3]
+                cov = self.M[:3, :3] @ d.covariance @ self.M[:3, :3].T
+                self.pending.append(_Obs(d.t, p, cov, probs, None, d.origin))
+            dt = (time.perf_counter() - t0) * 1e3
+            self.det_ms.append(dt)
+            self._det_acc += dt
+            self.accepted += 1
+        elif isinstance(msg, LandmarkObservation) and "landmark" in self.kinds:
+            pos = np.asarray(msg.position, dtype=np.float64).reshape(-1)
+            if pos.shape != (3,) or not np.all(np.isfinite(pos)):
+                self.rejections.add("position_not_finite", msg.origin)
+                return
+            cov = msg.covariance
+            if cov is None:
+                d = self.cfg.detection
+                rng = float(np.hypot(pos[0], pos[1]))
+                cov = np.diag([max(d.range_sigma_min, d.range_sigma_rel * rng) ** 2,
+                               (rng * d.bearing_sigma_rad) ** 2 + d.centroid_sigma_floor_m ** 2, d.z_sigma_m ** 2])
+            cov = np.asarray(cov, dtype=np.float64)
+            if cov.shape == (2, 2):
+                c3 = np.eye(3) * self.cfg.detection.z_sigma_m ** 2
+                c3[:2, :2] = cov
+                cov = c3
+            if cov.shape != (3, 3) or not np.all(np.isfinite(cov)) or np.linalg.eigvalsh(0.5 * (cov + cov.T)).min() <= 0:
+                self.rejections.add("bad_covariance", msg.origin)
+                return
+            if self.cfg.association.method == "given" and msg.landmark_id is None:
+                self.rejections.add("no_landmark_id", msg.origin)
+                return
+            probs = None
+            if msg.label in CLASSES and msg.confidence >= self.cfg.colour.min_confidence:
+                probs = np.full(len(CLASSES), (1 - msg.confidence) / (len(CLASSES) - 1))
+                probs[CLASSES.index(msg.label)] = msg.confidence
+            R, tr = self.M_obs[:3, :3], self.M_obs[:3, 3]
+            self.pending.append(_Obs(msg.t, R @ pos + tr, R @ cov @ R.T, probs, msg.landmark_id, msg.origin))
+            self.accepted += 1
+
+    def _colour(self, d, planar: bool) -> Optional[np.ndarray]:
+        cc = self.cfg.colour
+        if not cc.lidar_intensity or d.intensity is None:
+            return None
+        if planar:
+            return planar_probs(d.intensity, cc.planar_dark_threshold, cc.planar_bright_threshold)
+        if self._classifier is None:
+            path = cc.intensity_weights or str(DEFAULT_INTENSITY_WEIGHTS)
+            try:
+                self._classifier = load_intensity_classifier(path)
+            except FileNotFoundError:
+                self._classifier = False
+                self.stats["no_intensity_classifier"] += 1
+        if self._classifier is False:
+            return None
+        p = self._classifier.predict(profile_features(d.heights, d.intensity))[0]
+        return p if p.max() >= cc.min_confidence else None
+
+    # -- the frontend's own incremental estimate -----------------------------------------------------
+    def _value_of(self, pg: PoseGraph, key: int):
+        c = chr(gtsam.Symbol(key).chr())
+        if c == "x":
+            return pg.values.atPose3(key)
+        if c == "l":
+            return pg.values.atPoint3(key)
+        if c == "v":
+            return pg.values.atVector(key)
+        if c == "b":
+            return pg.values.atConstantBias(key)
+        return None
+
+    def _sync(self, pg: PoseGraph) -> set:
+        """Copy the factors other frontends added since the last keyframe into the next iSAM2 batch."""
+        n = pg.graph.size()
+        covered = set()
+        for idx in range(self._synced, n):
+            if pg.tags[idx].startswith(self.tag) or pg.tags[idx].endswith(":removed"):
+                continue
+            f = pg.graph.at(idx)
+            if f is None:
+                continue
+            keys = list(f.keys())
+            vals = {}
+            ok = True
+            for key in keys:
+                if key in self._in_isam or self._new_v.exists(key):
+                    continue
+                v = self._value_of(pg, key) if pg.values.exists(key) else None
+                if v is None:
+                    ok = False
+                    break
+                vals[key] = v
+            if not ok:
+                self.stats["isam_skipped_factor"] += 1
+                continue
+            for key, v in vals.items():
+                self._new_v.insert(key, v)
+                self._weak_nav_prior(key, v)
+            covered.update(keys)
+            self._new_f.add(f)
+        self._synced = n
+        return covered
+
+    def _ensure_pose(self, pg: PoseGraph, k: int, covered: set) -> None:
+        """Make X(k) part of the next iSAM2 batch: anchored if it is the first, weakly held if nothing reaches it."""
+        key = X(k)
+        if key in self._in_isam:
+            return
+        if not self._new_v.exists(key):
+            self._new_v.insert(key, pg.pose(k))
+        if not self._anchored:
+            self._new_f.add(gtsam.PriorFactorPose3(key, pg.pose(k), noise.from_sigmas([self.cfg.anchor_sigma] * 6)))
+            self._anchored = True
+        elif key not in covered:
+            self._weak_prior(pg, k)
+
+    def _weak_nav_prior(self, key: int, v) -> None:
+        """Velocity and bias states reach iSAM2 before the driver's own priors do (those come at the end)."""
+        c = chr(gtsam.Symbol(key).chr())
+        if c == "v":
+            self._new_f.add(gtsam.PriorFactorVector(key, np.asarray(v), noise.from_sigmas([30.0] * 3)))
+        elif c == "b":
+            self._new_f.add(gtsam.PriorFactorConstantBias(key, v, noise.from_sigmas([1.0] * 6)))
+
+    def _weak_prior(self, pg: PoseGraph, k: int) -> None:
+        """A pose no other factor reaches yet (a gap in odometry): keep iSAM2 determined, weigh nothing."""
+        self._new_f.add(gtsam.PriorFactorPose3(X(k), pg.pose(k), noise.from_sigmas([1.0, 1.0, 1.0, 100.0, 100.0, 100.0])))
+        self.stats["isam_weak_priors"] += 1
+
+    def _pose(self, pg: PoseGraph, k: int) -> gtsam.Pose3:
+        """Current estimate of X(k): cached right after the update that last touched it (one
+        back-substitution per keyframe, not per query)."""
+        if k in self._est_pose:
+            return self._est_pose[k]
+        if X(k) in self._in_isam:
+            return self.isam.calculateEstimatePose3(X(k))
+        return pg.pose(k)
+
+    def _update(self) -> None:
+        if self._new_f.size() == 0 and self._new_v.size() == 0:
+            return
+        self.isam.update(self._new_f, self._new_v)
+        for key in self._new_v.keys():
+            self._in_isam.add(key)
+        self._new_f = gtsam.NonlinearFactorGraph()
+        self._new_v = gtsam.Values()
+
+    # -- keyframes ---------------------------------------------------------------------------------
+    def on_keyframe(self, pg: PoseGraph, i: int) -> None:
+        t0 = time.perf_counter()
+        if i > 0:
+            self._odom_rel[i] = pg.pose(i - 1).between(pg.pose(i))  # the driver's prediction: odometry
+        if self.map is not None and not self._map_loaded:
+            self._load_map(pg)
+        covered = self._sync(pg)
+        self._ensure_pose(pg, i, covered)
+        ti = pg.times[i]
+        ready = [o for o in self.pending if o.t < ti]
+        self.pending = [o for o in self.pending if o.t >= ti]
+        groups: dict[int, list[_Obs]] = {}
+        for o in ready:
+            k = bisect.bisect_right(pg.times, o.t) - 1
+            if k < 0:
+                self.rejections.add("before_first_keyframe", o.origin)
+                continue
+            groups.setdefault(k, []).append(o)
+        for k in sorted(groups):
+            self._process(pg, k, groups[k])
+        self._update()
+        if X(i) in self._in_isam:
+            est = self.isam.calculateEstimatePose3(X(i))
+            self._est_pose = {i: est}
+            self._est_hist[i] = est
+            self._est_hist.pop(i - 3, None)
+            self._odom_rel.pop(i - 3, None)
+            pg.values.update(X(i), est)
+        if i % 50 == 0:
+            self._refresh_all()
+        self.update_ms.append((time.perf_counter() - t0) * 1e3 + self._det_acc)
+        self._det_acc = 0.0
+
+    def finalize(self, pg: PoseGraph) -> None:
+        covered = self._sync(pg)
+        n = len(pg)
+        if n:
+            self._ensure_pose(pg, n - 1, covered)
+        rest = self.pending
+        self.pending = []
+        groups: dict[int, list[_Obs]] = {}
+        for o in rest:
+            if not n or o.t - pg.times[-1] > self.cfg.max_keyframe_dt_s:
+                self.rejections.add("after_last_keyframe", o.origin)
+                continue
+            groups.setdefault(n - 1, []).append(o)
+        for k in sorted(groups):
+            self._process(pg, k, groups[k])
+        self._update()
+        for lm in self.tentative.values():
+            self.rejections.counts["unconfirmed_sighting"] += len(lm.pending)
+        self.tentative.clear()
+        if self._in_isam:
+            est = self.isam.calculateEstimate()
+            for key in est.keys():
+                c = chr(gtsam.Symbol(key).chr())
+                if c == "x" and pg.values.exists(key):
+                    pg.values.update(key, est.atPose3(key))
+                elif c == "l" and pg.values.exists(key):
+                    pg.values.update(key, est.atPoint3(key))
+            self._refresh_all(est)
+
+    def _refresh_all(self, est: Optional[gtsam.Values] = None) -> None:
+        keys = [j for j in self.lms if L(j) in self._in_isam]
+        for j in keys:
+            self.lms[j].xyz = (est.atPoint3(L(j)) if est is not None else self.isam.calculateEstimatePoint3(L(j)))
+
+    def _load_map(self, pg: PoseGraph) -> None:
+        floor = self.cfg.map_sigma_floor_m
+        for lid, xyz, cov, pr in zip(self.map.ids, self.map.xyz, self.map.cov, self.map.probs):
+            j = int(lid)
+            c = cov + np.eye(3) * floor ** 2
+            pg.values.insert(L(j), np.asarray(xyz, dtype=np.float64))
+            f = gtsam.PriorFactorPoint3(L(j), np.asarray(xyz, dtype=np.float64), noise.from_covariance(c))
+            pg.add(f, self.tag + ":map", landmark=j)
+            self._new_v.insert(L(j), np.asarray(xyz, dtype=np.float64))
+            self._new_f.add(f)
+            lp = np.log(np.clip(pr, 1e-3, 1.0)) * 5 if np.sum(pr) > 0 else np.zeros(len(CLASSES))
+            self.lms[j] = _Lm(j, np.asarray(xyz, dtype=np.float64), np.linalg.inv(c[:2, :2]), lp, confirmed=True,
+                              from_map=True)
+        self._synced = pg.graph.size()
+        self._map_loaded = True
+
+    # -- association -------------------------------------------------------------------------------
+    def _process(self, pg: PoseGraph, k: int, obs: list[_Obs]) -> None:
+        T = self._pose(pg, k)
+        if k + 1 < len(pg):
+            rel = self._motion_after(pg, k)
+            span = pg.times[k + 1] - pg.times[k]
+        elif k > 0:
+            rel = pg.pose(k - 1).between(pg.pose(k))
+            span = pg.times[k] - pg.times[k - 1]
+        else:
+            rel, span = gtsam.Pose3(), 1.0
+        xi = gtsam.Pose3.Logmap(rel)
+        z, Rz = [], []
+        keep = []
+        for o in obs:
+            dt = o.t - pg.times[k]
+            if min(abs(dt), abs(pg.times[min(k + 1, len(pg) - 1)] - o.t)) > self.cfg.max_keyframe_dt_s:
+                self.rejections.add("far_from_keyframe", o.origin)
+                continue
+            D = gtsam.Pose3.Expmap(xi * (dt / span)) if span > 0 else gtsam.Pose3()
+            Rd = D.rotation().matrix()
+            o.p = D.transformFrom(o.p)
+            o.cov = Rd @ o.cov @ Rd.T
+            keep.append(o)
+            z.append(o.p[:2])
+            Rz.append(o.cov[:2, :2])
+        if not keep:
+            return
+        self.stats["detections"] += len(keep)
+        if self.cfg.association.method == "given":
+            for o in keep:
+                self._given(pg, k, T, o)
+            return
+        z = np.array(z)
+        Rz = np.array(Rz)
+        assign = self._associate(T, z, Rz, keep, k)
+        for o, j in zip(keep, assign):
+            if j >= 0:
+                self._add_sighting(pg, k, T, self.lms[j], o)
+            elif self.map is not None:
+                self.rejections.add("no_map_match", o.origin)
+            else:
+                self._tentative(pg, k, T, o)
+        self._expire(k)
+
+    def _motion_after(self, pg: PoseGraph, k: int) -> gtsam.Pose3:
+        """Body motion from keyframe k to k+1 for placing detections made in between.
+
+        The odometry's own step is wrong by its slip (6 % at 6 m/s^2 in the simulator: 5 cm over a
+        sweep); the previous step of the estimate is right but one step old. Their blend: the
+        estimated step, scaled by how much longer the odometry says this step is than the last one
+        (slip is nearly the same in consecutive steps, so it cancels), with the odometry's rotation.
+        """
+        odo = self._odom_rel.get(k + 1)
+        if odo is None:
+            return pg.pose(k).between(pg.pose(k + 1))
+        prev_odo = self._odom_rel.get(k)
+        a, b = self._est_hist.get(k - 1), self._est_hist.get(k)
+        if prev_odo is None or a is None or b is None:
+            return odo
+        est_prev = a.between(b)
+        n_prev = float(np.linalg.norm(prev_odo.translation()))
+        if n_prev < 1e-3:
+            return odo
+        scale = float(np.linalg.norm(odo.translation())) / n_prev
+        dt_ratio = 1.0
+        return gtsam.Pose3(odo.rotation(), est_prev.translation() * scale * dt_ratio)
+
+    def _associate(self, T: gtsam.Pose3, z: np.ndarray, Rz: np.ndarray, obs: list[_Obs],
+                   k_pose: Optional[int] = None) -> np.ndarray:
+        ac = self.cfg.association
+        lms = [lm for lm in self.lms.values() if lm.confirmed]
+        out = np.full(len(obs), -1, dtype=int)
+        if not lms:
+            return out
+        xyz = np.array([lm.xyz for lm in lms])
+        Tm = T.matrix()
+        Rw, tw = Tm[:3, :3], Tm[:3, 3]
+        h3 = (xyz - tw) @ Rw
+        near = np.flatnonzero(np.hypot(h3[:, 0], h3[:, 1]) < self.cfg.detection.max_range + 3.0)
+        if not len(near):
+            return out
+        lms = [lms[n] for n in near]
+        h = h3[near, :2]
+        c, s = np.cos(_yaw(Rw)), np.sin(_yaw(Rw))
+        R2 = np.array([[c, -s], [s, c]])
+        pose_cov = np.diag([ac.pose_sigma_xy_m ** 2, ac.pose_sigma_xy_m ** 2, ac.pose_sigma_yaw_rad ** 2])
+        if ac.use_marginals and k_pose is not None and X(k_pose) in self._in_isam:
+            C = self.isam.marginalCovariance(X(k_pose))  # [rot, trans] in the body frame
+            idx = [3, 4, 2]
+            pose_cov = pose_cov + C[np.ix_(idx, idx)]
+            P = np.array([R2.T @ (self.isam.marginalCovariance(L(lm.j))[:2, :2] if L(lm.j) in self._in_isam else lm.cov2)
+                          @ R2 for lm in lms])
+        else:
+            P = np.array([R2.T @ lm.cov2 @ R2 for lm in lms])
+        allowed = np.ones((len(obs), len(lms)), bool)
+        if ac.use_colour:
+            for a, o in enumerate(obs):
+                if o.probs is None:
+                    continue
+                for b, lm in enumerate(lms):
+                    if lm.n and float(o.probs @ lm.probs) < ac.min_colour_agreement:
+                        allowed[a, b] = False
+        pb = AssociationProblem(z, Rz, h, P, pose_cov, allowed, ac.gate_probability)
+        n_cand = pb.candidates()
+        assign, ran_jcbb = associate(pb, ac.method, ac.jcbb_max_nodes)
+        self.stats["jcbb_runs"] += int(ran_jcbb)
+        self.stats["ambiguous_detections"] += int((n_cand > 1).sum())
+        # loop closure: the unique start cones are re-found with a wider, Euclidean gate
+        lab = ac.loop_closure_label
+        if lab is not None:
+            ci = CLASSES.index(lab)
+            used = set(int(a) for a in assign if a >= 0)
+            for a, o in enumerate(obs):
+                if assign[a] >= 0 or o.probs is None or o.probs[ci] < self.cfg.colour.min_confidence:
+                    continue
+                d = np.linalg.norm(h - z[a], axis=1)
+                for b in np.argsort(d):
+                    if d[b] > ac.loop_closure_gate_m:
+                        break
+                    if b not in used and lms[b].probs[ci] >= self.cfg.colour.min_confidence:
+                        assign[a] = b
+                        used.add(int(b))
+                        self.stats["loop_closures"] += 1
+                        break
+        return np.array([lms[a].j if a >= 0 else -1 for a in assign], dtype=int)
+
+    def _world_xy(self, T: gtsam.Pose3, p: np.ndarray) -> np.ndarray:
+        return np.asarray(T.transformFrom(p), dtype=np.float64)
+
+    def _info_world(self, T: gtsam.Pose3, cov: np.ndarray) -> np.ndarray:
+        R2 = T.rotation().matrix()[:2, :2]
+        return np.linalg.inv(R2 @ cov[:2, :2] @ R2.T)
+
+    def _factor(self, k: int, j: int, p: np.ndarray, cov: np.ndarray) -> gtsam.NonlinearFactor:
+        r = float(np.linalg.norm(p))
+        u = gtsam.Unit3(p)
+        B = u.basis()
+        n = p / r
+        J = np.vstack([B.T @ (np.eye(3) - np.outer(n, n)) / r, n[None, :]])
+        S = J @ cov @ J.T + np.diag([self.cfg.bearing_sigma_floor_rad ** 2] * 2 + [self.cfg.range_sigma_floor_m ** 2])
+        base = noise.from_covariance(S)
+        model = noise.robust(base, self.cfg.robust, self.cfg.robust_k)
+        return gtsam.BearingRangeFactor3D(X(k), L(j), u, r, model)
+
+    def _emit(self, pg: PoseGraph, k: int, j: int, p: np.ndarray, cov: np.ndarray, truth: Optional[int]) -> None:
+        f = self._factor(k, j, p, cov)
+        pg.add(f, self.tag, t=pg.times[k], landmark=j, keyframe=k)
+        self._new_f.add(f)
+        self.associations.append((k, j, p[:2].copy(), truth))
+        self.stats["factors"] += 1
+
+    def _observe(self, lm: _Lm, k: int, T: gtsam.Pose3, o: _Obs) -> None:
+        lm.n += 1
+        lm.last_k = k
+        lm.info = lm.info + self._info_world(T, o.cov)
+        if o.probs is not None:
+            lm.logp = lm.logp + np.log(np.clip(o.probs, 1e-3, 1.0))
+        if o.truth is not None:
+            lm.truth[o.truth] += 1
+
+    def _add_sighting(self, pg: PoseGraph, k: int, T: gtsam.Pose3, lm: _Lm, o: _Obs) -> None:
+        self._observe(lm, k, T, o)
+        self._emit(pg, k, lm.j, o.p, o.cov, o.truth)
+        self.stats["matched"] += 1
+
+    def _tentative(self, pg: PoseGraph, k: int, T: gtsam.Pose3, o: _Obs) -> None:
+        ac = self.cfg.association
+        w = self._world_xy(T, o.p)
+        near = [lm for lm in self.lms.values() if np.linalg.norm(lm.xyz[:2] - w[:2]) < ac.new_landmark_min_separation_m]
+        if near:
+            self.rejections.add("outside_gate_near_landmark", o.origin)
+            return
+        best, best_d = None, np.inf
+        gate = 9.21  # chi2(2 dof, 0.99): tentatives are matched on their own spread
+        for lm in self.tentative.values():
+            d = w[:2] - lm.xyz[:2]
+            S = lm.cov2 + np.linalg.inv(self._info_world(T, o.cov)) + np.eye(2) * ac.pose_sigma_xy_m ** 2
+            m = float(d @ np.linalg.solve(S, d))
+            if m < gate and m < best_d and (o.probs is None or lm.n == 0 or not ac.use_colour
+                                            or float(o.probs @ lm.probs) >= ac.min_colour_agreement):
+                best, best_d = lm, m
+        if best is None:
+            best = _Lm(self._next_j, w.copy(), np.zeros((2, 2)), np.zeros(len(CLASSES)))
+            self._next_j += 1
+            self.tentative[best.j] = best
+            self.stats["tentative_started"] += 1
+        self._observe(best, k, T, o)
+        best.pending.append((k, o.p.copy(), o.cov.copy(), w, o.truth))
+        best.xyz = np.mean([q[3] for q in best.pending], axis=0)
+        if len(best.pending) >= ac.confirm_after:
+            self._confirm(pg, best)
+
+    def _confirm(self, pg: PoseGraph, lm: _Lm) -> None:
+        del self.tentative[lm.j]
+        lm.confirmed = True
+        self.lms[lm.j] = lm
+        pg.values.insert(L(lm.j), lm.xyz)
+        self._new_v.insert(L(lm.j), lm.xyz)
+        for k, p, cov, _, truth in lm.pending:
+            self._emit(pg, k, lm.j, p, cov, truth)
+        lm.pending = []
+        self.stats["confirmed"] += 1
+
+    def _given(self, pg: PoseGraph, k: int, T: gtsam.Pose3, o: _Obs) -> None:
+        j = self._truth_to_j.get(o.truth)
+        if j is None:
+            j = self._next_j
+            self._next_j += 1
+            self._truth_to_j[o.truth] = j
+            self.tentative[j] = _Lm(j, np.zeros(3), np.zeros((2, 2)), np.zeros(len(CLASSES)))
+        lm = self.lms.get(j) or self.tentative[j]
+        if lm.confirmed:
+            self._add_sighting(pg, k, T, lm, o)
+            return
+        w = self._world_xy(T, o.p)
+        self._observe(lm, k, T, o)
+        lm.pending.append((k, o.p.copy(), o.cov.copy(), w, o.truth))
+        lm.xyz = np.mean([q[3] for q in lm.pending], axis=0)
+        if len(lm.pending) >= self.cfg.association.confirm_after:
+            self._confirm(pg, lm)
+
+    def _expire(self, k: int) -> None:
+        if self.cfg.association.method == "given":
+            return
+        old = [j for j, lm in self.tentative.items() if lm.last_k < k - self.cfg.association.tentative_timeout_keyframes]
+        for j in old:
+            self.rejections.counts["unconfirmed_sighting"] += len(self.tentative[j].pending)
+            self.stats["tentative_dropped"] += 1
+            del self.tentative[j]
+
+    # -- results -----------------------------------------------------------------------------------
+    def after_optimise(self, pg: PoseGraph, values: gtsam.Values, covariances) -> bool:
+        self._values = values
+        self._map_cov = {}
+        try:
+            marg = gtsam.Marginals(pg.graph, values)
+            for j in self.lms:
+                if values.exists(L(j)):
+                    self._map_cov[j] = marg.marginalCovariance(L(j))
+        except RuntimeError:
+            self.stats["marginals_failed"] += 1
+        if self.cfg.map_out and self.cfg.mode == "slam":
+            self.write_map(self.cfg.map_out)
+        return False
+
+    def cone_map(self, values: Optional[gtsam.Values] = None) -> ConeMap:
+        """The landmarks as a ConeMap: positions from ``values`` (the optimised graph) when given."""
+        values = values if values is not None else self._values
+        ids, xyz, cov, probs, nobs = [], [], [], [], []
+        for j, lm in sorted(self.lms.items()):
+            p = values.atPoint3(L(j)) if values is not None and values.exists(L(j)) else lm.xyz
+            c = self._map_cov.get(j)
+            if c is None:
+                c = np.eye(3) * self.cfg.detection.z_sigma_m ** 2
+                c[:2, :2] = lm.cov2
+            ids.append(j)
+            xyz.append(np.asarray(p, dtype=np.float64))
+            cov.append(c)
+            probs.append(lm.probs if lm.n else np.zeros(len(CLASSES)))
+            nobs.append(lm.n)
+        datum = self.context.datum
+        if datum is None and self.cfg.datum is not None:
+            from ..geo import Datum
+
+            datum = Datum(*self.cfg.datum)
+        return ConeMap(np.array(ids, dtype=int), np.array(xyz).reshape(-1, 3), np.array(cov).reshape(-1, 3, 3),
+                       np.array(probs).reshape(-1, len(CLASSES)), np.array(nobs, dtype=int), datum)
+
+    def write_map(self, path: str) -> list[str]:
+        from pathlib import Path
+
+        cm = self.cone_map()
+        p = Path(path)
+        out = [str(cm.write_csv(p.with_suffix(".csv")))]
+        if cm.datum is not None:
+            out.append(str(cm.write_geojson(p.with_suffix(".geojson"))))
+        else:
+            self.stats["geojson_skipped_no_datum"] += 1
+        return out
+
+    def wrong_associations(self) -> Optional[dict[str, int]]:
+        """With true ids on the observations: sightings not of their landmark's majority id, and true
+        landmarks split over several map landmarks."""
+        lms = [lm for lm in self.lms.values() if lm.truth]
+        if not lms:
+            return None
+        wrong = sum(sum(lm.truth.values()) - max(lm.truth.values()) for lm in lms)
+        owners = Counter(lm.truth.most_common(1)[0][0] for lm in lms)
+        return {"wrong_sightings": int(wrong), "sightings": int(sum(sum(lm.truth.values()) for lm in lms)),
+                "split_landmarks": int(sum(n - 1 for n in owners.values())), "true_landmarks": len(owners)}
+
+    def summary(self) -> dict[str, Any]:
+        out = super().summary()
+        lat = np.array(self.update_ms) if self.update_ms else np.zeros(1)
+        det = np.array(self.det_ms) if self.det_ms else np.zeros(1)
+        out.update({
+            "mode": self.cfg.mode, "method": self.cfg.association.method,
+            "landmarks": len(self.lms), "tentative": len(self.tentative),
+            "association": {k: int(v) for k, v in sorted(self.stats.items())},
+            "wrong_associations": self.wrong_associations(),
+            "latency_ms": {"update_p50": float(np.percentile(lat, 50)), "update_p99": float(np.percentile(lat, 99)),
+                           "detect_p50": float(np.percentile(det, 50)), "detect_p99": float(np.percentile(det, 99)),
+                           "updates": len(self.update_ms)},
+            "cone_map": self.cone_map().to_records(),
+        })
+        return out

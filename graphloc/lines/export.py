@@ -1,0 +1,48 @@
+"""Matched building lines per keyframe as WGS84 GeoJSON, for report.html and GIS tools.
+
+Each match gives two LineStrings: the scan segment placed by the estimated pose
+(``kind: scan_segment``) and the prior edge it was matched to, moved into the world by the
+estimated map offset (``kind: map_edge``); both carry the keyframe, segment, edge and cost.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from ..geo import Datum
+from ..graph.pose_graph import X
+
+__all__ = ["matched_lines_geojson"]
+
+
+def matched_lines_geojson(frontend, values: gtsam.Values, datum: Datum) -> dict[str, Any]:
+    """FeatureCollection of every keyframe's current matches (``frontend``: a BuildingLinesFrontend)."""
+    feats: list[dict] = []
+    if frontend.prior is None:
+        return {"type": "FeatureCollection", "features": feats}
+
+    def lonlat(xy: np.ndarray) -> list[list[float]]:
+        g = datum.to_geodetic(xy[:, 0], xy[:, 1], np.zeros(len(xy)))
+        lat, lon = g[:, 0], g[:, 1]
+        return [[float(a), float(b)] for a, b in zip(lon, lat)]
+
+    for i, kf in sorted(frontend.keyframes.items()):
+        res = kf.matches
+        if res is None or not len(res) or not values.exists(X(i)):
+            continue
+        M = values.atPose3(X(i)).compose(frontend.body_T_sensor).matrix()
+        a3, b3 = kf.segments.endpoints3()
+        ew, _ = frontend._edges_in_world(res.edge, values)
+        for j, (s, e) in enumerate(zip(res.segment, res.edge)):
+            seg = np.stack([a3[s], b3[s]]) @ M[:2, :3].T + M[:2, 3]
+            props = {"keyframe": int(i), "segment": int(s), "edge": int(e), "cost_m": float(res.cost[j]),
+                     "length_m": float(kf.segments.length[s]), "rms_m": float(kf.segments.rms[s])}
+            feats.append({"type": "Feature", "geometry": {"type": "LineString", "coordinates": lonlat(seg)},
+                          "properties": {**props, "kind": "scan_segment"}})
+            feats.append({"type": "Feature", "geometry": {"type": "LineString",
+                                                          "coordinates": lonlat(ew[j].reshape(2, 2))},
+                          "properties": {**props, "kind": "map_edge"}})
+    return {"type": "FeatureCollection", "features": feats}

@@ -1,0 +1,98 @@
+"""``graphloc serve`` and ``graphloc replay``: thin wrappers over server.run_server and replay.replay."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="the online localization daemon")
+console = Console()
+err = Console(stderr=True)
+
+
+def _fail(msg: str, code: int = 2) -> None:
+    err.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+@app.command("serve")
+def serve_cmd(
+    port: int = typer.Option(8765, "--port", "-p", help="TCP port"),
+    host: str = typer.Option("127.0.0.1", "--host", help="bind address; anything but loopback needs --token"),
+    prior: Optional[Path] = typer.Option(None, "--prior", help="building prior (graphloc-prior ingest): datum, page"),
+    map_dir: Optional[Path] = typer.Option(None, "--map", help="saved map (graphloc optimise output): localization mode"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="graphloc YAML, with an optional online: section"),
+    sensors: str = typer.Option("lidar,imu,gnss", help="comma list of sensors to fuse"),
+    state_dir: Path = typer.Option(Path("out/daemon"), "--state", help="journal folder (resume after a restart)"),
+    token: Optional[str] = typer.Option(None, "--token", envvar="GRAPHLOC_TOKEN", help="shared secret (>= 16 chars)"),
+    log_level: str = typer.Option("warning", help="uvicorn log level"),
+) -> None:
+    """Serve sensor fusion: WebSocket /ws for frames, /health /pose /metrics /map and the live page at /."""
+    from ..config import ConfigError
+    from ..io.errors import LogReadError
+    from .config import load_daemon_config
+    from .server import DaemonSettings, run_server
+
+    for p, what in ((prior, "prior"), (map_dir, "map"), (config, "config")):
+        if p is not None and not p.exists():
+            _fail(f"{p}: {what} not found")
+    try:
+        load_daemon_config(config)
+    except ConfigError as exc:
+        _fail(str(exc))
+    s = DaemonSettings(host=host, port=port, token=token, config=str(config) if config else None,
+                       prior=str(prior) if prior else None, map=str(map_dir) if map_dir else None,
+                       state_dir=str(state_dir), sensors=[x.strip() for x in sensors.split(",") if x.strip()])
+    try:
+        s.check()
+    except ValueError as exc:
+        _fail(str(exc))
+    err.print(f"graphloc daemon on http://{host}:{port}/ (ws /ws), journal {state_dir}/, "
+              f"mode {'localization' if map_dir else 'mapping'}, pid {os.getpid()}")
+    try:
+        run_server(s, log_level=log_level)
+    except (LogReadError, ValueError) as exc:
+        _fail(str(exc))
+
+
+@app.command("replay")
+def replay_cmd(
+    log: Path = typer.Argument(..., help="any log graphloc reads (rosbag/MCAP, KITTI raw, CARMEN, NMEA)"),
+    port: int = typer.Option(8765, "--port", "-p"),
+    host: str = typer.Option("127.0.0.1", "--host"),
+    rate: float = typer.Option(1.0, "--rate", "-r", help="x real time; 0 = as fast as acknowledged"),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="keyframe poses received (TUM)"),
+    imu_out: Optional[Path] = typer.Option(None, "--imu-out", help="IMU-rate poses received (TUM)"),
+    fmt: Optional[str] = typer.Option(None, "--format", help="reader name; default: detect"),
+    max_messages: Optional[int] = typer.Option(None, "--max-messages", help="stop after this many"),
+    token: Optional[str] = typer.Option(None, "--token", envvar="GRAPHLOC_TOKEN"),
+) -> None:
+    """Stream a log to a daemon in (scaled) real time and record the poses it answers with."""
+    from ..io.errors import LogReadError
+    from .replay import replay
+
+    try:
+        res = replay(log, f"ws://{host}:{port}/ws", rate, out, token, fmt, max_messages, imu_out=imu_out)
+    except (LogReadError, ValueError, ConnectionError) as exc:
+        _fail(str(exc))
+    st = res.stats
+    console.print(f"{res.messages} messages in {res.wall_s:.1f} s: {st.acked} acknowledged, "
+                  f"{sum(st.rejected.values())} rejected, {st.resent} resent after {st.reconnects} reconnects")
+    for reason, n in sorted(st.rejected.items()):
+        console.print(f"  rejected: {reason} x{n}")
+    kf = sum(1 for p in res.poses if p.source == "keyframe")
+    console.print(f"{len(res.poses)} poses back ({kf} keyframe)")
+    for kind, q in sorted(res.round_trip_ms().items()):
+        console.print(f"  round trip {kind}: p50 {q['p50']:.2f} ms, p99 {q['p99']:.2f} ms (n={q['n']})")
+    if out is not None:
+        console.print(f"poses: {out}")
+    if not res.drained:
+        _fail("the daemon did not acknowledge everything before the timeout", code=1)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,108 @@
+"""Write-ahead journal of every sequenced frame: the daemon acknowledges a message only once it is here.
+
+Why a journal and not a snapshot of the estimator: the smoother (iSAM2's Bayes tree), KISS-ICP's
+voxel map and the frontends' buffers have no serialisation in their libraries, but the estimator
+is deterministic given its input, so the input *is* the state. After ``kill -9`` the daemon
+replays the journal through a fresh estimator and tells each client the last sequence number it
+holds; the client resends the rest. A record is written and flushed to the OS before the ack
+(survives a killed process); ``fsync`` (every record, per batch or never) decides whether it also
+survives a power cut. A torn last record (crash mid-write) fails its CRC and is cut off.
+
+Record: uint32 payload length, uint64 seq, uint8 status (0 accepted, 1 rejected), uint32 CRC32
+of the payload, payload (the frame for accepted messages; the reason, UTF-8, for rejected).
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import zlib
+from pathlib import Path
+from typing import Iterator
+
+__all__ = ["Journal", "ACCEPTED", "REJECTED"]
+
+_REC = struct.Struct("<IQBI")
+ACCEPTED, REJECTED = 0, 1
+
+
+class Journal:
+    def __init__(self, folder: str | Path, fsync: str = "batch") -> None:
+        if fsync not in ("none", "batch", "every"):
+            raise ValueError(f"fsync must be none, batch or every, not {fsync!r}")
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.path = self.folder / "journal.bin"
+        self.fsync = fsync
+        self.last_seq = 0
+        self.records = 0
+        self.truncated_bytes = 0
+        self._scan()
+        self._f = open(self.path, "ab")
+        self._dirty = False
+
+    def _scan(self) -> None:
+        """Find the last good record; cut a torn tail so appends continue a valid file."""
+        if not self.path.exists():
+            return
+        good = 0
+        size = self.path.stat().st_size
+        for _seq, _st, _p, end in self._iter(with_end=True):
+            good = end
+        if good < size:
+            self.truncated_bytes = size - good
+            with open(self.path, "r+b") as f:
+                f.truncate(good)
+
+    def _iter(self, with_end: bool = False) -> Iterator:
+        if not self.path.exists():
+            return
+        with open(self.path, "rb") as f:
+            pos = 0
+            while True:
+                head = f.read(_REC.size)
+                if len(head) < _REC.size:
+                    return
+                n, seq, status, crc = _REC.unpack(head)
+                payload = f.read(n)
+                if len(payload) < n or zlib.crc32(payload) != crc:
+                    return
+                pos += _REC.size + n
+                if with_end:
+                    self.last_seq = max(self.last_seq, seq)
+                    self.records += 1
+                    yield seq, status, payload, pos
+                else:
+                    yield seq, status, payload
+
+    def replay(self) -> Iterator[tuple[int, int, bytes]]:
+        """(seq, status, payload) of every record in order."""
+        self.flush()
+        yield from self._iter()
+
+    def append(self, seq: int, status: int, payload: bytes) -> None:
+        if seq <= self.last_seq:
+            raise ValueError(f"seq {seq} not after the journal's last ({self.last_seq})")
+        self._f.write(_REC.pack(len(payload), seq, status, zlib.crc32(payload)) + payload)
+        self._f.flush()  # in the OS: a killed process loses nothing
+        if self.fsync == "every":
+            os.fsync(self._f.fileno())
+        self._dirty = True
+        self.last_seq = seq
+        self.records += 1
+
+    def flush(self) -> None:
+        """Batch durability point (called once per received batch of frames)."""
+        if not self._f.closed:
+            self._f.flush()
+            if self._dirty and self.fsync == "batch":
+                os.fsync(self._f.fileno())
+            self._dirty = False
+
+    def size_bytes(self) -> int:
+        return self.path.stat().st_size if self.path.exists() else 0
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self.flush()
+            self._f.close()

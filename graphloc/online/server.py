@@ -1,0 +1,577 @@
+"""The daemon: a FastAPI app (WebSocket /ws for sensor frames, HTTP for health, pose, metrics, map, page).
+
+Flow of one frame: the 24-byte prefix is checked (magic, size, seq), the frame decoded and
+validated, its time checked against the last of its kind (io.source.TimeOrderGuard, the
+batch pipeline's own rule), then it is journaled and acknowledged; only then does it go to the
+estimator process. An IMU sample is also answered at once by the server's own propagator from
+the newest keyframe state, so the IMU-rate pose never waits for a keyframe update. Every
+refusal is a reply ``{"type": "ack", "status": "rejected", "reason": ...}`` and a counter.
+
+Queues (docs/online.md): the estimator queue holds at most ``queue_max`` messages; when full
+the server stops reading the socket (TCP backpressure: the client's send window fills, nothing
+is dropped). LiDAR scans alone may be shed when ``lidar_queue_max`` scans already wait, and each
+shed scan is rejected in its ack with reason ``lidar_backlog_shed`` and counted. GNSS, IMU and
+odometry are never shed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import ipaddress
+import json
+import multiprocessing as mp
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+from fastapi import FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
+
+from ..io.errors import Rejections
+from ..io.source import TimeOrderGuard
+from .config import load_daemon_config
+from .journal import ACCEPTED, REJECTED, Journal
+from .metrics import LatencyStats, render_prometheus
+from .propagator import ImuPropagator
+from .protocol import FrameError, decode, peek
+from .state import PoseOut, TrajectoryLog
+
+__all__ = ["DaemonSettings", "Daemon", "create_app", "is_loopback", "run_server"]
+
+
+def is_loopback(host: str) -> bool:
+    if host in ("localhost",):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass
+class DaemonSettings:
+    host: str = "127.0.0.1"
+    port: int = 8765
+    token: Optional[str] = None
+    config: Optional[str] = None
+    prior: Optional[str] = None
+    map: Optional[str] = None
+    state_dir: str = "out/daemon"
+    sensors: list[str] = field(default_factory=lambda: ["lidar", "imu", "gnss"])
+
+    def check(self) -> None:
+        if not is_loopback(self.host) and not self.token:
+            raise ValueError(f"binding {self.host} (not loopback) needs a token: --token or GRAPHLOC_TOKEN")
+        if self.token is not None and len(self.token) < 16:
+            raise ValueError("token must be at least 16 characters")
+
+    def spec(self) -> dict[str, Any]:
+        return {"config": self.config, "prior": self.prior, "map": self.map, "sensors": list(self.sensors)}
+
+
+class _Client:
+    """One WebSocket peer: an outbox drained by its own sender task (acks never dropped; poses may be for slow viewers)."""
+
+    def __init__(self, ws, producer: bool) -> None:
+        self.ws = ws
+        self.producer = producer
+        self.outbox: asyncio.Queue = asyncio.Queue()
+        self.poses_dropped = 0
+
+
+class Daemon:
+    """State shared by the routes: journal, order guard, propagator, latency, counters, worker process."""
+
+    def __init__(self, settings: DaemonSettings) -> None:
+        settings.check()
+        self.settings = settings
+        self.cfg, self.online = load_daemon_config(settings.config)
+        self.state_dir = Path(settings.state_dir)
+        self.journal = Journal(self.state_dir, self.online.fsync)
+        self.rejections = Rejections()  # server-side: frame errors, ordering, shedding
+        self.guard_rej = Rejections()
+        self.guard = TimeOrderGuard(self.guard_rej, 0.0)
+        self.propagator = ImuPropagator(self.cfg.sensors.imu) if "imu" in settings.sensors else None
+        self.latency = LatencyStats(self.online.latency_window)
+        self.trajectory = TrajectoryLog(self.online.trajectory_keep)
+        self.accepted: dict[str, int] = {}
+        self.last_pose: Optional[PoseOut] = None
+        self.worker_status: dict[str, Any] = {}
+        self.worker_rejected: dict[str, dict[str, int]] = {}
+        self.worker_errors: list[str] = []
+        self.clients: set[_Client] = set()
+        self.pending: dict[int, tuple[float, str]] = {}  # seq -> (receipt time, kind), awaiting the estimator
+        self.in_flight = 0
+        self.lidar_in_flight = 0
+        self.replay_left = 0
+        self.state = "starting"
+        self.started = time.time()
+        self.ready = asyncio.Event()
+        self.space = asyncio.Event()
+        self.space.set()
+        self.prior_rings: list[list[list[float]]] = []
+        self.datum: Optional[dict] = None
+        self._proc = None
+        self._in_q = self._out_q = None
+        self._loop: Optional[asyncio.AbstractEventLoop] = None
+        self._reader: Optional[threading.Thread] = None
+        self._tasks: list[asyncio.Task] = []
+        self._load_map_layers()
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def _load_map_layers(self) -> None:
+        if self.settings.prior:
+            from priors import load_prior
+
+            pr = load_prior(self.settings.prior)
+            self.datum = pr.datum.to_dict()
+            self.prior_rings = [np.round(r, 2).tolist() for r in pr.outline_rings()]
+        elif self.settings.map:
+            from .estimator import load_saved_map
+
+            sm = load_saved_map(self.settings.map)
+            self.datum = sm.datum.to_dict() if sm.datum is not None else None
+
+    async def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._spawn_worker()
+        self._tasks.append(asyncio.create_task(self._fsync_loop()))
+        self._tasks.append(asyncio.create_task(self._watch_worker()))
+
+    def _spawn_worker(self) -> None:
+        from .worker import worker_main
+
+        ctx = mp.get_context("spawn")
+        self._in_q, self._out_q = ctx.Queue(), ctx.Queue()
+        self._proc = ctx.Process(target=worker_main, args=(self._in_q, self._out_q, self.settings.spec()),
+                                 name="graphloc-estimator", daemon=True)
+        self._proc.start()
+        self._reader = threading.Thread(target=self._read_results, args=(self._out_q,), daemon=True)
+        self._reader.start()
+        self.in_flight = self.lidar_in_flight = 0
+        self.pending.clear()
+        self._replay_journal()
+
+    def _replay_journal(self) -> None:
+        """Feed every journaled message to the (new) estimator: the state after kill -9 is rebuilt from it."""
+        n = 0
+        self.accepted.clear()
+        self.guard = TimeOrderGuard(self.guard_rej, 0.0)
+        self.guard_rej.counts.clear()
+        self.rejections = Rejections()
+        for seq, status, payload in self.journal.replay():
+            if status == REJECTED:
+                self.rejections.add(payload.decode(errors="replace").split(":")[0], f"seq {seq} (journal)")
+                continue
+            try:
+                fr = decode(payload, max_points=self.online.max_points)
+            except FrameError:
+                self.rejections.add("journal_record_unreadable", f"seq {seq}")
+                continue
+            list(self.guard.feed(fr.msg))
+            self.accepted[fr.kind] = self.accepted.get(fr.kind, 0) + 1
+            if fr.kind == "imu" and self.propagator is not None:
+                self.propagator.add(fr.msg)
+            self._in_q.put(("msg", seq, payload, True))
+            n += 1
+        self.replay_left = n
+        self.in_flight = n
+        self.state = "recovering" if n else "starting"
+
+    async def stop(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        if self._proc is not None and self._proc.is_alive():
+            self._in_q.put(("stop",))
+            self._proc.join(timeout=5)
+            if self._proc.is_alive():
+                self._proc.terminate()
+        self.journal.close()
+
+    async def _fsync_loop(self) -> None:
+        while True:
+            await asyncio.sleep(0.2)
+            self.journal.flush()
+
+    async def _watch_worker(self) -> None:
+        """A dead estimator process (a crash in compiled code) is restarted from the journal."""
+        while True:
+            await asyncio.sleep(0.5)
+            if self._proc is not None and not self._proc.is_alive() and self.state != "failed":
+                if any("could not start" in e for e in self.worker_errors):
+                    self.state = "failed"
+                    continue
+                self.rejections.add("estimator_process_restarted", f"exit code {self._proc.exitcode}")
+                self._spawn_worker()
+
+    # -- results from the estimator process (reader thread -> loop thread) -------------------
+
+    def _read_results(self, q) -> None:
+        while True:
+            try:
+                item = q.get()
+            except (EOFError, OSError):
+                return
+            if self._loop is None or self._loop.is_closed():
+                return
+            self._loop.call_soon_threadsafe(self._on_result, item)
+
+    def _on_result(self, item: tuple) -> None:
+        op = item[0]
+        if op == "done":
+            _, seq, poses, replay = item
+            self.in_flight = max(0, self.in_flight - 1)
+            rec = self.pending.pop(seq, None)
+            if rec is not None and rec[1] == "lidar":
+                self.lidar_in_flight = max(0, self.lidar_in_flight - 1)
+            for d in poses:
+                p = PoseOut.from_json(d)
+                if p.source == "imu":
+                    continue
+                if self.propagator is not None:
+                    self.propagator.reset(p)
+                if p.source == "keyframe":
+                    self.trajectory.add(p)
+                self.last_pose = p
+                if not replay:
+                    self._publish(d, rec)
+            if replay:
+                self.replay_left -= 1
+                if self.replay_left <= 0 and self.state == "recovering":
+                    self.state = "ok"
+            if self.in_flight < self.online.queue_max:
+                self.space.set()
+        elif op == "ready":
+            self.worker_status = item[1]
+            if self.state == "starting":
+                self.state = "ok"
+            self.ready.set()
+        elif op == "stats":
+            self.worker_status, self.worker_rejected = item[1], item[2]
+        elif op == "error":
+            self.worker_errors = (self.worker_errors + [item[1]])[-20:]
+
+    def _publish(self, pose: dict, rec: Optional[tuple[float, str]]) -> None:
+        text = json.dumps(pose, separators=(",", ":"))
+        for c in list(self.clients):
+            if not c.producer and c.outbox.qsize() > 200:
+                c.poses_dropped += 1  # a slow viewer loses poses (outputs), never a measurement
+                continue
+            c.outbox.put_nowait((text, rec))
+
+    # -- frames ------------------------------------------------------------------------------
+
+    def _reply(self, client: _Client, obj: dict) -> None:
+        client.outbox.put_nowait((json.dumps(obj, separators=(",", ":")), None))
+
+    def _reject(self, client: _Client, seq: Optional[int], reason: str, detail: str = "", journal: bool = True) -> None:
+        self.rejections.add(reason, f"seq {seq}: {detail}" if detail else f"seq {seq}")
+        if journal and seq is not None and seq == self.journal.last_seq + 1:
+            self.journal.append(seq, REJECTED, f"{reason}: {detail}".encode())
+        self._reply(client, {"type": "ack", "seq": seq, "status": "rejected", "reason": reason, "detail": detail})
+
+    async def on_frame(self, client: _Client, buf: bytes) -> None:
+        t_recv = time.perf_counter()
+        try:
+            code, seq, t = peek(buf)
+        except FrameError as exc:
+            self._reject(client, exc.seq, exc.reason, exc.detail, journal=False)
+            return
+        if seq <= self.journal.last_seq:
+            self._reply(client, {"type": "ack", "seq": seq, "status": "duplicate"})
+            return
+        if seq != self.journal.last_seq + 1:
+            self._reject(client, seq, "seq_gap", f"expected {self.journal.last_seq + 1}", journal=False)
+            return
+        if len(buf) > self.online.max_message_bytes:
+            self._reject(client, seq, "too_large", f"{len(buf)} bytes > {self.online.max_message_bytes}")
+            return
+        try:
+            fr = decode(buf, max_points=self.online.max_points)
+        except FrameError as exc:
+            self._reject(client, seq, exc.reason, exc.detail)
+            return
+        before = dict(self.guard_rej.counts)
+        if not list(self.guard.feed(fr.msg)):
+            reason = next((k for k, v in self.guard_rej.counts.items() if v != before.get(k, 0)), "out_of_order")
+            self._reject(client, seq, reason, f"{fr.kind} t={t:.6f}")
+            return
+        if fr.kind == "lidar" and self.lidar_in_flight >= self.online.lidar_queue_max:
+            self._reject(client, seq, "lidar_backlog_shed", f"{self.lidar_in_flight} scans waiting")
+            return
+        self.journal.append(seq, ACCEPTED, buf)
+        self.accepted[fr.kind] = self.accepted.get(fr.kind, 0) + 1
+        self._reply(client, {"type": "ack", "seq": seq, "status": "ok"})
+        self.pending[seq] = (t_recv, fr.kind)
+        if fr.kind == "lidar":
+            self.lidar_in_flight += 1
+        self.in_flight += 1
+        self._in_q.put(("msg", seq, buf, False))
+        if fr.kind == "imu" and self.propagator is not None:
+            p = self.propagator.add(fr.msg)
+            if p is not None:
+                p.seq = seq
+                self.last_pose = p
+                self._publish(p.to_json(), (t_recv, "imu"))
+        if self.in_flight >= self.online.queue_max + max(0, self.replay_left):
+            self.space.clear()
+
+    def relocalize(self, pose: Optional[list] = None, sigmas: Optional[list] = None) -> None:
+        self._in_q.put(("relocalize", pose, sigmas))
+
+    # -- views -------------------------------------------------------------------------------
+
+    def health(self) -> dict[str, Any]:
+        alive = self._proc is not None and self._proc.is_alive()
+        return {"status": self.state if alive or self.state == "failed" else "estimator_down",
+                "estimator_alive": alive, "last_seq": self.journal.last_seq, "journal_records": self.journal.records,
+                "recovering_left": max(0, self.replay_left), "uptime_s": round(time.time() - self.started, 3),
+                "estimator": self.worker_status, "errors": self.worker_errors[-3:]}
+
+    def all_rejections(self) -> dict[str, dict[str, int]]:
+        out = {"server": dict(self.rejections.counts)}
+        for src, d in self.worker_rejected.items():
+            if d:
+                out[src] = dict(d)
+        return out
+
+    def rss_bytes(self) -> dict[str, float]:
+        import psutil
+
+        out = {"server": float(psutil.Process(os.getpid()).memory_info().rss)}
+        if self._proc is not None and self._proc.is_alive():
+            try:
+                out["estimator"] = float(psutil.Process(self._proc.pid).memory_info().rss)
+            except psutil.Error:
+                pass
+        return out
+
+    def metrics_text(self) -> str:
+        rej_rows = [({"source": s, "reason": r}, float(n)) for s, d in self.all_rejections().items() for r, n in d.items()]
+        gauges = {
+            "graphloc_queue_depth": ("Messages waiting, by queue.", [
+                ({"queue": "estimator"}, float(self.in_flight)), ({"queue": "lidar"}, float(self.lidar_in_flight)),
+                ({"queue": "recovery"}, float(max(0, self.replay_left))),
+                *[({"queue": "client_outbox", "client": str(i)}, float(c.outbox.qsize())) for i, c in enumerate(self.clients)]]),
+            "graphloc_resident_memory_bytes": ("Resident set size by process.",
+                                                [({"process": k}, v) for k, v in self.rss_bytes().items()]),
+            "graphloc_keyframes": ("Keyframes made by the estimator.", [({}, float(self.worker_status.get("keyframes", 0)))]),
+            "graphloc_aligned": ("1 once the world frame is fixed.", [({}, float(bool(self.worker_status.get("aligned"))))]),
+        }
+        counters = {
+            "graphloc_messages_accepted_total": ("Messages journaled and acknowledged, by kind.",
+                                                 [({"kind": k}, float(n)) for k, n in sorted(self.accepted.items())]),
+            "graphloc_rejections_total": ("Rejected messages and measurements, by source and reason.", rej_rows),
+            "graphloc_journal_records_total": ("Records in the write-ahead journal.", [({}, float(self.journal.records))]),
+        }
+        return render_prometheus(self.latency, gauges, counters)
+
+    def map_json(self, step: int = 1) -> dict[str, Any]:
+        a = self.trajectory.array()[:: max(1, step)]
+        lp = self.last_pose.to_json() if self.last_pose is not None else None
+        return {"datum": self.datum, "buildings": self.prior_rings, "trajectory": a[:, :4].round(3).tolist(),
+                "trajectory_columns": ["t", "x", "y", "z"], "pose": lp, "rejected": self.all_rejections(),
+                "health": self.health()}
+
+    def live_json(self, since: int = 0) -> dict[str, Any]:
+        a = self.trajectory.array()
+        since = max(0, min(int(since), len(a)))
+        return {"n": len(a), "since": since, "points": a[since:, 1:3].round(3).tolist(),
+                "pose": self.last_pose.to_json() if self.last_pose is not None else None,
+                "rejected": self.all_rejections(), "status": self.state,
+                "frame": self.worker_status.get("frame"), "keyframes": self.worker_status.get("keyframes", 0),
+                "latency_ms": {k: {str(q): round(v * 1e3, 3) for q, v in self.latency.quantiles(k).items()}
+                               for k in sorted(self.latency.samples)}}
+
+    def export_map(self) -> Path:
+        """Write the causal trajectory + datum as a folder ``--map`` (localization mode) can load."""
+        from ..geo import Datum
+        from ..io.trajectory_files import write_trajectory
+
+        out = self.state_dir / "map_export"
+        out.mkdir(parents=True, exist_ok=True)
+        datum = Datum(self.datum["lat"], self.datum["lon"], self.datum.get("h", 0.0)) if self.datum else None
+        traj = self.trajectory.trajectory(datum)
+        if len(traj) < 2:
+            raise ValueError(f"only {len(traj)} keyframe poses published: nothing to export yet")
+        write_trajectory(traj, out / "trajectory.tum")
+        (out / "summary.json").write_text(json.dumps({"datum": self.datum, "n_keyframes": len(traj),
+                                                      "source": "graphloc serve /map/export"}, indent=2))
+        return out
+
+
+def create_app(settings: DaemonSettings):
+    """The FastAPI app for one daemon (the Daemon object is ``app.state.daemon``)."""
+    from contextlib import asynccontextmanager
+
+    daemon = Daemon(settings)
+
+    @asynccontextmanager
+    async def lifespan(app):
+        await daemon.start()
+        yield
+        await daemon.stop()
+
+    app = FastAPI(title="graphloc daemon", lifespan=lifespan)
+    app.state.daemon = daemon
+
+    def authorised(headers, query) -> bool:
+        if not settings.token:
+            return True
+        got = query.get("token") or ""
+        auth = headers.get("authorization", "")
+        if auth.lower().startswith("bearer "):
+            got = auth[7:]
+        return hmac.compare_digest(got.encode(), settings.token.encode())
+
+    def guard(request: Request) -> None:
+        if not authorised(request.headers, request.query_params):
+            raise HTTPException(401, "missing or wrong token")
+
+    @app.get("/health")
+    def health(request: Request):
+        guard(request)
+        return daemon.health()
+
+    @app.get("/pose")
+    def pose(request: Request):
+        guard(request)
+        if daemon.last_pose is None:
+            return JSONResponse({"detail": "no pose yet", "health": daemon.health()["status"]}, status_code=503)
+        return daemon.last_pose.to_json()
+
+    @app.get("/metrics")
+    def metrics(request: Request):
+        guard(request)
+        return PlainTextResponse(daemon.metrics_text(), media_type="text/plain; version=0.0.4")
+
+    @app.get("/map")
+    def map_(request: Request, step: int = 1, format: str = "json"):
+        guard(request)
+        if format == "tum":
+            a = daemon.trajectory.array()
+            lines = [" ".join(f"{v:.9f}" if j == 0 else f"{v:.6f}" for j, v in enumerate(r)) for r in a]
+            return PlainTextResponse("\n".join(lines) + ("\n" if lines else ""))
+        if format != "json":
+            raise HTTPException(400, "format must be json or tum")
+        return daemon.map_json(step)
+
+    @app.post("/map/export")
+    def map_export(request: Request):
+        guard(request)
+        try:
+            return {"folder": str(daemon.export_map())}
+        except ValueError as exc:
+            raise HTTPException(409, str(exc)) from None
+
+    @app.get("/live")
+    def live(request: Request, since: int = 0):
+        guard(request)
+        return daemon.live_json(since)
+
+    @app.post("/relocalize")
+    async def relocalize(request: Request):
+        guard(request)
+        try:
+            body = await request.json()
+            pose = np.asarray(body["pose"], float).reshape(4, 4)
+            if not np.all(np.isfinite(pose)):
+                raise ValueError("pose not finite")
+            sig = body.get("sigmas")
+            if sig is not None and (len(sig) != 6 or min(float(s) for s in sig) <= 0):
+                raise ValueError("sigmas must be 6 positive numbers [rot x3 rad, trans x3 m]")
+        except (KeyError, ValueError, TypeError) as exc:
+            raise HTTPException(422, f"body must be {{'pose': 16 numbers (4x4 world_T_body), 'sigmas'?: 6}}: {exc}") from None
+        daemon.relocalize(pose.reshape(-1).tolist(), sig)
+        return {"status": "queued"}
+
+    @app.get("/", response_class=HTMLResponse)
+    def page(request: Request):
+        guard(request)
+        from .page import live_page_html
+
+        return live_page_html(token=request.query_params.get("token"))
+
+    @app.websocket("/ws")
+    async def ws_endpoint(ws: WebSocket):
+        if not authorised(ws.headers, ws.query_params):
+            await ws.close(code=1008, reason="missing or wrong token")
+            return
+        await ws.accept()
+        client = _Client(ws, producer=ws.query_params.get("role", "producer") == "producer")
+        daemon.clients.add(client)
+        sender = asyncio.create_task(_sender(daemon, client))
+        try:
+            await daemon.ready.wait()
+            daemon._reply(client, {"type": "welcome", "last_seq": daemon.journal.last_seq, "status": daemon.state,
+                                   "max_message_bytes": daemon.online.max_message_bytes})
+            while True:
+                msg = await ws.receive()
+                if msg["type"] == "websocket.disconnect":
+                    break
+                if msg.get("bytes") is not None:
+                    if not client.producer:
+                        daemon._reject(client, None, "not_a_producer", journal=False)
+                        continue
+                    await daemon.space.wait()
+                    await daemon.on_frame(client, msg["bytes"])
+                elif msg.get("text") is not None:
+                    await _on_text(daemon, client, msg["text"])
+        except WebSocketDisconnect:
+            pass
+        finally:
+            daemon.clients.discard(client)
+            sender.cancel()
+
+    return app
+
+
+async def _on_text(daemon: Daemon, client: _Client, text: str) -> None:
+    try:
+        obj = json.loads(text)
+        op = obj["type"]
+    except (ValueError, KeyError, TypeError):
+        daemon._reject(client, None, "bad_control_message", text[:60], journal=False)
+        return
+    if op == "hello":
+        daemon._reply(client, {"type": "welcome", "last_seq": daemon.journal.last_seq, "status": daemon.state})
+    elif op == "flush":
+        # answered once the estimator has processed everything sent so far
+        while daemon.in_flight > 0 and daemon._proc is not None and daemon._proc.is_alive():
+            await asyncio.sleep(0.01)
+        daemon._reply(client, {"type": "flushed", "last_seq": daemon.journal.last_seq})
+    else:
+        daemon._reject(client, None, "unknown_control_message", str(op)[:40], journal=False)
+
+
+async def _sender(daemon: Daemon, client: _Client) -> None:
+    from starlette.websockets import WebSocketState
+
+    try:
+        while True:
+            text, rec = await client.outbox.get()
+            if rec is not None and client.producer:
+                daemon.latency.add(rec[1], time.perf_counter() - rec[0])
+            if client.ws.client_state != WebSocketState.CONNECTED:
+                return
+            await client.ws.send_text(text)
+    except (asyncio.CancelledError, RuntimeError):
+        return
+    except Exception:  # noqa: BLE001 - a peer gone mid-send ends only its sender
+        return
+
+
+def run_server(settings: DaemonSettings, log_level: str = "warning") -> None:
+    """Serve until interrupted (uvicorn; frames over twice max_message_bytes close the connection)."""
+    import uvicorn
+
+    app = create_app(settings)
+    hard = 2 * app.state.daemon.online.max_message_bytes
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=log_level, ws_max_size=hard,
+                ws="websockets-sansio", lifespan="on")

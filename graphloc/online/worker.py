@@ -1,0 +1,109 @@
+"""The estimator process: decodes journaled frames, runs OnlineEstimator, sends poses and counters back.
+
+A process, not a thread: KISS-ICP and GTSAM hold the GIL for tens of milliseconds per
+keyframe, which would stall the server's IMU-rate answers. Input items (a multiprocessing
+queue, FIFO so the estimator sees messages in journal order):
+
+    ("msg", seq, frame_bytes, replay)   a sensor message already accepted and journaled
+    ("relocalize", pose_4x4_list, sigmas)
+    ("stop",)
+
+Output items: ("ready", status), ("done", seq, [pose dicts], replay), ("stats", status, rejected),
+("error", text). Nothing a message does can end the loop: an exception is counted and reported.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from typing import Any
+
+__all__ = ["worker_main", "build_estimator"]
+
+
+def build_estimator(spec: dict[str, Any], predict: bool = False):
+    """The estimator a daemon spec describes (config file, sensors, mode, saved map, prior)."""
+    from .config import load_daemon_config
+    from .estimator import OnlineEstimator, load_saved_map
+
+    cfg, online = load_daemon_config(spec.get("config"))
+    prior = None
+    datum = None
+    if spec.get("prior"):
+        from priors import load_prior
+
+        prior = load_prior(spec["prior"])
+        datum = prior.datum
+    saved = load_saved_map(spec["map"]) if spec.get("map") else None
+    sensors = list(spec.get("sensors") or ["lidar", "imu", "gnss"])
+    if prior is not None and spec.get("buildings", True):
+        import importlib.util
+
+        if importlib.util.find_spec("graphloc.frontend.buildings") is not None and "buildings" not in sensors:
+            sensors.append("buildings")
+    mode = "localization" if saved is not None else "mapping"
+    return OnlineEstimator(cfg, sensors, datum=datum, online=online, mode=mode, saved_map=saved, predict=predict,
+                           prior=prior)
+
+
+def worker_main(in_q, out_q, spec: dict[str, Any]) -> None:
+    import numpy as np
+
+    from .protocol import FrameError, decode
+
+    try:
+        est = build_estimator(spec)
+    except Exception as exc:  # a bad config reaches the server as a message, then the process ends
+        out_q.put(("error", f"estimator could not start: {type(exc).__name__}: {exc}"))
+        return
+    errors: dict[str, int] = {}
+    out_q.put(("ready", est.status()))
+    last_stats = 0.0
+    max_points = est.online.max_points
+    import os
+    import queue
+
+    parent = os.getppid()
+    while True:
+        try:
+            item = in_q.get(timeout=1.0)
+        except queue.Empty:
+            if os.getppid() != parent:  # the server was killed (kill -9): an orphan must not linger
+                return
+            continue
+        op = item[0]
+        if op == "stop":
+            break
+        if op == "msg":
+            _, seq, buf, replay = item
+            poses: list[dict] = []
+            try:
+                msg = decode(buf, max_points=max_points).msg
+                for p in est.push(msg):
+                    p.seq = seq
+                    poses.append(p.to_json())
+            except FrameError as exc:  # cannot happen for journaled frames; counted if it does
+                errors[f"decode:{exc.reason}"] = errors.get(f"decode:{exc.reason}", 0) + 1
+            except Exception as exc:  # noqa: BLE001 - the daemon must survive any one message
+                key = f"estimator_exception:{type(exc).__name__}"
+                errors[key] = errors.get(key, 0) + 1
+                if errors[key] <= 3:
+                    out_q.put(("error", f"seq {seq}: {traceback.format_exc(limit=3)}"))
+            out_q.put(("done", seq, poses, replay))
+        elif op == "relocalize":
+            try:
+                est.relocalize(np.asarray(item[1], float).reshape(4, 4), item[2] if len(item) > 2 and item[2] else
+                               (0.05, 0.05, 0.2, 2.0, 2.0, 2.0))
+            except ValueError as exc:
+                out_q.put(("error", f"relocalize: {exc}"))
+        now = time.monotonic()
+        if now - last_stats > 0.5 or in_q.empty():
+            rej = est.rejected()
+            if errors:
+                rej["worker"] = dict(errors)
+            out_q.put(("stats", est.status(), rej))
+            last_stats = now
+    rej = est.rejected()
+    if errors:
+        rej["worker"] = dict(errors)
+    out_q.put(("stats", est.status(), rej))

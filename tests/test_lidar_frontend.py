@@ -1,0 +1,67 @@
+"""LiDAR odometry frontend: KISS-ICP on real scans, and covariance from the registration geometry."""
+
+import numpy as np
+import pytest
+
+from graphloc.config import LidarConfig
+from graphloc.frontend.base import FrontendContext
+from graphloc.frontend.lidar_odometry import LidarOdometryFrontend
+from graphloc.frontend.registration_covariance import point_to_plane_information
+from graphloc.types import LidarScan
+
+
+def _pcd(path):
+    b = path.read_bytes()
+    i = b.index(b"DATA binary\n") + len(b"DATA binary\n")
+    a = np.frombuffer(b[i:], np.float32).reshape(-1, 4)[:, :3].astype(float)
+    return a[np.linalg.norm(a, axis=1) > 0.5]  # the files hold invalid returns at range 0
+
+
+def test_kiss_icp_on_the_fast_gicp_pair(shared_data):
+    d = shared_data / "lidar_scan_pair_fast_gicp"
+    ref = np.loadtxt(d / "relative.txt")
+    fe = LidarOdometryFrontend(LidarConfig(deskew=False, max_range=80.0), FrontendContext())
+    fe.push(LidarScan(t=0.0, points=_pcd(d / "251370668.pcd")))
+    fe.push(LidarScan(t=1.0, points=_pcd(d / "251371071.pcd")))
+    est = fe.poses[1]
+    assert np.linalg.norm(est[:3, 3] - ref[:3, 3]) < 0.08  # the reference is itself a GICP result
+    dR = est[:3, :3].T @ ref[:3, :3]
+    assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 0.3
+    assert fe.accepted == 2
+
+
+def _corridor(n=4000, length=60.0, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-length / 2, length / 2, n)
+    side = rng.choice([-2.0, 2.0], n)
+    z = rng.uniform(0.2, 3.0, n)
+    walls = np.column_stack([x, side + rng.normal(0, 0.01, n), z])
+    floor = np.column_stack([rng.uniform(-length / 2, length / 2, n // 2), rng.uniform(-2, 2, n // 2),
+                             rng.normal(0, 0.01, n // 2)])
+    return np.vstack([walls, floor])
+
+
+def test_corridor_is_uncertain_along_its_axis():
+    pts = _corridor()
+    geo = point_to_plane_information(pts[::3], np.eye(4), pts, k=8, max_distance=2.0)
+    sig = np.sqrt(np.diag(geo.covariance()))
+    assert geo.n_used > 500
+    # tangent [rx, ry, rz, x, y, z]: x is the corridor axis
+    assert sig[3] > 8 * sig[4] and sig[3] > 8 * sig[5]
+    # close the corridor with an end wall: the axis becomes observable
+    rng = np.random.default_rng(1)
+    end = np.column_stack([np.full(800, 30.0), rng.uniform(-2, 2, 800), rng.uniform(0.2, 3, 800)])
+    box = np.vstack([pts, end])
+    sig2 = np.sqrt(np.diag(point_to_plane_information(box[::3], np.eye(4), box, k=8, max_distance=2.0).covariance()))
+    assert sig2[3] < 0.25 * sig[3]
+
+
+def test_bad_scans_are_counted_not_fatal():
+    fe = LidarOdometryFrontend(LidarConfig(deskew=False), FrontendContext())
+    pts = _corridor(2000)
+    pts[:5] = np.nan
+    fe.push(LidarScan(t=0.0, points=pts, origin="a"))
+    fe.push(LidarScan(t=0.1, points=np.zeros((3, 3)), origin="b"))
+    fe.push(LidarScan(t=0.0, points=pts[5:], origin="c"))
+    assert fe.rejections["nan_points_dropped"] == 1 and fe.rejections["empty_scan"] == 1
+    assert fe.rejections["time_not_increasing"] == 1 and fe.accepted == 1

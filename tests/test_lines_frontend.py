@@ -1,0 +1,166 @@
+"""The buildings frontend end to end on a small synthetic street: extraction, association, offset, drift."""
+
+import gtsam
+import numpy as np
+import pytest
+import shapely
+from shapely import affinity
+
+from graphloc.frontend.base import FrontendContext
+from graphloc.frontend.buildings import O, BuildingLinesFrontend
+from graphloc.frontend.buildings_config import BuildingLinesConfig
+from graphloc.geo import Datum
+from graphloc.graph.pose_graph import PoseGraph, X
+from graphloc.graph.smoother import BatchSmoother
+from graphloc.lines.evaluation import prior_from_polygons
+from graphloc.lines.export import matched_lines_geojson
+from graphloc.types import GnssFix, LidarScan
+
+DATUM = Datum(60.17, 24.94, 0.0)
+
+
+def _blocks():
+    """Two rows of buildings along a street on y = 0, with side streets between them."""
+    out = []
+    for x0 in (-20.0, 12.0, 45.0, 80.0, 112.0):
+        w = 24.0 + (x0 % 7)
+        out.append(shapely.box(x0, 7.0, x0 + w, 25.0))
+        out.append(shapely.box(x0 + 6.0, -26.0, x0 + 6.0 + w, -8.0))
+    return out
+
+
+def _scan(prior, pose: gtsam.Pose3, t: float, rng) -> LidarScan:
+    ang = np.linspace(-np.pi, np.pi, 720, endpoint=False)
+    r = prior.expected_scan(pose.x(), pose.y(), pose.rotation().yaw(), ang, 40.0)
+    ok = np.isfinite(r)
+    r = r[ok] + rng.normal(0, 0.01, ok.sum())
+    pts = np.column_stack([r * np.cos(ang[ok]), r * np.sin(ang[ok]), np.zeros(ok.sum())])
+    return LidarScan(t=t, points=pts)
+
+
+def _run(use_lines: bool, shift=(1.5, -1.0), rot_deg=0.0, mode="point_to_line", rounds=4):
+    rng = np.random.default_rng(0)
+    blocks = _blocks()
+    true_prior = prior_from_polygons(blocks, DATUM)
+    pub = [affinity.translate(affinity.rotate(b, rot_deg, origin=(50, 0)), *shift) for b in blocks]
+    cfg = BuildingLinesConfig()
+    cfg.factor.mode = mode
+    ctx = FrontendContext(datum=DATUM, extras={"prior": prior_from_polygons(pub, DATUM)})
+    fe = BuildingLinesFrontend(cfg, ctx)
+    pg = PoseGraph()
+    n = 60
+    truth = [gtsam.Pose3(gtsam.Rot3.Yaw(0.02 * np.sin(k / 9)), gtsam.Point3(-10 + 2.0 * k, 0.5 * np.sin(k / 7), 0)) for k in range(n)]
+    est = truth[0]
+    odo = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 5e-3, 0.08, 0.05, 1e-3]))
+    for k in range(n):
+        if k:
+            d = truth[k - 1].between(truth[k])
+            # biased odometry: 3 % scale and a slow yaw drift, so dead reckoning wanders off
+            d = gtsam.Pose3(d.rotation().compose(gtsam.Rot3.Yaw(0.006)), d.translation() * 1.03)
+            est = est.compose(d)
+            pg.add_keyframe(float(k), est)
+            pg.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), d, odo), "lidar")
+        else:
+            pg.add_keyframe(0.0, est)
+        fe.push(_scan(true_prior, truth[k], float(k), rng))
+        fe.on_keyframe(pg, k)
+        if k < 12 or k >= n - 2:  # "GNSS" before and after an outage
+            pg.add(gtsam.GPSFactor(X(k), truth[k].translation() + rng.normal(0, 0.3, 3),
+                                   gtsam.noiseModel.Isotropic.Sigma(3, 0.3)), "gnss")
+    pg.add(gtsam.PriorFactorPose3(X(0), truth[0], gtsam.noiseModel.Diagonal.Sigmas(
+        np.array([1e-3, 1e-3, 1.0, 10.0, 10.0, 1e-3]))), "prior")
+    sm = BatchSmoother(50, 1e-8)
+    res = sm.optimise(pg)
+    changed = []
+    if use_lines:
+        for _ in range(rounds):
+            c = fe.after_optimise(pg, res.values, None)
+            changed.append(c)
+            if not c:
+                break
+            res = sm.optimise(pg, res.values)
+    err = np.array([np.linalg.norm(res.values.atPose3(X(k)).translation()[:2] - truth[k].translation()[:2]) for k in range(n)])
+    return fe, pg, res.values, err, changed
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return {"base": _run(False), "lines": _run(True)}
+
+
+def test_segments_are_extracted_for_every_keyframe(runs):
+    fe = runs["lines"][0]
+    s = fe.summary()
+    assert s["keyframes_with_scan"] == 60 and s["accepted"] == 60
+    assert s["segments"]["kept"] >= 60 * 3  # at least three facades seen from every pose
+    assert s["matches"]["accepted"] >= 60 * 2
+
+
+def test_building_lines_hold_the_outage(runs):
+    err0 = runs["base"][3][12:58]
+    err1 = runs["lines"][3][12:58]
+    rms0, rms1 = np.sqrt(np.mean(err0 ** 2)), np.sqrt(np.mean(err1 ** 2))
+    assert rms0 > 1.0  # dead reckoning drifts over the outage
+    assert rms1 < 0.3 and rms1 < rms0 / 4
+    assert runs["lines"][4][0] is True and runs["lines"][4][-1] is False  # re-association settled
+
+
+def test_map_offset_is_recovered_not_absorbed_by_the_trajectory(runs):
+    fe, pg, values = runs["lines"][:3]
+    off = fe.offsets(values, pg)
+    assert len(off) == 1
+    np.testing.assert_allclose(off[0]["offset_m"], [1.5, -1.0], atol=0.25)
+    cov = np.asarray(off[0]["covariance_xy_theta"])
+    assert cov.shape == (3, 3) and 0 < cov[0, 0] < 0.05
+    assert values.exists(O(0))
+
+
+def test_rotated_map_offset_and_rotation_recovered():
+    fe, pg, values, err, _ = _run(True, shift=(2.0, 0.0), rot_deg=1.0)
+    off = fe.offsets(values, pg)[0]
+    c = np.array(off["centre_enu"])
+    # published - true at the area centre for a 1 deg rotation about (50, 0) then the shift
+    R = np.array([[np.cos(np.radians(1.0)), -np.sin(np.radians(1.0))], [np.sin(np.radians(1.0)), np.cos(np.radians(1.0))]])
+    expect = R @ (c - [50, 0]) + [50, 0] + [2.0, 0.0] - c
+    np.testing.assert_allclose(off["offset_m"], expect, atol=0.2)
+    assert off["rotation_deg"] == pytest.approx(1.0, abs=0.25)
+    assert np.sqrt(np.mean(err[12:58] ** 2)) < 0.35
+
+
+def test_pose_correction_mode_runs_and_helps():
+    # RIT's way on an exact map (it has no offset variable to absorb a shifted one)
+    _, pg, _, err, _ = _run(True, shift=(0.0, 0.0), mode="pose_correction")
+    assert "buildings" in pg.count_by_tag()
+    assert np.sqrt(np.mean(err[12:58] ** 2)) < 0.5
+
+
+def test_association_on_keyframe_when_the_world_is_anchored():
+    blocks = _blocks()
+    prior = prior_from_polygons(blocks, DATUM)
+    ctx = FrontendContext(datum=DATUM, extras={"prior": prior, "world_anchored": True})
+    fe = BuildingLinesFrontend(BuildingLinesConfig(), ctx)
+    pg = PoseGraph()
+    pose = gtsam.Pose3(gtsam.Rot3(), gtsam.Point3(30.0, 0.0, 0.0))
+    pg.add_keyframe(5.0, pose)
+    fe.push(_scan(prior, pose, 5.0, np.random.default_rng(1)))
+    fe.on_keyframe(pg, 0)
+    assert pg.count_by_tag().get("buildings") == 1 and pg.count_by_tag().get("buildings_offset") == 1
+    gj = matched_lines_geojson(fe, pg.values, DATUM)
+    kinds = [f["properties"]["kind"] for f in gj["features"]]
+    assert kinds.count("scan_segment") == kinds.count("map_edge") == len(fe.keyframes[0].matches) >= 3
+    lon, lat = gj["features"][0]["geometry"]["coordinates"][0]
+    assert abs(lat - 60.17) < 0.01 and abs(lon - 24.94) < 0.01
+    # a scan at another time than the keyframe is not used; a non-lidar message is counted
+    fe.push(LidarScan(t=6.0, points=np.ones((5, 3))))
+    pg.add_keyframe(7.0, pose)
+    fe.on_keyframe(pg, 1)
+    assert 1 not in fe.keyframes
+    fe.push(GnssFix(t=7.0, lat=60.0, lon=24.0, alt=0.0))
+    assert fe.rejections["not a LidarScan"] == 1
+
+
+def test_prior_datum_must_be_the_world_datum():
+    prior = prior_from_polygons(_blocks(), DATUM)
+    fe = BuildingLinesFrontend(BuildingLinesConfig(), FrontendContext(datum=Datum(60.0, 24.0, 0.0), extras={"prior": prior}))
+    with pytest.raises(ValueError, match="not the world datum"):
+        _ = fe.prior

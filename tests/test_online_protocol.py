@@ -1,0 +1,102 @@
+"""Wire frames round-trip every message type; every malformed frame is a FrameError with a reason; the journal heals a torn tail."""
+
+import json
+import struct
+
+import numpy as np
+import pytest
+
+from graphloc.online.journal import ACCEPTED, REJECTED, Journal
+from graphloc.online.metrics import LatencyStats, render_prometheus
+from graphloc.online.protocol import PREFIX, FrameError, decode, encode
+from graphloc.types import GnssFix, GnssStatus, ImuSample, LidarScan, LocalPositionFix, WheelOdometry
+
+
+def test_round_trip_every_kind():
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(500, 3))
+    msgs = [
+        LidarScan(t=10.0, points=pts, point_times=10.0 + np.linspace(0, 0.1, 500), intensity=rng.uniform(0, 255, 500).astype(np.float32),
+                  ring=np.arange(500, dtype=np.uint16) % 16, frame_id="lidar", origin="x#1"),
+        ImuSample(t=10.01, accel=np.array([0.1, 0.2, 9.8]), gyro=np.array([0.0, 0.01, -0.02]), orientation_xyzw=np.array([0, 0, 0, 1.0])),
+        GnssFix(t=10.2, lat=48.1, lon=11.5, alt=520.0, status=GnssStatus.RTK_FIXED, covariance_enu=np.diag([1.0, 2.0, 3.0]), num_satellites=9),
+        WheelOdometry(t=10.3, twist=np.array([1.0, 0, 0, 0, 0, 0.1]), pose=np.eye(4)),
+        LocalPositionFix(t=10.4, position=np.array([1.0, 2.0, 3.0]), covariance=np.eye(3)),
+    ]
+    for seq, m in enumerate(msgs, 1):
+        fr = decode(encode(m, seq))
+        assert fr.seq == seq and fr.t == m.t and type(fr.msg) is type(m)
+        for name in ("points", "point_times", "ring", "accel", "gyro", "covariance_enu", "twist", "pose", "position"):
+            if hasattr(m, name) and getattr(m, name) is not None:
+                np.testing.assert_array_equal(getattr(fr.msg, name), getattr(m, name))
+    g = decode(encode(msgs[2], 3)).msg
+    assert g.status is GnssStatus.RTK_FIXED and g.num_satellites == 9 and g.lat == 48.1
+    assert decode(encode(msgs[0], 1)).msg.intensity.dtype == np.float32
+
+
+def _frame(m=None, seq=1):
+    return encode(m or ImuSample(t=1.0, accel=np.zeros(3), gyro=np.zeros(3)), seq)
+
+
+def _with_header(header: dict, arrays: bytes = b"", code: int = 2) -> bytes:
+    h = json.dumps(header).encode()
+    return PREFIX.pack(b"GLC1", code, 0, len(h), 7, 1.0) + h + arrays
+
+
+@pytest.mark.parametrize("buf,reason", [
+    (b"GLC1", "truncated_frame"),
+    (b"XXXX" + _frame()[4:], "bad_magic"),
+    (_frame()[:4] + b"\x09" + _frame()[5:], "unknown_type"),
+    (_frame()[:-8], "truncated_frame"),
+    (_frame() + b"\x00", "trailing_bytes"),
+    (_with_header({"fields": {"colour": 1}, "arrays": []}), "unknown_field"),
+    (_with_header({"fields": {}, "arrays": [["accel", "f8", [2]]]}, b"\x00" * 16), "bad_shape"),
+    (_with_header({"fields": {}, "arrays": [["accel", "c16", [3]]]}, b"\x00" * 48), "bad_array"),
+    (b"GLC1\x02\x00\x05\x00" + struct.pack("<Qd", 3, 1.0) + b"{nope", "bad_header"),
+    (PREFIX.pack(b"GLC1", 2, 0, 2, 4, float("nan")) + b"{}", "time_not_finite"),
+    (_with_header({"fields": {"status": 42, "lat": 1.0, "lon": 2.0}, "arrays": []}, code=3), "bad_field"),
+])
+def test_malformed_frames_name_their_reason(buf, reason):
+    with pytest.raises(FrameError) as e:
+        decode(buf)
+    assert e.value.reason == reason
+
+
+def test_point_limit_and_per_point_lengths():
+    scan = LidarScan(t=1.0, points=np.zeros((100, 3)))
+    with pytest.raises(FrameError, match="too_many_points"):
+        decode(encode(scan, 1), max_points=99)
+    bad = LidarScan(t=1.0, points=np.zeros((100, 3)), point_times=np.zeros(99))
+    with pytest.raises(FrameError, match="bad_shape"):
+        decode(encode(bad, 1))
+
+
+def test_journal_resumes_and_cuts_a_torn_tail(tmp_path):
+    j = Journal(tmp_path, fsync="every")
+    for s in range(1, 6):
+        j.append(s, ACCEPTED, _frame(seq=s))
+    j.append(6, REJECTED, b"time_backwards: imu")
+    with pytest.raises(ValueError):
+        j.append(6, ACCEPTED, b"again")
+    j.close()
+    with open(tmp_path / "journal.bin", "ab") as f:  # a crash in the middle of a record
+        f.write(b"\x10\x00\x00\x00\x07\x00")
+    j2 = Journal(tmp_path)
+    assert j2.last_seq == 6 and j2.records == 6 and j2.truncated_bytes == 6
+    recs = list(j2.replay())
+    assert [r[0] for r in recs] == [1, 2, 3, 4, 5, 6] and recs[-1][1] == REJECTED
+    assert decode(recs[2][2]).seq == 3
+    j2.append(7, ACCEPTED, _frame(seq=7))
+    assert [r[0] for r in Journal(tmp_path).replay()][-1] == 7
+
+
+def test_prometheus_text_has_quantiles_and_counters():
+    lat = LatencyStats(window=100)
+    for v in range(1, 101):
+        lat.add("imu", v / 1000.0)
+    txt = render_prometheus(lat, {"graphloc_queue_depth": ("q", [({"queue": "estimator"}, 3.0)])},
+                            {"graphloc_rejections_total": ("r", [({"source": "server", "reason": "seq_gap"}, 2.0)])})
+    assert 'graphloc_pose_latency_seconds{kind="imu",quantile="0.5"} 0.0505' in txt
+    assert 'graphloc_pose_latency_seconds{kind="imu",quantile="0.99"} 0.09901' in txt
+    assert 'graphloc_pose_latency_seconds_count{kind="imu"} 100' in txt
+    assert 'graphloc_queue_depth{queue="estimator"} 3' in txt and "# TYPE graphloc_rejections_total counter" in txt
