@@ -26,7 +26,7 @@ from graphloc.graph.pose_graph import PoseGraph, X
 from graphloc.landmarks.victoria_park import read_victoria_park
 
 
-ODOM_COV_SCALE = 25.0  # the file's odometry sigmas (1 cm, 0.1 deg per step) are optimistic for a car on grass
+ODOM_COV_SCALE = 1.0  # the file's own odometry covariances (scaling them up did not help: x25 diverged)
 
 
 def vp_config(method: str) -> LandmarkConfig:

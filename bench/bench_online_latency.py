@@ -81,6 +81,9 @@ def main() -> None:
     ap.add_argument("--columns", type=int, default=1800)
     ap.add_argument("--rate", type=float, default=1.0)
     ap.add_argument("--husky-rate", type=float, default=4.0)
+    ap.add_argument("--lidar-queue-max", type=int, default=1000,
+                    help="scans waiting before new ones are shed (3: keep real time on a slow machine)")
+    ap.add_argument("--skip-husky", action="store_true")
     ap.add_argument("--out", type=Path, default=REPO / "out" / "bench_online")
     a = ap.parse_args()
     out = a.out
@@ -91,8 +94,7 @@ def main() -> None:
         t = time.perf_counter()
         simulated_drive(sim_dir, a.length, a.columns)
         print(f"simulated {a.length:.0f} m in {time.perf_counter() - t:.0f} s", flush=True)
-    else:
-        (sim_dir / "daemon.yaml").write_text(SIM_YAML)
+    (sim_dir / "daemon.yaml").write_text(SIM_YAML.replace("lidar_queue_max: 1000", f"lidar_queue_max: {a.lidar_queue_max}"))
     from priors import load_prior
 
     prior = sim_dir / "map_published.prior"
@@ -111,10 +113,13 @@ def main() -> None:
     on = run_daemon(out / "state_sim", msgs, a.rate, "--config", str(sim_dir / "daemon.yaml"), "--prior", str(prior),
                     screenshot=shot)
     tr = on["result"].keyframe_trajectory()
-    fig["online"] = {"rate": a.rate, **ate(tr, gt), "wall_s": on["wall_s"], "latency_server": on["latency_server"],
+    fig["online"] = {"rate": a.rate, "lidar_queue_max": a.lidar_queue_max, **ate(tr, gt), "wall_s": on["wall_s"], "latency_server": on["latency_server"],
                      "latency_client_round_trip": on["latency_client_round_trip"], "rejected": on["rejected"],
                      "keyframes": on["health"]["estimator"]["keyframes"], "screenshot": str(shot) if shot.exists() else None}
     print(json.dumps({"online": fig["online"]}), flush=True)
+    if a.skip_husky:
+        (out / f"bench_online_latency_{int(a.length)}m_{a.columns}_q{a.lidar_queue_max}.json").write_text(json.dumps(fig, indent=2, default=str))
+        return
     husky = open_source(REPO / "data" / "bags" / "husky_test1.bag").read_all()
     hb = OfflinePipeline(load_config(REPO / "data" / "configs" / "husky.yaml"), ["odom", "imu", "gnss"]).run(husky)
     ho = run_daemon(out / "state_husky", husky, a.husky_rate, "--config", str(REPO / "data" / "configs" / "husky.yaml"),

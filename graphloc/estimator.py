@@ -43,6 +43,8 @@ class GraphBuilder:
                 self._by_kind.setdefault(kind, []).append(fe)
         if "lidar" in self.frontends and "odom" in self.frontends:
             self.frontends["lidar"].motion_hint = self.frontends["odom"].predict  # type: ignore[attr-defined]
+        if "lidar" in self.frontends and "imu" in self.frontends:
+            self.frontends["lidar"].rotation_hint = self.frontends["imu"].gyro_rotation  # type: ignore[attr-defined]
         if "gnss" in self.frontends:
             self.frontends["gnss"].motion_hint = self._motion  # type: ignore[attr-defined]
         self.trigger = self._trigger_kind()

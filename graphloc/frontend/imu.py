@@ -127,6 +127,10 @@ class ImuFrontend(Frontend):
                 break
         return gtsam.Rot3(R)
 
+    def gyro_rotation(self, t0: float, t1: float) -> Optional[gtsam.Rot3]:
+        """body(t0)_R_body(t1) from the gyro alone, for other frontends' initial guesses."""
+        return self._gyro_rotation(t0, t1)
+
     def _use_gyro_between(self) -> bool:
         g = self.cfg.gyro_between
         if g == "auto":

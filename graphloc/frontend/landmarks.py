@@ -430,8 +430,7 @@ class LandmarkFrontend(Frontend):
         if n_prev < 1e-3:
             return odo
         scale = float(np.linalg.norm(odo.translation())) / n_prev
-        dt_ratio = 1.0
-        return gtsam.Pose3(odo.rotation(), est_prev.translation() * scale * dt_ratio)
+        return gtsam.Pose3(odo.rotation(), est_prev.translation() * scale)
 
     def _associate(self, T: gtsam.Pose3, z: np.ndarray, Rz: np.ndarray, obs: list[_Obs],
                    k_pose: Optional[int] = None) -> np.ndarray:

@@ -53,7 +53,9 @@ class LidarOdometryFrontend(Frontend):
         self.times: list[float] = []
         self.poses: list[np.ndarray] = []  # KISS-ICP world_T_lidar per registered scan
         self.keyframe_points: dict[int, np.ndarray] = {}  # keyframe index -> keypoints (sensor frame, float32)
+        # set by the driver: body motion from wheel odometry, and body rotation from the gyro
         self.motion_hint: Optional[Callable[[float, float], Optional[gtsam.Pose3]]] = None
+        self.rotation_hint: Optional[Callable[[float, float], Optional[gtsam.Rot3]]] = None
         self._last_msg: Optional[LidarScan] = None
         self._last_source: Optional[np.ndarray] = None
         self._planar: Optional[bool] = None
@@ -64,23 +66,35 @@ class LidarOdometryFrontend(Frontend):
 
     def _use_odometry_prior(self) -> bool:
         mp = self.cfg.motion_prior
-        return mp == "odometry" or (mp == "auto" and (self.motion_hint is not None))
+        return mp == "odometry" or (mp == "auto" and (self.motion_hint is not None or self.rotation_hint is not None))
 
     def _prior_delta(self, msg: LidarScan) -> Optional[np.ndarray]:
-        """Odometry motion since the last scan, in the lidar frame, for KISS-ICP's initial guess."""
+        """Motion since the last scan, in the lidar frame, for KISS-ICP's deskew and initial guess.
+
+        Translation from the wheel odometry (or the scan's own odometry pose), rotation from the gyro
+        when there is one: KISS-ICP's constant-velocity guess misses the start of a sharp turn, and
+        on a 16-beam sensor in a junction with little structure it then never catches up.
+        """
         if self._last_msg is None:
             return None
+        t0, t1 = self.times[-1], self._pose_time(msg)
+        d_body = None
         prev_odom = getattr(self._last_msg, "odom_pose", None)
         cur_odom = getattr(msg, "odom_pose", None)
         if prev_odom is not None and cur_odom is not None:
             d_body = np.linalg.inv(prev_odom) @ cur_odom
         elif self.motion_hint is not None:
-            d = self.motion_hint(self._last_msg.t, msg.t)
-            if d is None:
-                return None
-            d_body = d.matrix()
-        else:
+            d = self.motion_hint(t0, t1)
+            d_body = None if d is None else d.matrix()
+        R = self.rotation_hint(t0, t1) if self.rotation_hint is not None else None
+        if d_body is None and R is None:
             return None
+        if d_body is None:
+            # keep KISS-ICP's constant-velocity translation, in the body frame
+            d_body = self._T_bl @ self.odom.last_delta @ self._T_lb
+        if R is not None:
+            d_body = d_body.copy()
+            d_body[:3, :3] = R.matrix()
         return self._T_lb @ d_body @ self._T_bl
 
     def push(self, msg: Stamped) -> None:

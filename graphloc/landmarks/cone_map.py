@@ -70,8 +70,8 @@ class ConeMap:
         feats = []
         recs = self.to_records()
         if recs:
-            lat, lon, _ = datum.to_geodetic(self.xyz[:, 0], self.xyz[:, 1], self.xyz[:, 2])
-            lat, lon = np.atleast_1d(lat), np.atleast_1d(lon)
+            lla = datum.to_geodetic(self.xyz[:, 0], self.xyz[:, 1], self.xyz[:, 2])  # (n, 3) lat, lon, h
+            lat, lon = lla[:, 0], lla[:, 1]
             for r, la, lo in zip(recs, lat, lon):
                 feats.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": [float(lo), float(la)]},
                               "properties": r})

@@ -1,0 +1,117 @@
+"""Cone detection from 2D and 3D scans: clusters, gates, centroid behind the surface, ground removal."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from graphloc.frontend.landmarks_config import ConeGeometry, DetectionConfig, LandmarkConfig
+from graphloc.io.errors import Rejections
+from graphloc.landmarks.detection import detect, detect_3d, detect_planar, euclidean_clusters
+from graphloc.types import LidarScan
+
+CONE = ConeGeometry()
+
+
+def _planar_scan(cones: list[tuple[float, float]], radius: float, wall_y: float | None = None, n: int = 2000) -> LidarScan:
+    """Exact ray casting of circles (and a wall y = wall_y) from the origin."""
+    ang = -np.pi + 2 * np.pi * np.arange(n) / n
+    d = np.column_stack([np.cos(ang), np.sin(ang)])
+    r = np.full(n, np.inf)
+    for cx, cy in cones:
+        c = np.array([cx, cy])
+        b = d @ c
+        disc = b ** 2 - (c @ c - radius ** 2)
+        hit = (disc >= 0) & (b > 0)
+        r = np.where(hit, np.minimum(r, b - np.sqrt(np.where(hit, disc, 0))), r)
+    if wall_y is not None:
+        t = wall_y / np.where(np.abs(d[:, 1]) > 1e-9, d[:, 1], np.nan)
+        ok = (t > 0) & (np.abs(t * d[:, 0]) < 4)
+        r = np.where(ok, np.minimum(r, t), r)
+    ok = np.isfinite(r) & (r < 12)
+    pts = np.column_stack([r[ok] * d[ok, 0], r[ok] * d[ok, 1], np.zeros(ok.sum())])
+    return LidarScan(t=10.0, points=pts, point_times=10.0 + np.arange(n)[ok] * 1e-4, ranges=r[ok], angles=ang[ok],
+                     intensity=np.full(ok.sum(), 200.0), origin="synthetic")
+
+
+def test_euclidean_clusters_counts_blobs():
+    rng = np.random.default_rng(0)
+    pts = np.vstack([rng.normal(c, 0.03, (20, 2)) for c in ((0, 0), (1, 0), (0, 1.5))])
+    lab = euclidean_clusters(pts, 0.3)
+    assert len(np.unique(lab)) == 3
+    assert sorted(np.bincount(lab).tolist()) == [20, 20, 20]
+    assert len(euclidean_clusters(np.zeros((0, 2)), 0.3)) == 0
+
+
+def test_planar_cones_found_wall_rejected():
+    h = 0.18
+    rad = float(CONE.radius_at(h))
+    cones = [(3.0, 1.5), (4.0, -1.5), (6.0, 2.0), (2.0, -3.0)]
+    scan = _planar_scan(cones, rad, wall_y=-6.0)
+    rej = Rejections()
+    dets = detect_planar(scan, DetectionConfig(), CONE, h, rej)
+    assert len(dets) == 4
+    assert rej["too_wide"] == 1  # the wall
+    found = np.array([d.position[:2] for d in dets])
+    for c in cones:
+        err = np.min(np.linalg.norm(found - c, axis=1))
+        assert err < 0.012, err  # the centre, not the surface (which is rad = 5.5 cm in front)
+        assert np.min(np.linalg.norm(found - c, axis=1)) < 0.5 * rad
+    for d in dets:
+        assert 10.0 <= d.t <= 10.2 and d.covariance.shape == (3, 3)
+        assert np.all(np.linalg.eigvalsh(d.covariance) > 0)
+
+
+def test_planar_isolation_and_range_gates():
+    h = 0.18
+    rad = float(CONE.radius_at(h))
+    rej = Rejections()
+    # two cones 0.45 m apart: two clusters, each with the other inside its isolation radius
+    dets = detect_planar(_planar_scan([(3.0, 0.0), (3.0, 0.45)], rad), DetectionConfig(), CONE, h, rej)
+    assert len(dets) == 0 and rej["not_isolated"] == 2
+    rej = Rejections()
+    dets = detect_planar(_planar_scan([(11.0, 0.0)], rad), DetectionConfig(max_range=10.0), CONE, h, rej)
+    assert len(dets) == 0 and rej["beyond_max_range"] == 1
+
+
+def test_3d_ground_removed_cone_centred():
+    rng = np.random.default_rng(1)
+    mount_z = 1.2
+    # ground grid in the sensor frame (z = -1.2), tilted 1 %
+    g = np.stack(np.meshgrid(np.linspace(-12, 12, 120), np.linspace(-12, 12, 120)), -1).reshape(-1, 2)
+    ground = np.column_stack([g, -mount_z + 0.01 * g[:, 0] + rng.normal(0, 0.005, len(g))])
+    cone_c = np.array([6.0, -1.0])
+    zc = -mount_z + 0.01 * cone_c[0]
+    pts = []
+    for zz in np.linspace(0.05, 0.30, 6):
+        r = float(CONE.radius_at(zz))
+        phi = np.linspace(-np.pi / 2, np.pi / 2, 15) + np.arctan2(-cone_c[1], -cone_c[0])  # side facing the sensor
+        pts.append(np.column_stack([cone_c[0] + r * np.cos(phi), cone_c[1] + r * np.sin(phi), np.full(15, zc + zz)]))
+    cone = np.vstack(pts)
+    inten = np.concatenate([np.full(len(ground), 20.0), np.full(len(cone), 150.0)])
+    scan = LidarScan(t=0.0, points=np.vstack([ground, cone]), intensity=inten)
+    rej = Rejections()
+    dets = detect_3d(scan, DetectionConfig(min_height_m=0.03), CONE, rej)
+    assert len(dets) == 1
+    d = dets[0]
+    assert np.linalg.norm(d.position[:2] - cone_c) < 0.02
+    assert d.position[2] == pytest.approx(zc, abs=0.02)  # reference point: the cone's base on the ground
+    assert d.n_points == len(cone) and np.all(d.heights > 0.03)
+    assert detect(scan, DetectionConfig(min_height_m=0.03), CONE, 0.0, Rejections())[0].n_points == len(cone)
+
+
+def test_empty_scan_counted():
+    rej = Rejections()
+    assert detect(LidarScan(t=0.0, origin="x#1"), DetectionConfig(), CONE, 0.18, rej) == []
+    assert rej["empty_scan"] == 1
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="map_path"):
+        LandmarkConfig(mode="localize")
+    with pytest.raises(ValueError, match="min_range"):
+        DetectionConfig(min_range=5.0, max_range=2.0)
+    with pytest.raises(ValueError):
+        LandmarkConfig(inputs=[])
+    assert LandmarkConfig().association.method == "hybrid"
+    assert CONE.radius_at(0.0) == pytest.approx(0.0958) and CONE.radius_at(1.0) == pytest.approx(0.0182)

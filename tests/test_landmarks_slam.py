@@ -1,0 +1,166 @@
+"""Landmark SLAM end to end on a simulated lap (2D LaserScan bag), localization in the saved map,
+cone map files, and the Victoria Park reader."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from graphloc.io.errors import LogReadError
+
+REPO = Path(__file__).resolve().parents[1]
+LAYOUT = REPO / "data" / "sim" / "small_track.csv"
+
+
+@pytest.fixture(scope="module")
+def lap(tmp_path_factory):
+    from graphloc.sim.config import CameraConfig, ImuConfig, TrackSimConfig
+    from graphloc.sim.track import simulate_track
+
+    cfg = TrackSimConfig(laps=1, lidar_3d=None, camera=CameraConfig(enabled=False), imu=ImuConfig(rate_hz=50.0))
+    return simulate_track(tmp_path_factory.mktemp("lap") / "sim", LAYOUT, cfg)
+
+
+def _run(bag: Path, **landmarks):
+    from graphloc.config import GraphlocConfig
+    from graphloc.io.rosbag import RosbagSource
+    from graphloc.pipeline import OfflinePipeline
+
+    from graphloc.frontend.landmarks_config import LandmarkConfig
+
+    cfg = GraphlocConfig()
+    cfg.sensors.landmarks = LandmarkConfig.model_validate({**cfg.sensors.landmarks.model_dump(), **landmarks})
+    msgs = list(RosbagSource(bag, topics={"lidar": "/scan", "odom": "/wheel/odom"}))
+    return OfflinePipeline(cfg, ["odom", "landmarks"]).run(msgs)
+
+
+def _errors(res, out_dir: Path):
+    from graphloc.io.trajectory_files import read_trajectory
+    from graphloc.sim.cones import read_layout
+
+    ref = read_trajectory(out_dir / "ground_truth.tum").interpolate(res.trajectory.timestamps)
+    al, T, _ = res.trajectory.align_to(ref, "se3")
+    pose = np.linalg.norm((al.positions - ref.positions)[:, :2], axis=1).mean()
+    cm = res.frontends["landmarks"].cone_map(res.values)
+    w = (T[:3, :3] @ cm.xyz.T).T + T[:3, 3]
+    d, j = cKDTree(read_layout(LAYOUT).xy).query(w[:, :2])
+    return pose, d, j, cm
+
+
+def test_laserscan_read_as_planar_lidar(lap):
+    from graphloc.io.rosbag import RosbagSource
+
+    src = RosbagSource(lap.bag)
+    assert src.topics_used["lidar"] == "/scan"  # no PointCloud2 in this bag: the 2D scanner feeds lidar
+    scans = [m for m in src if m.kind == "lidar"]
+    assert len(scans) == lap.stats["topics"]["/scan"]
+    s = scans[10]
+    assert s.ranges is not None and len(s.ranges) == s.n_points and np.all(s.points[:, 2] == 0)
+    assert np.all(np.diff(s.point_times) > 0) and s.point_times[-1] - s.t < 1 / 15 + 1e-6
+    assert np.allclose(np.hypot(s.points[:, 0], s.points[:, 1]), s.ranges)
+    assert s.max_range == pytest.approx(12.0) and s.intensity is not None
+    with pytest.raises(LogReadError, match="needs sensor_msgs/msg/PointCloud2"):
+        RosbagSource(lap.bag, topics={"lidar": "/wheel/odom"})
+
+
+def test_slam_lap_then_localize(lap, tmp_path):
+    res = _run(lap.bag, map_out=str(tmp_path / "cones.csv"), datum=(49.3268, 8.5656, 100.0))
+    pose, d, j, cm = _errors(res, lap.out_dir)
+    fe = res.frontends["landmarks"]
+    s = fe.summary()
+    assert len(cm) == 77 and len(set(j[d < 0.5])) == 77  # every cone once, nothing spurious
+    assert pose < 0.045 and d.mean() < 0.035
+    assert s["landmarks"] == 77 and len(s["cone_map"]) == 77
+    assert s["latency_ms"]["updates"] == len(res.trajectory)
+    assert res.graph.count_by_tag()["landmarks"] == s["association"]["factors"]
+    # colour from the 2D intensity (stripe height): yellow cones dark, blue/orange bright
+    from graphloc.sim.cones import read_layout
+
+    tags = read_layout(LAYOUT).tags[j]
+    yellow_est = np.array([c == "yellow" for c in cm.colours])
+    assert np.mean(yellow_est == (tags == "yellow")) > 0.95
+    # the map files
+    from graphloc.landmarks.cone_map import read_cone_map
+
+    back = read_cone_map(tmp_path / "cones.csv")
+    assert len(back) == 77 and np.allclose(back.xyz, cm.xyz, atol=1e-9)
+    gj = read_cone_map(tmp_path / "cones.geojson")
+    assert np.allclose(gj.xyz, cm.xyz, atol=1e-9) and gj.datum is not None
+    doc = json.loads((tmp_path / "cones.geojson").read_text())
+    lon, lat = doc["features"][0]["geometry"]["coordinates"]
+    assert abs(lat - 49.3268) < 0.01 and abs(lon - 8.5656) < 0.01
+    # localize in that map: no landmark is added, every factor is on a map landmark
+    loc = _run(lap.bag, mode="localize", map_path=str(tmp_path / "cones.csv"))
+    lf = loc.frontends["landmarks"]
+    tags_loc = loc.graph.count_by_tag()
+    assert tags_loc["landmarks:map"] == 77 and len(lf.lms) == 77
+    assert lf.stats["tentative_started"] == 0 and lf.stats["confirmed"] == 0
+    assert lf.stats["matched"] > 1000
+    pose_loc, _, _, _ = _errors(loc, lap.out_dir)
+    assert pose_loc < 0.045
+
+
+def test_cone_map_errors(tmp_path):
+    from graphloc.landmarks.cone_map import read_cone_map
+
+    p = tmp_path / "m.csv"
+    p.write_text("id,x,y,z,cxx,cxy,cyy,czz\n1,0,0,0,0.01,0,0.01,0.01\n2,1,abc,0,0.01,0,0.01,0.01\n")
+    with pytest.raises(LogReadError, match="line 3.*field y"):
+        read_cone_map(p)
+    p.write_text("id,x,y,z,cxx,cxy,cyy,czz\n1,0,0,0,-1,0,0.01,0.01\n")
+    with pytest.raises(LogReadError, match="positive definite"):
+        read_cone_map(p)
+    p.write_text("id,x,y\n1,0,0\n")
+    with pytest.raises(LogReadError, match="header lacks"):
+        read_cone_map(p)
+    with pytest.raises(LogReadError, match="no such"):
+        read_cone_map(tmp_path / "none.csv")
+
+
+def test_victoria_park_reader_and_given_ids(tmp_path):
+    from graphloc.frontend.base import FrontendContext
+    from graphloc.frontend.landmarks import LandmarkFrontend
+    from graphloc.frontend.landmarks_config import LandmarkConfig
+    from graphloc.graph.pose_graph import PoseGraph, X
+    from graphloc.landmarks.victoria_park import read_victoria_park
+
+    vp = read_victoria_park(gtsam.findExampleDataFile("victoria_park.txt"))
+    assert len(vp.odometry) == 6968 and len(vp.obs_id) == 3640 and len(set(vp.obs_id)) == 151
+    assert vp.n_poses == 6969 and vp.pose_ids[:3].tolist() == [0, 1, 2]
+    bad = tmp_path / "vp.txt"
+    bad.write_text("ODOMETRY 0 1 0.1 0 0 1e-4 0 0 4e-6 0 4e-6\nLANDMARK 1 7 3.0 x 0.4 0 0.4\n")
+    with pytest.raises(LogReadError, match="line 2"):
+        read_victoria_park(bad)
+    bad.write_text("ODOMETRY 0 1 0.1 0 0 1e-4 0 0 4e-6 0 4e-6\nODOMETRY 3 4 0.1 0 0 1e-4 0 0 4e-6 0 4e-6\n")
+    with pytest.raises(LogReadError, match="chain"):
+        read_victoria_park(bad)
+    # the first 400 poses with the ids given: one landmark per tree seen at least confirm_after times
+    n = 400
+    cfg = LandmarkConfig(inputs=["landmark"])
+    cfg.association.method = "given"
+    fe = LandmarkFrontend(cfg, FrontendContext())
+    pg = PoseGraph()
+    dr = vp.dead_reckoning()
+    msgs = [m for m in vp.messages() if m.kind == "landmark" and m.t < n]
+    for i in range(n):
+        pg.add_keyframe(float(i), gtsam.Pose3(gtsam.Rot3.Yaw(dr[i, 2]), gtsam.Point3(dr[i, 0], dr[i, 1], 0)))
+        if i:
+            dx, dy, dth = vp.odometry[i - 1]
+            pg.add(gtsam.BetweenFactorPose3(X(i - 1), X(i), gtsam.Pose3(gtsam.Rot3.Yaw(dth), gtsam.Point3(dx, dy, 0)),
+                                            gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 2e-3, 1e-2, 1e-2, 1e-3]))),
+                   "odom")
+        fe.on_keyframe(pg, i)
+        for m in msgs:
+            if int(m.t) == i:
+                fe.push(m)
+    fe.finalize(pg)
+    seen = Counter(int(vp.obs_id[k]) for k in range(len(vp.obs_id)) if vp.obs_pose[k] < n - 1)
+    assert len(fe.lms) == sum(1 for c in seen.values() if c >= cfg.association.confirm_after)
+    w = fe.wrong_associations()
+    assert w["wrong_sightings"] == 0 and w["split_landmarks"] == 0
