@@ -205,7 +205,14 @@ def optimise_cmd(
         except Exception as exc:  # a bad prior file is a clear error, not a traceback
             _fail(f"{prior}: cannot load prior ({exc})")
     try:
+        import importlib.util
+
+        if (prior is not None and "buildings" not in use and cfg.sensors.buildings.enabled and "lidar" in use
+                and importlib.util.find_spec("graphloc.frontend.buildings") is not None):
+            use.append("buildings")
         pipe = OfflinePipeline(cfg, use, datum=datum)
+        if prior is not None:
+            pipe.ctx.extras["prior"] = pr
         with console.status(f"fusing {', '.join(use)} ..."):
             result = pipe.run(msgs)
         reference = read_trajectory(gt) if gt is not None else None

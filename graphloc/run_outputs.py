@@ -16,6 +16,27 @@ from .types import Trajectory
 __all__ = ["write_run_outputs"]
 
 
+def _write_maps(lidar, values, out: Path) -> dict[str, str]:
+    """PLY point cloud and occupancy grid from the LiDAR keyframes at their optimised poses."""
+    from .io.map_files import world_points, write_occupancy_grid, write_ply_map
+
+    poses = lidar.world_T_sensor(values)
+    planar = bool(lidar.summary().get("planar"))
+    voxel = 0.5 * float(lidar.kiss_config.mapping.voxel_size)
+    pts = world_points(lidar.keyframe_points, poses, voxel)
+    files = {"map_ply": str(write_ply_map(pts, out / "map.ply"))}
+    scans = [(poses[k][:3, 3], p.astype(np.float64) @ poses[k][:3, :3].T + poses[k][:3, 3])
+             for k, p in lidar.keyframe_points.items()]
+    res = 0.05 if planar else 0.2
+    try:
+        files["occupancy_png"] = str(write_occupancy_grid(scans, out / "occupancy.png", resolution=res,
+                                                         band=None if planar else (-1.0, 1.0)))
+        files["occupancy_yaml"] = str(out / "occupancy.yaml")
+    except ValueError as exc:  # an empty or huge grid is reported, not fatal
+        files["occupancy_error"] = str(exc)
+    return files
+
+
 def write_run_outputs(result, out: Path, extra: Optional[dict[str, Any]] = None,
                       reference: Optional[Trajectory] = None, buildings=()) -> dict[str, Any]:
     """Trajectory (TUM, KITTI, and GeoJSON when a datum exists), summary.json, report.html."""
@@ -40,6 +61,9 @@ def write_run_outputs(result, out: Path, extra: Optional[dict[str, Any]] = None,
         fixes = np.stack([f.enu for f in gnss.attached()])
         r = gnss.residuals(result.values)
         summary["gnss_residual_horizontal_rms_m"] = float(np.sqrt(np.mean(np.sum(r[:, :2] ** 2, axis=1))))
+    lidar = result.frontends.get("lidar")
+    if lidar is not None and lidar.keyframe_points:
+        files.update(_write_maps(lidar, result.values, out))
     summary["files"] = files
     res = factor_residuals(result.graph, result.values)
     summary["residual_rms_sigma"] = {k: float(np.sqrt(np.mean(v**2))) for k, v in res.items() if len(v)}

@@ -176,7 +176,10 @@ class LidarOdometryFrontend(Frontend):
         t = pg.times[i]
         if not self.times or self.times[-1] != t or self._last_source is None:
             return  # keyframe made by another sensor: this frontend has no scan exactly here
-        self.keyframe_points[i] = self._last_source.astype(np.float32)
+        dense = self._last_dense
+        if len(dense) > 5000:  # bounded memory on long drives: maps need shape, not every point
+            dense = dense[np.linspace(0, len(dense) - 1, 5000).astype(int)]
+        self.keyframe_points[i] = dense.astype(np.float32)
         self._keyframe_scan = getattr(self, "_keyframe_scan", {})
         self._keyframe_scan[i] = len(self.times) - 1
         if i == 0:
@@ -237,6 +240,10 @@ class LidarOdometryFrontend(Frontend):
             out_t.append(t)
             out_p.append(values.atPose3(X(kf)).matrix() @ rel)
         return np.asarray(out_t), np.asarray(out_p)
+
+    def world_T_sensor(self, values: gtsam.Values) -> dict[int, np.ndarray]:
+        """Optimised sensor poses of the keyframes that hold a scan."""
+        return {k: values.atPose3(X(k)).matrix() @ self._T_bl for k in self.keyframe_points}
 
     def summary(self) -> dict:
         s = super().summary()

@@ -1,0 +1,90 @@
+"""Map files from an optimised run: a PLY point cloud and an occupancy grid in ROS map_server format.
+
+Both are built from the LiDAR keyframes placed with their optimised poses, so a wrong pose shows
+up as a doubled wall, which is what a person looks for first.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+__all__ = ["world_points", "write_ply_map", "write_occupancy_grid"]
+
+
+def world_points(keyframe_points: dict[int, np.ndarray], world_T_sensor: dict[int, np.ndarray],
+                 voxel: float) -> np.ndarray:
+    """Every keyframe's points in the world, voxel-downsampled (one point per voxel)."""
+    chunks = [pts.astype(np.float64) @ world_T_sensor[k][:3, :3].T + world_T_sensor[k][:3, 3]
+              for k, pts in keyframe_points.items() if k in world_T_sensor and len(pts)]
+    if not chunks:
+        return np.zeros((0, 3))
+    from kiss_icp.voxelization import voxel_down_sample
+
+    return np.asarray(voxel_down_sample(np.vstack(chunks), float(voxel)))
+
+
+def write_ply_map(points: np.ndarray, path: Path) -> Path:
+    """Binary PLY through open3d (opens in CloudCompare, MeshLab, Open3D)."""
+    import open3d as o3d
+
+    pc = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.asarray(points, dtype=np.float32)))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not o3d.t.io.write_point_cloud(str(path), pc, write_ascii=False):
+        raise OSError(f"{path}: open3d could not write the point cloud")
+    return path
+
+
+def write_occupancy_grid(scans: Sequence[tuple[np.ndarray, np.ndarray]], path_png: Path, resolution: float = 0.1,
+                         max_rays: int = 720, margin_m: float = 5.0, band: Optional[tuple[float, float]] = None) -> Path:
+    """Occupancy grid from (sensor origin xyz, hit points Nx3) pairs in the world frame.
+
+    Cells hit are occupied; cells crossed by a ray on its way to a hit are free; the rest unknown.
+    ``band`` keeps hits whose height above the sensor lies in [lo, hi] (None: all, as for 2D scans).
+    Written as PNG (0 occupied, 254 free, 205 unknown) plus the YAML map_server reads.
+    """
+    import cv2
+    import yaml
+
+    kept = []
+    for origin, pts in scans:
+        p = np.asarray(pts, dtype=np.float64)
+        if band is not None:
+            dz = p[:, 2] - origin[2]
+            p = p[(dz >= band[0]) & (dz <= band[1])]
+        if len(p) > max_rays:
+            p = p[np.linspace(0, len(p) - 1, max_rays).astype(int)]
+        if len(p):
+            kept.append((np.asarray(origin, dtype=np.float64), p))
+    if not kept:
+        raise ValueError("no points to build an occupancy grid from")
+    allxy = np.vstack([np.vstack([o[None, :2], p[:, :2]]) for o, p in kept])
+    lo = allxy.min(axis=0) - margin_m
+    hi = allxy.max(axis=0) + margin_m
+    w, h = (np.ceil((hi - lo) / resolution).astype(int) + 1).tolist()
+    if w * h > 50_000_000:
+        raise ValueError(f"occupancy grid of {w}x{h} cells is too large; use a coarser resolution")
+    free = np.zeros((h, w), np.uint8)
+    hits = np.zeros((h, w), np.int32)
+
+    def cell(xy: np.ndarray) -> np.ndarray:
+        c = np.floor((xy - lo) / resolution).astype(int)
+        return np.column_stack([c[:, 0], h - 1 - c[:, 1]])  # image rows grow southwards
+
+    for origin, p in kept:
+        o = cell(origin[None, :2])[0]
+        cp = cell(p[:, :2])
+        for x, y in cp:
+            cv2.line(free, (int(o[0]), int(o[1])), (int(x), int(y)), 1, 1)
+        np.add.at(hits, (cp[:, 1], cp[:, 0]), 1)
+    img = np.full((h, w), 205, np.uint8)
+    img[free > 0] = 254
+    img[hits > 0] = 0
+    path_png.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path_png), img)
+    meta = {"image": path_png.name, "resolution": float(resolution), "origin": [float(lo[0]), float(lo[1]), 0.0],
+            "negate": 0, "occupied_thresh": 0.65, "free_thresh": 0.196, "mode": "trinary"}
+    path_png.with_suffix(".yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    return path_png
