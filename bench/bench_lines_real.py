@@ -66,7 +66,7 @@ def speed(sim: Path, n: int) -> None:
     import sys
 
     sys.path.insert(0, str(Path(__file__).parent))
-    from bench_lines_urban import polygons
+    from bench_lines_urban import gt_pose, polygons
 
     man = json.loads((sim / "manifest.json").read_text())
     datum = Datum.from_dict(man["datum"])
@@ -83,7 +83,7 @@ def speed(sim: Path, n: int) -> None:
         k += 1
         if k % 10:  # every tenth sweep along the drive
             continue
-        P = gt.interpolate(np.array([m.t])).poses[0]
+        P = gt_pose(gt, m.t)
         pg.add_keyframe(m.t, gtsam.Pose3(P))
         fe.push(m)
         fe.on_keyframe(pg, len(pg) - 1)

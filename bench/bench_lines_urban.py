@@ -84,6 +84,13 @@ def rebuild(res, fe, prior, rounds: int, mode: str = "point_to_line"):
     return base_values, r.values, n_round + 1
 
 
+def gt_pose(gt, t: float) -> np.ndarray:
+    """Ground truth at t (interpolating on the few samples around t: the full 200 Hz track is slow to slerp)."""
+    k = int(np.searchsorted(gt.timestamps, t))
+    sel = np.arange(max(0, k - 2), min(len(gt), k + 2))
+    return gt.subset(sel).interpolate(np.array([t])).poses[0]
+
+
 def traj(pg, values, datum):
     from graphloc.types import Trajectory
 
@@ -145,11 +152,11 @@ def gt_odometry(a) -> None:
         if m.kind != "lidar":
             continue
         n_scan += 1
-        if n_scan % 2:
+        if (n_scan - 1) % 2:  # sweeps 0, 2, 4, ...: on the 5 Hz GNSS epochs
             continue
         if m.t > gt.timestamps[-1]:
             break
-        T = gtsam.Pose3(gt.interpolate(np.array([m.t])).poses[0])
+        T = gtsam.Pose3(gt_pose(gt, m.t))
         if prev_T is None:
             est = T
         else:

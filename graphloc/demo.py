@@ -107,10 +107,64 @@ def _step_prior(out: Path, console: Console) -> dict:
     return {"prior": {"source": src.name, "file": str(prior_path), "counts": c}}
 
 
+def _step_simulated_drive(out: Path, console: Console) -> dict:
+    import shutil
+
+    from .config import load_config
+    from .eval import metrics as M
+    from .geo import Datum
+    from .io.source import open_source
+    from .io.trajectory_files import read_trajectory
+    from .pipeline import OfflinePipeline
+    from .run_outputs import write_run_outputs
+    from .sim import UrbanSimConfig, simulate_urban
+
+    sim_dir = out / "sim_urban"
+    if sim_dir.exists():
+        shutil.rmtree(sim_dir)
+    cfg = UrbanSimConfig()
+    cfg.route.length = 300.0
+    sim = simulate_urban(sim_dir, osm=DATA_DIR / "sim" / "bavaria_small.osm", config=cfg)
+    man = json.loads(sim.manifest.read_text())
+    msgs = open_source(sim.bag).read_all()
+    gcfg = load_config(DATA_DIR / "configs" / "sim_urban.yaml")
+    gt = read_trajectory(sim.ground_truth)
+    figures = {}
+    for name, sensors, align in (("odometry", ["lidar", "imu", "odom"], "se3"), ("fused", ["lidar", "imu", "odom", "gnss"], "none")):
+        res = OfflinePipeline(gcfg, sensors, datum=Datum.from_dict(man["datum"])).run(msgs)
+        write_run_outputs(res, out / f"sim_{name}", extra={"log": str(sim.bag), "sensors": sensors}, reference=gt)
+        a = M.ate(res.trajectory, gt, align=align, max_dt=0.003)
+        figures[name] = a.stats.rmse
+        figures[name + "_horizontal"] = float(np.sqrt(np.mean(np.sum((a.aligned.positions - a.reference.positions)[:, :2] ** 2, 1))))
+    g = man["stats"]["gnss"]
+    console.print(f"  simulated 300 m through {man['stats']['world']['buildings_true']} real OSM buildings "
+                  f"({man['stats']['topics'].get('/points', 0)} scans; GNSS horizontal error {g['horizontal_error_rms_m']:.1f} m RMS, "
+                  f"NLOS in {g['epochs_with_nlos']} of {g['epochs']} epochs): ATE odometry (SE3-aligned) "
+                  f"{figures['odometry']:.2f} m, fused {figures['fused']:.2f} m ({figures['fused_horizontal']:.2f} m horizontal); "
+                  f"report: {out / 'sim_fused' / 'report.html'}")
+    return {"sim_urban": {"ate_odometry_m": figures["odometry"], "ate_fused_m": figures["fused"]}}
+
+
+def _step_cone_track(out: Path, console: Console) -> dict:
+    import shutil
+
+    from .sim import TrackSimConfig, simulate_track
+
+    d = out / "sim_track"
+    if d.exists():
+        shutil.rmtree(d)
+    res = simulate_track(d, DATA_DIR / "sim" / "small_track.csv", TrackSimConfig(laps=1))
+    man = json.loads(res.manifest.read_text())
+    console.print(f"  cone track small_track.csv, 1 lap: topics {man['stats']['topics']}")
+    return {"sim_track": {"topics": man["stats"]["topics"]}}
+
+
 STEPS: list[tuple[str, Callable[[Path, Console], dict]]] = [
     ("real log: Husky bag (wheel odometry, GNSS)", _step_husky),
     ("batch fusion of the Husky bag (GTSAM, Levenberg-Marquardt)", _step_husky_fusion),
     ("OSM building prior from the bundled extract", _step_prior),
+    ("simulated urban drive through a bundled OSM extract, then fused", _step_simulated_drive),
+    ("simulated Formula-Student cone track", _step_cone_track),
 ]
 
 

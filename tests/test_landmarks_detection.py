@@ -70,7 +70,7 @@ def test_planar_isolation_and_range_gates():
     dets = detect_planar(_planar_scan([(3.0, 0.0), (3.0, 0.45)], rad), DetectionConfig(), CONE, h, rej)
     assert len(dets) == 0 and rej["not_isolated"] == 2
     rej = Rejections()
-    dets = detect_planar(_planar_scan([(11.0, 0.0)], rad), DetectionConfig(max_range=10.0), CONE, h, rej)
+    dets = detect_planar(_planar_scan([(10.5, 0.0)], rad), DetectionConfig(max_range=10.0), CONE, h, rej)
     assert len(dets) == 0 and rej["beyond_max_range"] == 1
 
 
