@@ -16,7 +16,7 @@ from .types import Trajectory
 __all__ = ["write_run_outputs"]
 
 
-def _write_maps(lidar, values, out: Path) -> dict[str, str]:
+def _write_maps(lidar, values, out: Path, datum=None) -> dict[str, str]:
     """PLY point cloud and occupancy grid from the LiDAR keyframes at their optimised poses."""
     from .io.map_files import world_points, write_occupancy_grid, write_ply_map
 
@@ -25,12 +25,15 @@ def _write_maps(lidar, values, out: Path) -> dict[str, str]:
     voxel = 0.5 * float(lidar.kiss_config.mapping.voxel_size)
     pts = world_points(lidar.keyframe_points, poses, voxel)
     files = {"map_ply": str(write_ply_map(pts, out / "map.ply"))}
+    if datum is not None:  # local coordinates always travel with their datum
+        (out / "map.ply.datum.json").write_text(json.dumps(datum.to_dict(), indent=2) + "\n")
     scans = [(poses[k][:3, 3], p.astype(np.float64) @ poses[k][:3, :3].T + poses[k][:3, 3])
              for k, p in lidar.keyframe_points.items()]
     res = 0.05 if planar else 0.2
     try:
         files["occupancy_png"] = str(write_occupancy_grid(scans, out / "occupancy.png", resolution=res,
-                                                         band=None if planar else (-1.0, 1.0)))
+                                                         band=None if planar else (-1.0, 1.0),
+                                                         datum=datum.to_dict() if datum is not None else None))
         files["occupancy_yaml"] = str(out / "occupancy.yaml")
     except ValueError as exc:  # an empty or huge grid is reported, not fatal
         files["occupancy_error"] = str(exc)
@@ -63,7 +66,7 @@ def write_run_outputs(result, out: Path, extra: Optional[dict[str, Any]] = None,
         summary["gnss_residual_horizontal_rms_m"] = float(np.sqrt(np.mean(np.sum(r[:, :2] ** 2, axis=1))))
     lidar = result.frontends.get("lidar")
     if lidar is not None and lidar.keyframe_points:
-        files.update(_write_maps(lidar, result.values, out))
+        files.update(_write_maps(lidar, result.values, out, traj.datum))
     summary["files"] = files
     res = factor_residuals(result.graph, result.values)
     summary["residual_rms_sigma"] = {k: float(np.sqrt(np.mean(v**2))) for k, v in res.items() if len(v)}

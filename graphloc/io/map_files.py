@@ -38,7 +38,8 @@ def write_ply_map(points: np.ndarray, path: Path) -> Path:
 
 
 def write_occupancy_grid(scans: Sequence[tuple[np.ndarray, np.ndarray]], path_png: Path, resolution: float = 0.1,
-                         max_rays: int = 720, margin_m: float = 5.0, band: Optional[tuple[float, float]] = None) -> Path:
+                         max_rays: int = 720, margin_m: float = 5.0, band: Optional[tuple[float, float]] = None,
+                         datum: Optional[dict] = None) -> Path:
     """Occupancy grid from (sensor origin xyz, hit points Nx3) pairs in the world frame.
 
     Cells hit are occupied; cells crossed by a ray on its way to a hit are free; the rest unknown.
@@ -86,5 +87,7 @@ def write_occupancy_grid(scans: Sequence[tuple[np.ndarray, np.ndarray]], path_pn
     cv2.imwrite(str(path_png), img)
     meta = {"image": path_png.name, "resolution": float(resolution), "origin": [float(lo[0]), float(lo[1]), 0.0],
             "negate": 0, "occupied_thresh": 0.65, "free_thresh": 0.196, "mode": "trinary"}
+    if datum is not None:
+        meta["graphloc_datum"] = datum  # map_server ignores unknown keys
     path_png.with_suffix(".yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
     return path_png
