@@ -39,7 +39,7 @@ class GraphBuilder:
             raise ValueError("no sensor enabled: nothing to fuse")
         self._by_kind: dict[str, list[Frontend]] = {}
         for fe in self.frontends.values():
-            for kind in fe.kinds:
+            for kind in fe.consumed_kinds():
                 self._by_kind.setdefault(kind, []).append(fe)
         if "lidar" in self.frontends and "odom" in self.frontends:
             self.frontends["lidar"].motion_hint = self.frontends["odom"].predict  # type: ignore[attr-defined]

@@ -38,8 +38,6 @@ class Frontend(abc.ABC):
     needs_nav_states: ClassVar[bool] = False  # wants velocity and bias variables on keyframes
 
     def __init__(self, context: FrontendContext) -> None:
-        if not type(self).kinds:
-            type(self).kinds = (type(self).kind,)
         self.context = context
         self.rejections = Rejections()
         self.accepted = 0
@@ -47,6 +45,10 @@ class Frontend(abc.ABC):
     @abc.abstractmethod
     def push(self, msg: Stamped) -> None:
         """Validate and buffer one message; a bad one is counted in ``rejections``, never raised."""
+
+    def consumed_kinds(self) -> tuple[str, ...]:
+        """Message kinds this frontend reads (an instance may widen them from its config)."""
+        return tuple(self.kinds) or (self.kind,)
 
     def keyframe_time(self, msg: Stamped) -> float:
         """The time a keyframe made on ``msg`` stands for (a deskewed sweep stands for its middle)."""
