@@ -11,6 +11,8 @@ import argparse
 import json
 import sys
 import time
+
+import numpy as np
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -56,7 +58,10 @@ def evaluate_run(sim: Path, name: str) -> dict:
     e, g = M.associate(est, gt, 0.003)
     ali = e.align_to(g, align)[0]
     rit = M.segment_relative_error(ali, g, M.RIT_SEGMENTS_M, step=1, matched=True) if g.path_length() > 100 else None
+    d = a.aligned.positions - a.reference.positions
     return {"sensors": sensors, "align": align, "ate_rmse_m": a.stats.rmse, "ate_max_m": a.stats.max,
+            "ate_horizontal_rmse_m": float(np.sqrt(np.mean(np.sum(d[:, :2] ** 2, axis=1)))),
+            "ate_vertical_rmse_m": float(np.sqrt(np.mean(d[:, 2] ** 2))),
             "rit_translation_pct": rit.translation_pct if rit else None, "seconds": round(dt, 1),
             "keyframes": len(res.graph), "rejected": res.rejected()}
 
@@ -74,7 +79,8 @@ if __name__ == "__main__":
     out = {name: evaluate_run(sim, name) for name in args.runs.split(",")}
     print(json.dumps(out, indent=2, default=float))
     for name, r in out.items():
-        print(f"{name:14s} ATE {r['ate_rmse_m']:.2f} m (max {r['ate_max_m']:.1f}), RIT relative error "
+        print(f"{name:14s} ATE {r['ate_rmse_m']:.2f} m (max {r['ate_max_m']:.1f}; horizontal {r['ate_horizontal_rmse_m']:.2f}, "
+              f"vertical {r['ate_vertical_rmse_m']:.2f}), RIT relative error "
               f"{r['rit_translation_pct'] if r['rit_translation_pct'] is None else round(r['rit_translation_pct'], 3)} %")
     if "fused" in out and "odometry_only" in out:
         print(f"fused vs odometry-only ATE: {out['odometry_only']['ate_rmse_m'] / out['fused']['ate_rmse_m']:.1f}x")
