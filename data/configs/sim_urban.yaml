@@ -24,5 +24,5 @@ sensors:
     use: twist
   gnss:
     lever_arm: [0.3, 0.0, 1.7]
-    vertical: off            # canyon altitude errors are several times the horizontal ones; gravity and the
+    vertical: "off"          # canyon altitude errors are several times the horizontal ones; gravity and the
                              # LiDAR hold z

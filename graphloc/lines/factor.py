@@ -72,28 +72,33 @@ def line_error(pose: gtsam.Pose3, offsets: Sequence[gtsam.Pose2], centres: np.nd
     T = pose.matrix()
     R, t = T[:3, :3], T[:3, 3]
     w = m.points @ R[:2].T + t[:2]  # (N, 2)
+    nx, ny = m.normal[:, 0], m.normal[:, 1]
     if offsets:
-        RD = np.stack([o.rotation().matrix() for o in offsets])  # (A, 2, 2)
-        tD = np.stack([np.array([o.x(), o.y()]) for o in offsets])
-        Ra = RD[m.area]
-        q = w - centres[m.area]
-        mm = centres[m.area] + np.einsum("nij,nj->ni", Ra, q) + tD[m.area]
-        g = np.einsum("ni,nij->nj", m.normal, Ra)  # n^T R_D: d r / d w
+        th = np.array([o.theta() for o in offsets])
+        co, so = np.cos(th)[m.area], np.sin(th)[m.area]  # R_D = [[co, -so], [so, co]] per point
+        tD = np.array([[o.x(), o.y()] for o in offsets])[m.area]
+        c = centres[m.area]
+        qx, qy = w[:, 0] - c[:, 0], w[:, 1] - c[:, 1]
+        mx = c[:, 0] + co * qx - so * qy + tD[:, 0]
+        my = c[:, 1] + so * qx + co * qy + tD[:, 1]
+        gx, gy = nx * co + ny * so, -nx * so + ny * co  # n^T R_D: d r / d w
     else:
-        mm, g, q, Ra = w, m.normal, None, None
-    u = ((mm - m.anchor) * m.normal).sum(1) / m.sigma
+        mx, my, gx, gy = w[:, 0], w[:, 1], nx, ny
+    u = (nx * (mx - m.anchor[:, 0]) + ny * (my - m.anchor[:, 1])) / m.sigma
     e, de = robust_residual(u, robust, k)
     if not jacobians:
         return e
     s = de / m.sigma
-    v = g @ R[:2]  # (N, 3): d r / d (R p + t), row vectors in the body frame after R
+    v = np.column_stack([gx, gy]) @ R[:2]  # (N, 3): d r / d (R p + t), pulled back through R
     Hp = np.column_stack([np.cross(m.points, v), v]) * s[:, None]  # [rot, trans]
     Ho = []
-    for j in range(len(offsets)):
-        sel = (m.area == j).astype(np.float64) * s
-        dt = np.einsum("ni,nij->nj", m.normal, Ra)  # n^T R_D
-        dth = (m.normal * np.einsum("nij,nj->ni", Ra, q @ _J.T)).sum(1)
-        Ho.append(np.column_stack([dt, dth]) * sel[:, None])
+    if offsets:
+        # d m / d theta (right-perturbed) = R_D J q; d m / d t = R_D
+        rjx, rjy = co * -qy - so * qx, so * -qy + co * qx  # R_D (J q), J q = (-qy, qx)
+        dth = nx * rjx + ny * rjy
+        Hall = np.column_stack([gx, gy, dth]) * s[:, None]
+        for j in range(len(offsets)):
+            Ho.append(Hall * (m.area == j)[:, None])
     return e, Hp, Ho
 
 
