@@ -148,6 +148,7 @@ class LidarConfig(_Section):
     planar: Literal["auto", "yes", "no"] = Field("auto", description="2D scans: z, roll, pitch held by the plane")
     cov_max_points: int = Field(600, ge=50, description="points used for the registration covariance (cost is linear)")
     cov_neighbours: int = Field(8, ge=3)
+    cov_map_refresh: int = Field(5, ge=1, description="re-thin the local map for the covariance every N keyframes")
     cov_sigma_floor_m: float = Field(0.02, gt=0.0, description="floor on the point-to-plane residual RMS")
     cov_scale: float = Field(2.0, gt=0.0, description="between-keyframe covariance = scale x scan-to-map covariance")
     planar_sigma: float = Field(1e-3, gt=0.0, description="sigma of z, roll, pitch between planar keyframes")

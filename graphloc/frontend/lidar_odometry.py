@@ -193,7 +193,12 @@ class LidarOdometryFrontend(Frontend):
 
         # one point per voxel: a neighbourhood of k then spans several voxels and shows the surface,
         # not the blob of up to max_points_per_voxel repeated hits of one spot
-        map_pts = voxel_down_sample(self.odom.local_map.point_cloud(), self.kiss_config.mapping.voxel_size)
+        # the local map changes slowly between keyframes: thin it again only every few keyframes
+        cache = getattr(self, "_map_cache", None)
+        if cache is None or i - cache[0] >= self.cfg.cov_map_refresh:
+            cache = (i, voxel_down_sample(self.odom.local_map.point_cloud(), self.kiss_config.mapping.voxel_size))
+            self._map_cache = cache
+        map_pts = cache[1]
         geo = point_to_plane_information(self._last_dense, self.poses[-1], map_pts,
                                          k=self.cfg.cov_neighbours, max_points=self.cfg.cov_max_points,
                                          max_distance=4.0 * self.kiss_config.mapping.voxel_size,
