@@ -18,6 +18,10 @@ console = Console()
 from .sim.cli import app as _simulate_app  # noqa: E402  (a light sub-app: heavy imports stay inside commands)
 
 app.add_typer(_simulate_app, name="simulate", help="simulated drives with ground truth: urban (OSM) and cone track")
+
+from .online.cli import app as _online_app  # noqa: E402  (serve, replay)
+
+app.registered_commands += _online_app.registered_commands
 err_console = Console(stderr=True)
 
 

@@ -134,11 +134,36 @@ class BuildingLinesFrontend(Frontend):
         if self.prior is None:
             return False
         changed = False
-        for i, kf in self.keyframes.items():
+        C = gtsam.Pose3()  # correction carried along the drive (association only, see _track)
+        for i in sorted(self.keyframes):
+            kf = self.keyframes[i]
             if kf.matches is not None and not self.cfg.reassociate:
                 continue
-            changed |= self._match_keyframe(pg, i, values, insert_into=values)
+            if not values.exists(X(i)):
+                continue
+            T = values.atPose3(X(i))
+            changed |= self._match_keyframe(pg, i, values, insert_into=values,
+                                            pose=C.compose(T) if self.cfg.association.track_corrections else None)
+            if self.cfg.association.track_corrections:
+                C = self._track(kf, C, T, values)
         return changed
+
+    def _track(self, kf: KeyframeLines, C: gtsam.Pose3, T: gtsam.Pose3, values: gtsam.Values) -> gtsam.Pose3:
+        """Carry the local line alignment forward: an estimate that drifted (odometry through an outage,
+        before any line factor) is re-aligned keyframe by keyframe, so the next keyframe is matched from
+        where the last one's facades put it, not from the drifted estimate."""
+        m = self.measurements(kf)
+        if m is None or len(kf.matches) < self.cfg.factor.correction_min_matches:
+            return C
+        areas = tuple(int(a) for a in np.unique(m.area))
+        local = np.searchsorted(np.array(areas), m.area)
+        mm = LineMeasurements(m.points, m.normal, m.anchor, m.sigma, local, m.segment)
+        offs = [self._offset(values, a) for a in areas] if self.cfg.offset.enabled else []
+        centres = np.stack([self._area_centre[a] for a in areas])
+        out = pose_correction(C.compose(T), offs, centres, mm, self.cfg.factor.correction_loose_sigma)
+        if out is None:
+            return C
+        return out[0].compose(T.inverse())
 
     # -- matching ----------------------------------------------------------------------------
 
@@ -191,15 +216,16 @@ class BuildingLinesFrontend(Frontend):
                     out[sel, k:k + 2] = (e[sel, k:k + 2] - c - tD) @ RD + c
         return out, area
 
-    def _match_keyframe(self, pg: PoseGraph, i: int, values: gtsam.Values, insert_into: Optional[gtsam.Values]) -> bool:
-        """(Re)match keyframe i against the estimate in ``values``; swap its factor if the matches changed."""
+    def _match_keyframe(self, pg: PoseGraph, i: int, values: gtsam.Values, insert_into: Optional[gtsam.Values],
+                        pose: Optional[gtsam.Pose3] = None) -> bool:
+        """(Re)match keyframe i at ``pose`` (default: its estimate in ``values``); swap its factor if the matches changed."""
         kf = self.keyframes[i]
         prior = self.prior
         if prior is None or not values.exists(X(i)):
             return False
         t0 = time.perf_counter()
         seg = kf.segments
-        T = values.atPose3(X(i)).compose(self.body_T_sensor)
+        T = (pose if pose is not None else values.atPose3(X(i))).compose(self.body_T_sensor)
         M = T.matrix()
         a3, b3 = seg.endpoints3()
         a_w = a3 @ M[:2, :3].T + M[:2, 3]

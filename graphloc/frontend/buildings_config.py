@@ -71,6 +71,9 @@ class AssociationConfig(_Model):
     collinear_tol: float = Field(0.5, ge=0.0, description="two edges on one line within this: not ambiguous")
     check_facing: bool = Field(True, description="the sensor must be on the outward side of the edge")
     one_to_one: bool = Field(True, description="each prior edge takes at most one segment per keyframe")
+    track_corrections: bool = Field(True, description="batch: match each keyframe from the pose the previous "
+                                                      "keyframe's line alignment implies, so drift beyond the "
+                                                      "distance gate is caught up keyframe by keyframe")
 
 
 class LineFactorConfig(_Model):

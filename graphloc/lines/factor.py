@@ -90,7 +90,13 @@ def line_error(pose: gtsam.Pose3, offsets: Sequence[gtsam.Pose2], centres: np.nd
         return e
     s = de / m.sigma
     v = np.column_stack([gx, gy]) @ R[:2]  # (N, 3): d r / d (R p + t), pulled back through R
-    Hp = np.column_stack([np.cross(m.points, v), v]) * s[:, None]  # [rot, trans]
+    P = m.points
+    Hp = np.empty((len(P), 6))
+    Hp[:, 0] = P[:, 1] * v[:, 2] - P[:, 2] * v[:, 1]  # p x v: d r / d omega
+    Hp[:, 1] = P[:, 2] * v[:, 0] - P[:, 0] * v[:, 2]
+    Hp[:, 2] = P[:, 0] * v[:, 1] - P[:, 1] * v[:, 0]
+    Hp[:, 3:] = v
+    Hp *= s[:, None]  # [rot, trans]
     Ho = []
     if offsets:
         # d m / d theta (right-perturbed) = R_D J q; d m / d t = R_D
