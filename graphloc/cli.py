@@ -175,7 +175,7 @@ def optimise_cmd(
 ) -> None:
     """Batch fusion of a whole log into one optimised trajectory, with report and rejections."""
     from .config import ConfigError, load_config
-    from .frontend.registry import SENSOR_NAMES
+    from .frontend.registry import CORE_SENSORS, SENSOR_KINDS, SENSOR_NAMES
     from .io.errors import LogReadError
     from .io.trajectory_files import read_trajectory
     from .pipeline import OfflinePipeline
@@ -187,14 +187,14 @@ def optimise_cmd(
     except (ConfigError, LogReadError) as exc:
         _fail(str(exc))
     present = {m.kind for m in msgs}
-    wanted = [s.strip() for s in sensors.split(",")] if sensors else list(SENSOR_NAMES)
+    wanted = [s.strip() for s in sensors.split(",")] if sensors else list(CORE_SENSORS)
     unknown = [s for s in wanted if s not in SENSOR_NAMES]
     if unknown:
         _fail(f"unknown sensor(s) {', '.join(unknown)}; known: {', '.join(SENSOR_NAMES)}")
-    missing = [s for s in wanted if s not in present]
+    missing = [s for s in wanted if not set(SENSOR_KINDS[s]) & present]
     if sensors and missing:
-        err_console.print(f"[yellow]warning:[/] the log has no {', '.join(missing)} messages")
-    use = [s for s in wanted if s in present]
+        err_console.print(f"[yellow]warning:[/] the log has no messages for {', '.join(missing)}")
+    use = [s for s in wanted if set(SENSOR_KINDS[s]) & present]
     if not use:
         _fail(f"{log}: no usable sensor messages (log has {', '.join(sorted(present)) or 'nothing'})")
     datum = None

@@ -16,6 +16,15 @@ from .types import Trajectory
 __all__ = ["write_run_outputs"]
 
 
+def _write_cone_map(fe, values, out: Path, datum) -> dict[str, str]:
+    """The landmark map (CSV with covariances and colours; GeoJSON when the run has a datum)."""
+    cmap = fe.cone_map(values)
+    files = {"cone_map_csv": str(cmap.write_csv(out / "cone_map.csv"))}
+    if datum is not None:
+        files["cone_map_geojson"] = str(cmap.write_geojson(out / "cone_map.geojson", datum))
+    return files
+
+
 def _write_maps(lidar, values, out: Path, datum=None) -> dict[str, str]:
     """PLY point cloud and occupancy grid from the LiDAR keyframes at their optimised poses."""
     from .io.map_files import world_points, write_occupancy_grid, write_ply_map
@@ -67,6 +76,12 @@ def write_run_outputs(result, out: Path, extra: Optional[dict[str, Any]] = None,
     lidar = result.frontends.get("lidar")
     if lidar is not None and lidar.keyframe_points:
         files.update(_write_maps(lidar, result.values, out, traj.datum))
+    landmarks = result.frontends.get("landmarks")
+    if landmarks is not None:
+        files.update(_write_cone_map(landmarks, result.values, out, traj.datum))
+    buildings_fe = result.frontends.get("buildings")
+    if buildings_fe is not None and hasattr(buildings_fe, "write_matches_geojson") and traj.datum is not None:
+        files["building_matches_geojson"] = str(buildings_fe.write_matches_geojson(out / "building_matches.geojson", result.values))
     summary["files"] = files
     res = factor_residuals(result.graph, result.values)
     summary["residual_rms_sigma"] = {k: float(np.sqrt(np.mean(v**2))) for k, v in res.items() if len(v)}

@@ -215,6 +215,11 @@ class GnssFrontend(Frontend):
                 dyaw = yaw_fix - math.atan2(dp[1], dp[0])
         R = gtsam.Rot3.Yaw(dyaw)
         t = f0.enu - R.rotate(p0)
+        if self.cfg.vertical == "off":
+            t[2] = 0.0  # fix altitude not trusted: keep the dead-reckoned height
+        elif self.cfg.vertical == "weak":
+            z_dr = np.array([pg.pose(f.key_index).transformFrom(f.lever)[2] for f in fx])
+            t[2] = float(np.median(np.array([f.enu[2] for f in fx]) - z_dr))  # one bad first fix must not set it
         T = gtsam.Pose3(R, gtsam.Point3(*t))
         if rotate and self.cfg.initial_alignment == "robust_fit" and len(fx) >= 10:
             T = self._robust_fit(pg, fx, T)

@@ -58,6 +58,10 @@ _FACTORIES: dict[str, Callable[[GraphlocConfig, FrontendContext], Frontend]] = {
     "landmarks": _landmarks,
 }
 SENSOR_NAMES = tuple(_FACTORIES)
+# which message kinds each sensor's frontend reads: a log "has" a sensor when it has one of these
+SENSOR_KINDS: dict[str, tuple[str, ...]] = {"lidar": ("lidar",), "odom": ("odom",), "imu": ("imu",), "gnss": ("gnss",),
+                                            "buildings": ("lidar",), "landmarks": ("lidar", "landmark")}
+CORE_SENSORS = ("lidar", "odom", "imu", "gnss")
 
 
 def build_frontends(cfg: GraphlocConfig, ctx: FrontendContext, sensors: Iterable[str]) -> dict[str, Frontend]:
