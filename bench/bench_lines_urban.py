@@ -198,6 +198,8 @@ def gt_odometry(a) -> None:
         if "odometry+gnss (no lines)" not in rows:
             rows["odometry+gnss (no lines)"] = outage_ate(traj(pg, base_v, datum), gt, man)
         rows[name] = outage_ate(traj(pg, v, datum), gt, man)
+        print(name, {k: rows[name][k] for k in ("ate_rmse_m", "ate_outage_rmse_m")},
+              "no lines:", rows["odometry+gnss (no lines)"]["ate_outage_rmse_m"], flush=True)
         off = fe.offsets(v, pg)
         rows[name].update(rounds=nr, offset=off, matches=fe.summary()["matches"])
         if off:

@@ -142,7 +142,8 @@ def _step_simulated_drive(out: Path, console: Console) -> dict:
                   f"NLOS in {g['epochs_with_nlos']} of {g['epochs']} epochs): ATE odometry (SE3-aligned) "
                   f"{figures['odometry']:.2f} m, fused {figures['fused']:.2f} m ({figures['fused_horizontal']:.2f} m horizontal); "
                   f"report: {out / 'sim_fused' / 'report.html'}")
-    return {"sim_urban": {"ate_odometry_m": figures["odometry"], "ate_fused_m": figures["fused"]}}
+    return {"sim_urban": {"ate_odometry_m": figures["odometry"], "ate_fused_m": figures["fused"],
+                          "ate_fused_horizontal_m": figures["fused_horizontal"], "gnss_horizontal_rms_m": g["horizontal_error_rms_m"]}}
 
 
 def _step_cone_track(out: Path, console: Console) -> dict:

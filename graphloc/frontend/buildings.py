@@ -163,7 +163,15 @@ class BuildingLinesFrontend(Frontend):
         out = pose_correction(C.compose(T), offs, centres, mm, self.cfg.factor.correction_loose_sigma)
         if out is None:
             return C
-        return out[0].compose(T.inverse())
+        pose, cov = out
+        ac = self.cfg.association
+        # only a well-conditioned alignment (not a corridor's free along-street axis) and a plausible step
+        if np.sqrt(np.linalg.eigvalsh(cov[3:5, 3:5]).max()) > ac.track_max_sigma:
+            return C
+        Cn = pose.compose(T.inverse())
+        if np.linalg.norm(Cn.translation()[:2] - C.translation()[:2]) > ac.max_distance:
+            return C
+        return Cn
 
     # -- matching ----------------------------------------------------------------------------
 

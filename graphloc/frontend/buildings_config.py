@@ -74,6 +74,7 @@ class AssociationConfig(_Model):
     track_corrections: bool = Field(True, description="batch: match each keyframe from the pose the previous "
                                                       "keyframe's line alignment implies, so drift beyond the "
                                                       "distance gate is caught up keyframe by keyframe")
+    track_max_sigma: float = Field(0.3, gt=0.0, description="an alignment this uncertain (m, worst axis) is not carried")
 
 
 class LineFactorConfig(_Model):
