@@ -150,6 +150,8 @@ class OfflinePipeline:
         if anchored:
             # the world is tied by the fixes: only a weak prior to keep the system determined
             sig = [0.5, 0.5, np.pi if not absolute_yaw else 0.5, 100.0, 100.0, 100.0]
+            if self.cfg.sensors.gnss.vertical == "off":
+                sig[5] = 0.5  # no fix altitude: the start height (the datum's) is the only vertical anchor
         else:
             sig = [sc.prior_sigma_rot] * 3 + [sc.prior_sigma_trans] * 3
             if "imu" in self.frontends and self._orientation(pg.times[0]) is not None:
