@@ -144,24 +144,30 @@ def info_cmd(log: Path = typer.Argument(..., help="a sensor log: rosbag/MCAP, KI
         console.print(f"time span {t0:.3f} .. {t1:.3f} s ({t1 - t0:.1f} s)")
 
 
-def _load_messages(log: Path, cfg) -> tuple[list, object]:
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
+def _open_log(log: Path, cfg):
     from .io.source import open_source
 
     opts = dict(cfg.input.options)
     if cfg.input.topics.as_dict():
         opts["topics"] = cfg.input.topics.as_dict()
-    src = open_source(log, cfg.input.format, **opts)
-    msgs = []
-    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed} messages"),
-                  TimeElapsedColumn(), console=err_console, transient=True) as prog:
-        task = prog.add_task(f"reading {log.name}", total=None)
-        for i, m in enumerate(src):
-            msgs.append(m)
-            if i % 1000 == 0:
-                prog.update(task, completed=i)
-    return msgs, src
+    return open_source(log, cfg.input.format, **opts)
+
+
+def _kinds_in(log: Path, cfg, head: int = 20000) -> set[str]:
+    """Message kinds of a log from its first messages: cheap, and the log is then streamed, not held."""
+    kinds: set[str] = set()
+    for i, m in enumerate(_open_log(log, cfg)):
+        kinds.add(m.kind)
+        if i >= head:
+            break
+    return kinds
+
+
+def _streamed(src, prog, task):
+    for i, m in enumerate(src):
+        if i % 1000 == 0:
+            prog.update(task, completed=i)
+        yield m
 
 
 @app.command("optimise")
@@ -183,10 +189,9 @@ def optimise_cmd(
 
     try:
         cfg = load_config(config)
-        msgs, src = _load_messages(log, cfg)
+        present = _kinds_in(log, cfg)
     except (ConfigError, LogReadError) as exc:
         _fail(str(exc))
-    present = {m.kind for m in msgs}
     wanted = [s.strip() for s in sensors.split(",")] if sensors else list(CORE_SENSORS)
     unknown = [s for s in wanted if s not in SENSOR_NAMES]
     if unknown:
@@ -217,8 +222,13 @@ def optimise_cmd(
         pipe = OfflinePipeline(cfg, use, datum=datum)
         if prior is not None:
             pipe.ctx.extras["prior"] = pr
-        with console.status(f"fusing {', '.join(use)} ..."):
-            result = pipe.run(msgs)
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        src = _open_log(log, cfg)
+        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed} messages"),
+                      TimeElapsedColumn(), console=err_console, transient=True) as prog:
+            task = prog.add_task(f"fusing {', '.join(use)} from {log.name}", total=None)
+            result = pipe.run(_streamed(src, prog, task))
         reference = read_trajectory(gt) if gt is not None else None
     except (ValueError, LogReadError) as exc:
         _fail(str(exc))
