@@ -33,6 +33,14 @@ class GraphBuilder:
         if imu.orientation == "auto":
             imu.orientation = "attitude_relative_yaw" if "gnss" in sensors and self.cfg.sensors.gnss.enabled else "full"
         self.sensors = sensors
+        b = self.cfg.sensors.buildings
+        if "buildings" in sensors and b.extrinsic_xyz == (0.0, 0.0, 0.0) and b.extrinsic_rpy == (0.0, 0.0, 0.0):
+            # one LiDAR, one extrinsic: the building lines read the odometry's unless told otherwise
+            b.extrinsic_xyz = tuple(self.cfg.sensors.lidar.extrinsic.xyz)
+            b.extrinsic_rpy = tuple(self.cfg.sensors.lidar.extrinsic.rpy)
+        if "buildings" in sensors:
+            # re-matching lines needs a few optimise / associate rounds
+            self.cfg.smoother.gating_rounds = max(self.cfg.smoother.gating_rounds, 4)
         self.ctx = FrontendContext(datum=datum)
         self.frontends: dict[str, Frontend] = build_frontends(self.cfg, self.ctx, sensors)
         if not self.frontends:

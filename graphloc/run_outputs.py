@@ -80,8 +80,21 @@ def write_run_outputs(result, out: Path, extra: Optional[dict[str, Any]] = None,
     if landmarks is not None:
         files.update(_write_cone_map(landmarks, result.values, out, traj.datum))
     buildings_fe = result.frontends.get("buildings")
-    if buildings_fe is not None and hasattr(buildings_fe, "write_matches_geojson") and traj.datum is not None:
-        files["building_matches_geojson"] = str(buildings_fe.write_matches_geojson(out / "building_matches.geojson", result.values))
+    if buildings_fe is not None:
+        summary["building_offsets"] = buildings_fe.offsets(result.values, result.graph)
+        if traj.datum is not None:
+            from .lines.export import matched_lines_geojson
+
+            p = out / "building_matches.geojson"
+            p.write_text(json.dumps(matched_lines_geojson(buildings_fe, result.values, traj.datum)))
+            files["building_matches_geojson"] = str(p)
+    fronts = {}
+    for name, fe in result.frontends.items():
+        try:
+            fronts[name] = json.loads(json.dumps(fe.summary(), default=float))
+        except (TypeError, ValueError) as exc:  # a summary that cannot be written is reported, not fatal
+            fronts[name] = {"error": f"summary not serialisable: {exc}"}
+    summary["frontends"] = fronts
     summary["files"] = files
     res = factor_residuals(result.graph, result.values)
     summary["residual_rms_sigma"] = {k: float(np.sqrt(np.mean(v**2))) for k, v in res.items() if len(v)}
