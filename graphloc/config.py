@@ -199,6 +199,11 @@ def load_config(path: Optional[str | Path] = None) -> GraphlocConfig:
     if path is None:
         return GraphlocConfig()
     p = Path(path)
+    return validate_section(GraphlocConfig, read_yaml_mapping(p), p)
+
+
+def read_yaml_mapping(p: Path) -> dict:
+    """The top-level mapping of a YAML config file, or a ConfigError naming the file."""
     try:
         data = yaml.safe_load(p.read_text()) or {}
     except FileNotFoundError:
@@ -207,9 +212,14 @@ def load_config(path: Optional[str | Path] = None) -> GraphlocConfig:
         raise ConfigError(f"{p}: not valid YAML ({exc})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: top level must be a mapping of sections")
+    return data
+
+
+def validate_section(model, data: dict, p: Path, prefix: str = ""):
+    """``model`` validated from ``data``; the first error names the file and the dotted field."""
     try:
-        return GraphlocConfig.model_validate(data)
+        return model.model_validate(data)
     except ValidationError as exc:
         first = exc.errors()[0]
-        where = ".".join(str(x) for x in first["loc"])
+        where = prefix + ".".join(str(x) for x in first["loc"])
         raise ConfigError(f"{p}: {where}: {first['msg']} ({exc.error_count()} error(s))") from None

@@ -10,10 +10,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal, Optional
 
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
-from ..config import ConfigError, GraphlocConfig
+from ..config import ConfigError, GraphlocConfig, read_yaml_mapping, validate_section
 
 __all__ = ["OnlineConfig", "load_daemon_config"]
 
@@ -45,20 +44,8 @@ def load_daemon_config(path: Optional[str | Path]) -> tuple[GraphlocConfig, Onli
     if path is None:
         return GraphlocConfig(), OnlineConfig()
     p = Path(path)
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: config file not found") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{p}: not valid YAML ({exc})") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{p}: top level must be a mapping of sections")
+    data = read_yaml_mapping(p)
     online = data.pop("online", None) or {}
-    for model, section, prefix in ((GraphlocConfig, data, ""), (OnlineConfig, online, "online.")):
-        try:
-            model.model_validate(section)
-        except ValidationError as exc:
-            first = exc.errors()[0]
-            where = prefix + ".".join(str(x) for x in first["loc"])
-            raise ConfigError(f"{p}: {where}: {first['msg']} ({exc.error_count()} error(s))") from None
-    return GraphlocConfig.model_validate(data), OnlineConfig.model_validate(online)
+    cfg = validate_section(GraphlocConfig, data, p)
+    return cfg, validate_section(OnlineConfig, online, p, prefix="online.")
+
