@@ -7,14 +7,14 @@ MultiPolygon. Opens in QGIS and geopandas. Written atomically like the prior its
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import shapely
 
-from .prior_file import PriorData, PriorWriteError, _umask_mode
+from graphloc.io.atomic import atomic_output
+
+from .prior_file import PriorData, PriorWriteError
 
 __all__ = ["to_wgs84", "prior_geojson", "write_geojson"]
 
@@ -67,17 +67,9 @@ def write_geojson(data: PriorData, path: Path | str) -> Path:
     if not folder.is_dir():
         raise PriorWriteError(path, f"output folder {folder} does not exist")
     text = json.dumps(prior_geojson(data))
-    tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
+        with atomic_output(path) as f:
             f.write(text)
-        _umask_mode(tmp)
-        os.replace(tmp, path)
-        tmp = None
     except OSError as exc:
         raise PriorWriteError(path, f"cannot write GeoJSON: {exc.strerror or exc}") from None
-    finally:
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
     return path

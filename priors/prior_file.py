@@ -39,8 +39,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +48,7 @@ import numpy as np
 import shapely
 
 from graphloc.geo import Datum
+from graphloc.io.atomic import atomic_output
 from graphloc.io.errors import LogReadError
 
 from .heights import HEIGHT_SOURCES
@@ -194,13 +193,6 @@ def _arrays_of(data: PriorData) -> dict[str, np.ndarray]:
     return {k: np.ascontiguousarray(v, dtype=_ARRAYS[k]) for k, v in arrays.items()}
 
 
-def _umask_mode(name: str) -> None:
-    """mkstemp makes 0600 files; give the result the mode a plain open() would have."""
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(name, 0o666 & ~mask)
-
-
 def write_prior(data: PriorData, path: Path | str) -> Path:
     """Write ``data`` to ``path`` atomically (temporary file in the same folder, then rename)."""
     path = Path(path)
@@ -210,10 +202,8 @@ def write_prior(data: PriorData, path: Path | str) -> Path:
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise PriorWriteError(path, f"output folder {folder} does not exist")
-    tmp_name = None
     try:
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-        with os.fdopen(fd, "wb") as raw:
+        with atomic_output(path, "wb", fsync=True) as raw:
             # arrays stored uncompressed: coordinates barely compress and stored members read fastest
             with zipfile.ZipFile(raw, "w", compression=zipfile.ZIP_STORED) as zf:
                 zf.writestr("manifest.json", json.dumps(manifest, indent=1, allow_nan=True), zipfile.ZIP_DEFLATED)
@@ -221,16 +211,8 @@ def write_prior(data: PriorData, path: Path | str) -> Path:
                     buf = io.BytesIO()
                     np.lib.format.write_array(buf, arr, allow_pickle=False)
                     zf.writestr(f"{name}.npy", buf.getvalue())
-            raw.flush()
-            os.fsync(raw.fileno())
-        _umask_mode(tmp_name)
-        os.replace(tmp_name, path)
-        tmp_name = None
     except OSError as exc:
         raise PriorWriteError(path, f"cannot write prior: {exc.strerror or exc}") from None
-    finally:
-        if tmp_name is not None and os.path.exists(tmp_name):
-            os.unlink(tmp_name)
     return path
 
 

@@ -12,8 +12,6 @@ in TUM and CSV (evo and most tools skip ``#`` lines), a ``<name>.datum.json`` si
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Optional
 
@@ -22,6 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from ..geo import Datum
 from ..types import Trajectory
+from .atomic import atomic_output
 from .errors import LogReadError
 
 __all__ = ["read_trajectory", "write_trajectory", "detect_format", "FORMATS"]
@@ -65,17 +64,9 @@ def detect_format(path: str | Path) -> str:
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
-    """Write to a temporary file beside ``path`` and rename, so a failure never leaves half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_output(path) as fh:
+        fh.write(text)
 
 
 def _quats(traj: Trajectory) -> np.ndarray:
