@@ -12,6 +12,7 @@ from typing import Any, Literal, Optional
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from .extrinsic import Extrinsic
 from .frontend.buildings_config import BuildingLinesConfig
 from .frontend.landmarks_config import LandmarkConfig
 
@@ -45,11 +46,7 @@ Vec3 = tuple[float, float, float]
 RobustName = Literal["none", "huber", "cauchy", "tukey", "dcs", "geman_mcclure"]
 
 
-class ExtrinsicConfig(_Section):
-    """body_T_sensor: translation in metres, rotation as roll, pitch, yaw in radians (ROS static_transform order)."""
-
-    xyz: Vec3 = (0.0, 0.0, 0.0)
-    rpy: Vec3 = (0.0, 0.0, 0.0)
+ExtrinsicConfig = Extrinsic  # body_T_sensor, shared with the simulator (graphloc/extrinsic.py)
 
 
 class KeyframeConfig(_Section):

@@ -12,6 +12,8 @@ from typing import Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ..extrinsic import Extrinsic
+
 __all__ = ["LandmarkConfig", "DetectionConfig", "AssociationConfig", "ColourConfig", "ConeGeometry",
            "SensorMount"]
 
@@ -20,20 +22,7 @@ class _M(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
-class SensorMount(_M):
-    """body_T_sensor of the LiDAR that sees the cones (metres, roll/pitch/yaw in radians)."""
-
-    xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
-
-    def matrix(self):
-        import numpy as np
-        from scipy.spatial.transform import Rotation
-
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_euler("xyz", self.rpy).as_matrix()
-        T[:3, 3] = self.xyz
-        return T
+SensorMount = Extrinsic  # body_T_sensor of the LiDAR that sees the cones
 
 
 class ConeGeometry(_M):

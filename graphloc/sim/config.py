@@ -12,6 +12,8 @@ from typing import Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from ..extrinsic import Extrinsic
+
 __all__ = [
     "LidarConfig",
     "LIDAR_PRESETS",
@@ -52,22 +54,6 @@ def parse_length(text: str | float | int) -> float:
     if not math.isfinite(v) or v <= 0:
         raise ValueError(f"length must be positive, got {text!r}")
     return v
-
-
-class Extrinsic(_Model):
-    """body_T_sensor as translation (m) and roll/pitch/yaw (rad), the convention in DESIGN.md."""
-
-    xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
-
-    def matrix(self):
-        import numpy as np
-        from scipy.spatial.transform import Rotation
-
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_euler("xyz", self.rpy).as_matrix()
-        T[:3, 3] = self.xyz
-        return T
 
 
 class LidarConfig(_Model):
