@@ -75,7 +75,7 @@ def rebuild(res, fe, prior, rounds: int, mode: str = "point_to_line"):
         kf.matches, kf.factor_index = None, None
     sm = BatchSmoother(100, 1e-6)
     r = sm.optimise(pg, init)
-    base_values = r.values
+    base_values = gtsam.Values(r.values)  # after_optimise may re-seed r.values in place
     n_round = 0
     for n_round in range(rounds):
         if not fe.after_optimise(pg, r.values, None):
@@ -118,72 +118,148 @@ def true_offset(centre: np.ndarray, pivot: np.ndarray) -> np.ndarray:
     return R @ (centre - pivot) + pivot + np.array([2.0, 0.0]) - centre
 
 
-def gt_odometry(a) -> None:
-    """Keyframes every second sweep; between factors = ground truth perturbed (noise + scale and yaw bias);
-    the bag's GNSS fixes (robust, lever arm); the buildings frontend fed the bag's sweeps."""
+def load_keyframes(a) -> dict:
+    """Keyframes every second sweep (on the 5 Hz GNSS epochs): times, ground-truth poses, the buildings
+    frontend's extracted segments, and the bag's fixes in ENU. Cached next to the sim (``lines_cache.pkl``):
+    extraction is the slow part and does not depend on the odometry model or the map."""
+    import pickle
+
     from graphloc.frontend.base import FrontendContext
     from graphloc.frontend.buildings import BuildingLinesFrontend
     from graphloc.frontend.buildings_config import BuildingLinesConfig
     from graphloc.geo import Datum
+    from graphloc.graph.pose_graph import PoseGraph
+
+    cache = a.sim / "lines_cache.pkl"
+    if cache.exists() and not a.no_cache:
+        return pickle.loads(cache.read_bytes())
+    man = json.loads((a.sim / "manifest.json").read_text())
+    datum = Datum.from_dict(man["datum"])
+    gt = read_trajectory(a.sim / "ground_truth.tum")
+    mount = tuple(man["config"]["lidar"]["mount"]["xyz"])
+    fe = BuildingLinesFrontend(BuildingLinesConfig(extrinsic_xyz=mount), FrontendContext(datum=datum))
+    pg = PoseGraph()
+    times, poses, fixes = [], [], []
+    n_scan = 0
+    t0 = time.perf_counter()
+    for m in RosbagSource(a.sim / "bag"):
+        if m.kind == "gnss":
+            if np.isfinite(m.lat):
+                cov = m.covariance_enu if m.covariance_enu is not None else np.eye(3) * 4.0
+                fixes.append((m.t, datum.to_enu(m.lat, m.lon, m.alt), np.asarray(cov)))
+            continue
+        if m.kind != "lidar":
+            continue
+        n_scan += 1
+        if (n_scan - 1) % 2:
+            continue
+        if m.t > gt.timestamps[-1]:
+            break
+        T = gt_pose(gt, m.t)
+        pg.add_keyframe(m.t, gtsam.Pose3(T))
+        fe.push(m)
+        fe.on_keyframe(pg, len(pg) - 1)
+        times.append(m.t)
+        poses.append(T)
+    data = {"times": np.array(times), "gt": np.stack(poses), "keyframes": fe.keyframes, "fixes": fixes,
+            "segments": dict(fe.segment_counts), "timing_s": dict(fe.timing_s), "n_timed": dict(fe.n_timed),
+            "n_scan": n_scan, "read_s": time.perf_counter() - t0}
+    cache.write_bytes(pickle.dumps(data))
+    return data
+
+
+def perturbed_graph(a, data, datum, lever):
+    """The pose graph: KISS-ICP-like odometry made from ground truth, IMU gravity attitude, the bag's fixes.
+
+    Odometry drift scales with the distance travelled, never with time or the keyframe count (a LiDAR
+    odometry standing at a junction does not wander): a scale error, a yaw bias per metre, and white
+    noise of ``--trans-sigma`` m and ``--rot-sigma`` rad per square-root metre. Roll and pitch are held by
+    the IMU's gravity direction (``--attitude-sigma-deg``, as graphloc's imu frontend adds it); without
+    it (0) pitch wanders and the height with it, which no facade can correct.
+    """
     from graphloc.graph import noise
     from graphloc.graph.pose_graph import PoseGraph
+
+    rng = np.random.default_rng(11)
+    pg = PoseGraph()
+    gtp = [gtsam.Pose3(T) for T in data["gt"]]
+    dens = np.array([a.rot_sigma] * 3 + [a.trans_sigma] * 3)
+    est = gtp[0]
+    att = np.radians(a.attitude_sigma_deg)
+    up = np.array([0.0, 0.0, 1.0])
+    for k, t in enumerate(data["times"]):
+        if k:
+            d = gtp[k - 1].between(gtp[k])
+            dist = float(np.linalg.norm(d.translation()))
+            xi = rng.normal(0, 1, 6) * dens * np.sqrt(dist)
+            xi[2] += a.yaw_bias_per_m * dist
+            d = gtsam.Pose3(d.rotation(), d.translation() * (1 + a.scale_error)).compose(gtsam.Pose3.Expmap(xi))
+            est = est.compose(d)
+            sig = dens * np.sqrt(max(dist, 0.05)) + np.array([0, 0, a.yaw_bias_per_m * dist, 0, 0, 0])
+            pg.add_keyframe(float(t), est)
+            pg.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), d, noise.from_sigmas(sig)), "lidar")
+        else:
+            pg.add_keyframe(float(t), est)
+        if att > 0:
+            R = gtp[k].rotation().compose(gtsam.Rot3.Expmap(np.array([*rng.normal(0, att, 2), 0.0])))
+            pg.add(gtsam.AttitudeFactorPose3(X(k), gtsam.Unit3(up), noise.from_sigmas([att, att]),
+                                             gtsam.Unit3(R.matrix().T @ up)), "imu_attitude")
+    n_fix = 0
+    gt_t = data["times"]
+    for t, enu, cov in data["fixes"]:
+        i, dt = pg.nearest(t)
+        if abs(dt) > 0.01:
+            continue
+        cov = np.array(cov, dtype=np.float64)
+        if a.gnss == "white":  # controlled experiment: the truth plus white noise of the reported covariance
+            enu = gtp[i].transformFrom(lever) + rng.multivariate_normal(np.zeros(3), cov)
+        if a.gnss_vertical == "weak":  # as graphloc's gnss frontend does with vertical: weak
+            cov[2, 2] = max(cov[2, 2], 30.0 ** 2)
+        elif a.gnss_vertical == "off":  # ... and with vertical: off (the start height anchors z)
+            cov[2, 2] = 1e8
+        nm = noise.robust(noise.from_covariance(cov, 0.5), "huber", 1.5)
+        pg.add(gtsam.GPSFactorArm(X(i), enu, lever, nm), "gnss")
+        n_fix += 1
+    z0 = 0.5 if a.gnss_vertical == "off" else 5.0
+    pg.add(gtsam.PriorFactorPose3(X(0), pg.pose(0), noise.from_sigmas([0.05, 0.05, 0.2, 5.0, 5.0, z0])), "prior")
+    return pg, n_fix
+
+
+def gt_odometry(a) -> None:
+    """The lidar+gnss(+imu attitude) graph, without and with building lines against each published map."""
+    import copy
+
+    from graphloc.frontend.base import FrontendContext
+    from graphloc.frontend.buildings import BuildingLinesFrontend
+    from graphloc.frontend.buildings_config import BuildingLinesConfig
+    from graphloc.geo import Datum
 
     man = json.loads((a.sim / "manifest.json").read_text())
     datum = Datum.from_dict(man["datum"])
     maps, pivot = scenarios(man, datum, a.sim)
     gt = read_trajectory(a.sim / "ground_truth.tum")
+    data = load_keyframes(a)
     mount = tuple(man["config"]["lidar"]["mount"]["xyz"])
     lever = np.array(man["config"]["gnss"]["mount"]["xyz"])
-    fe = BuildingLinesFrontend(BuildingLinesConfig(extrinsic_xyz=mount),
-                               FrontendContext(datum=datum, extras={"prior": maps["exact"]}))
-    pg = PoseGraph()
-    rng = np.random.default_rng(11)
-    sig = np.array([a.rot_sigma, a.rot_sigma, a.rot_sigma, a.trans_sigma, a.trans_sigma, a.trans_sigma])
-    odo = noise.from_sigmas(sig)
-    est = None
-    prev_T = None
-    n_scan = 0
-    fixes = []
-    t0 = time.perf_counter()
-    for m in RosbagSource(a.sim / "bag"):
-        if m.kind == "gnss":
-            fixes.append(m)
-            continue
-        if m.kind != "lidar":
-            continue
-        n_scan += 1
-        if (n_scan - 1) % 2:  # sweeps 0, 2, 4, ...: on the 5 Hz GNSS epochs
-            continue
-        if m.t > gt.timestamps[-1]:
-            break
-        T = gtsam.Pose3(gt_pose(gt, m.t))
-        if prev_T is None:
-            est = T
-        else:
-            d = prev_T.between(T)
-            dist = np.linalg.norm(d.translation())
-            # KISS-ICP-like drift: 1 % scale, a yaw bias per metre, white noise
-            xi = rng.normal(0, 1, 6) * sig
-            xi[2] += a.yaw_bias_per_m * dist
-            d = gtsam.Pose3(d.rotation(), d.translation() * (1 + a.scale_error)).compose(gtsam.Pose3.Expmap(xi))
-            est = est.compose(d)
-            pg.add(gtsam.BetweenFactorPose3(X(len(pg) - 1), X(len(pg)), d, odo), "lidar")
-        pg.add_keyframe(m.t, est)
-        fe.push(m)
-        fe.on_keyframe(pg, len(pg) - 1)
-        prev_T = T
-    print(f"read {n_scan} sweeps, {len(pg)} keyframes, {len(fixes)} fixes in {time.perf_counter() - t0:.0f} s")
-    n_fix = 0
-    for f in fixes:
-        i, dt = pg.nearest(f.t)
-        if abs(dt) > 0.01 or not np.isfinite(f.lat):
-            continue
-        cov = f.covariance_enu if f.covariance_enu is not None else np.eye(3) * 4.0
-        nm = noise.robust(noise.from_covariance(cov, 0.5), "huber", 1.5)
-        pg.add(gtsam.GPSFactorArm(X(i), datum.to_enu(f.lat, f.lon, f.alt), lever, nm), "gnss")
-        n_fix += 1
-    pg.add(gtsam.PriorFactorPose3(X(0), pg.pose(0), noise.from_sigmas([0.05, 0.05, 0.2, 5.0, 5.0, 5.0])), "prior")
-    print(f"{n_fix} fixes attached; odometry drift: scale {a.scale_error:+.3f}, yaw bias {a.yaw_bias_per_m:.1e} rad/m")
+    print(f"read {data['n_scan']} sweeps, {len(data['times'])} keyframes, {len(data['fixes'])} fixes "
+          f"in {data['read_s']:.0f} s (cached in {a.sim / 'lines_cache.pkl'})")
+    pg, n_fix = perturbed_graph(a, data, datum, lever)
+    print(f"{n_fix} fixes attached; odometry drift: scale {a.scale_error:+.3f}, yaw bias {a.yaw_bias_per_m:.1e} rad/m, "
+          f"white {a.trans_sigma} m/sqrt(m), {a.rot_sigma} rad/sqrt(m); attitude {a.attitude_sigma_deg} deg; "
+          f"GNSS {a.gnss}, vertical {a.gnss_vertical}")
+    fx = np.array([f[1][:2] for f in data["fixes"]])
+    gxy = np.array([gt_pose(gt, f[0])[:2, 3] for f in data["fixes"]])
+    if a.gnss == "sim":
+        print(f"sim fixes minus truth (body origin, lever {lever[:2]} ignored): mean {np.mean(fx - gxy, 0).round(2)} m, "
+              f"median {np.median(fx - gxy, 0).round(2)} m: the absolute frame the map offset is judged against")
+    cfg = BuildingLinesConfig(extrinsic_xyz=mount)
+    if a.no_tracking:
+        cfg.association.track_corrections = False
+    fe = BuildingLinesFrontend(cfg, FrontendContext(datum=datum, extras={"prior": maps["exact"]}))
+    fe.keyframes = copy.deepcopy(data["keyframes"])
+    fe.segment_counts.update(data["segments"])
+    fe.timing_s.update(data["timing_s"])
+    fe.n_timed.update(data["n_timed"])
     s = fe.summary()
     print("segments", s["segments"], "\nms/keyframe (extraction)", {k: round(v, 2) for k, v in s["ms_per_keyframe"].items()})
 
@@ -191,22 +267,30 @@ def gt_odometry(a) -> None:
         graph = pg
 
     rows = {}
-    dr = outage_ate(traj(pg, pg.values, datum), gt, man)
-    rows["dead reckoning"] = dr
-    for name, prior in maps.items():
+    rows["dead reckoning"] = outage_ate(traj(pg, pg.values, datum), gt, man)
+    which = [m for m in maps if m in a.maps]
+    for name in which:
+        prior = maps[name]
+        fe.timing_s.pop("association", None), fe.timing_s.pop("factor", None), fe.timing_s.pop("tracking", None)
+        fe.n_timed.pop("association", None), fe.n_timed.pop("factor", None)
+        fe.match_counts.clear()
+        t0 = time.perf_counter()
         base_v, v, nr = rebuild(R, fe, prior, a.rounds)
+        el = time.perf_counter() - t0
         if "odometry+gnss (no lines)" not in rows:
             rows["odometry+gnss (no lines)"] = outage_ate(traj(pg, base_v, datum), gt, man)
         rows[name] = outage_ate(traj(pg, v, datum), gt, man)
-        print(name, {k: rows[name][k] for k in ("ate_rmse_m", "ate_outage_rmse_m")},
-              "no lines:", rows["odometry+gnss (no lines)"]["ate_outage_rmse_m"], flush=True)
+        summ = fe.summary()
+        print(f"{name}: {nr} rounds in {el:.0f} s; ms/keyframe", {k: round(v_, 2) for k, v_ in summ["ms_per_keyframe"].items()},
+              f"keyframes with a line factor {summ['keyframes_with_factor']}/{len(fe.keyframes)}", flush=True)
         off = fe.offsets(v, pg)
-        rows[name].update(rounds=nr, offset=off, matches=fe.summary()["matches"])
+        rows[name].update(rounds=nr, offset=off, matches=summ["matches"])
         if off:
             c = np.array(off[0]["centre_enu"])
             expect = true_offset(c, pivot) if name == "shift2m_rot1deg" else np.zeros(2)
             rows[name]["offset_true_at_centre"] = expect.tolist()
             rows[name]["offset_error_m"] = float(np.linalg.norm(np.array(off[0]["offset_m"]) - expect))
+            rows[name]["rotation_error_deg"] = off[0]["rotation_deg"] - (1.0 if name == "shift2m_rot1deg" else 0.0)
         if name == "exact":
             from graphloc.lines.export import matched_lines_geojson
 
@@ -214,10 +298,11 @@ def gt_odometry(a) -> None:
             print(f"GeoJSON: {len(gj['features'])} features")
             if a.figure:
                 figure(a.figure, pg, v, base_v, gt, maps["exact"], man)
-    _, v, nr = rebuild(R, fe, maps["exact"], a.rounds, mode="pose_correction")
-    rows["exact, RIT pose correction"] = outage_ate(traj(pg, v, datum), gt, man)
-    _, v, nr = rebuild(R, fe, maps["shift2m_rot1deg"], a.rounds, mode="pose_correction")
-    rows["shift2m_rot1deg, RIT pose corr."] = outage_ate(traj(pg, v, datum), gt, man)
+    if a.rit:
+        for name in [m for m in ("exact", "shift2m_rot1deg") if m in which]:
+            _, v, nr = rebuild(R, fe, maps[name], a.rounds, mode="pose_correction")
+            rows[f"{name}, RIT pose correction"] = outage_ate(traj(pg, v, datum), gt, man)
+        fe.cfg.factor.mode = "point_to_line"
     report(rows)
 
 
@@ -249,11 +334,24 @@ def figure(path, pg, v, base_v, gt, prior, man):
 
 
 def report(rows) -> None:
+    print(f"{'':34s} {'ATE':>8s} {'outage ATE':>11s} {'horiz.':>8s} {'max':>8s}")
     for k, r in rows.items():
-        extra = f"   offset err {r['offset_error_m']:.2f} m" if "offset_error_m" in r else ""
-        o = r["ate_outage_rmse_m"]
-        print(f"{k:34s} ATE {r['ate_rmse_m']:7.2f} m   outage ATE {o if o is not None else float('nan'):7.2f} m"
-              f" ({r['outage_poses']} poses){extra}")
+        extra = (f"   offset err {r['offset_error_m']:.2f} m, rot err {r['rotation_error_deg']:+.2f} deg"
+                 if "offset_error_m" in r else "")
+        nan = float("nan")
+        o, oh = r["ate_outage_rmse_m"], r["ate_outage_horizontal_rmse_m"]
+        print(f"{k:34s} {r['ate_rmse_m']:7.2f}m {o if o is not None else nan:10.2f}m {oh if oh is not None else nan:7.2f}m"
+              f" {r.get('ate_outage_max_m', nan):7.2f}m ({r['outage_poses']} poses){extra}")
+    base = rows.get("odometry+gnss (no lines)", {}).get("ate_outage_rmse_m")
+    for k in ("exact", "shift2m_rot1deg", "missing20_extra5"):
+        if k in rows and base:
+            print(f"{k}: outage ATE {rows[k]['ate_outage_rmse_m']:.2f} m, {base / rows[k]['ate_outage_rmse_m']:.1f}x smaller "
+                  f"than without lines ({base:.2f} m)")
+    if "exact" in rows:
+        for k in ("shift2m_rot1deg", "missing20_extra5"):
+            if k in rows:
+                print(f"{k}: ATE {rows[k]['ate_rmse_m'] - rows['exact']['ate_rmse_m']:+.2f} m whole run, "
+                      f"{rows[k]['ate_outage_rmse_m'] - rows['exact']['ate_outage_rmse_m']:+.2f} m outage vs the exact map")
     print(json.dumps({k: {kk: vv for kk, vv in r.items() if kk != "matches"} for k, r in rows.items()}, default=float))
     for k, r in rows.items():
         if "matches" in r:
@@ -265,8 +363,19 @@ def main() -> None:
     ap.add_argument("--odometry", choices=["gt-perturbed", "kiss-icp"], default="gt-perturbed")
     ap.add_argument("--scale-error", type=float, default=0.01)
     ap.add_argument("--yaw-bias-per-m", type=float, default=1e-4)
-    ap.add_argument("--trans-sigma", type=float, default=0.02)
-    ap.add_argument("--rot-sigma", type=float, default=0.001)
+    ap.add_argument("--trans-sigma", type=float, default=0.02, help="odometry white noise, m per sqrt(m)")
+    ap.add_argument("--rot-sigma", type=float, default=0.001, help="odometry white noise, rad per sqrt(m)")
+    ap.add_argument("--attitude-sigma-deg", type=float, default=0.5, help="IMU gravity roll/pitch; 0: none")
+    ap.add_argument("--maps", nargs="+", default=["exact", "shift2m_rot1deg", "missing20_extra5"])
+    ap.add_argument("--rit", action="store_true", help="also the RIT pose-correction mode")
+    ap.add_argument("--no-tracking", action="store_true", help="batch matching against the estimate, no sequential pass")
+    ap.add_argument("--no-cache", action="store_true")
+    ap.add_argument("--gnss", choices=["sim", "white"], default="sim",
+                    help="sim: the bag's fixes (NLOS, Gauss-Markov: biased over minutes); white: truth + white noise "
+                         "of each fix's reported covariance (a controlled experiment)")
+    ap.add_argument("--gnss-vertical", choices=["full", "weak", "off"], default="off",
+                    help="the sim's fix altitude is biased ~+20 m by NLOS: off (graphloc's gnss.vertical: off) "
+                         "leaves z to odometry, IMU attitude and the start height; weak: >= 30 m sigma")
     ap.add_argument("--figure", type=Path, default=None)
     ap.add_argument("--sim", type=Path, required=True)
     ap.add_argument("--make-sim", action="store_true")

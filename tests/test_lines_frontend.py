@@ -38,13 +38,15 @@ def _scan(prior, pose: gtsam.Pose3, t: float, rng) -> LidarScan:
     return LidarScan(t=t, points=pts)
 
 
-def _run(use_lines: bool, shift=(1.5, -1.0), rot_deg=0.0, mode="point_to_line", rounds=4):
+def _run(use_lines: bool, shift=(1.5, -1.0), rot_deg=0.0, mode="point_to_line", rounds=4, gnss_after=True,
+         track=True, yaw_drift=0.006, scale=1.03):
     rng = np.random.default_rng(0)
     blocks = _blocks()
     true_prior = prior_from_polygons(blocks, DATUM)
     pub = [affinity.translate(affinity.rotate(b, rot_deg, origin=(50, 0)), *shift) for b in blocks]
     cfg = BuildingLinesConfig()
     cfg.factor.mode = mode
+    cfg.association.track_corrections = track
     ctx = FrontendContext(datum=DATUM, extras={"prior": prior_from_polygons(pub, DATUM)})
     fe = BuildingLinesFrontend(cfg, ctx)
     pg = PoseGraph()
@@ -56,7 +58,7 @@ def _run(use_lines: bool, shift=(1.5, -1.0), rot_deg=0.0, mode="point_to_line", 
         if k:
             d = truth[k - 1].between(truth[k])
             # biased odometry: 3 % scale and a slow yaw drift, so dead reckoning wanders off
-            d = gtsam.Pose3(d.rotation().compose(gtsam.Rot3.Yaw(0.006)), d.translation() * 1.03)
+            d = gtsam.Pose3(d.rotation().compose(gtsam.Rot3.Yaw(yaw_drift)), d.translation() * scale)
             est = est.compose(d)
             pg.add_keyframe(float(k), est)
             pg.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), d, odo), "lidar")
@@ -64,7 +66,7 @@ def _run(use_lines: bool, shift=(1.5, -1.0), rot_deg=0.0, mode="point_to_line", 
             pg.add_keyframe(0.0, est)
         fe.push(_scan(true_prior, truth[k], float(k), rng))
         fe.on_keyframe(pg, k)
-        if k < 12 or k >= n - 2:  # "GNSS" before and after an outage
+        if k < 12 or (gnss_after and k >= n - 2):  # "GNSS" before and after an outage
             pg.add(gtsam.GPSFactor(X(k), truth[k].translation() + rng.normal(0, 0.3, 3),
                                    gtsam.noiseModel.Isotropic.Sigma(3, 0.3)), "gnss")
     pg.add(gtsam.PriorFactorPose3(X(0), truth[0], gtsam.noiseModel.Diagonal.Sigmas(
@@ -164,3 +166,20 @@ def test_prior_datum_must_be_the_world_datum():
     fe = BuildingLinesFrontend(BuildingLinesConfig(), FrontendContext(datum=Datum(60.0, 24.0, 0.0), extras={"prior": prior}))
     with pytest.raises(ValueError, match="not the world datum"):
         _ = fe.prior
+
+
+def test_sequential_matching_holds_an_outage_batch_matching_loses():
+    # GNSS only at the start, then a strong yaw drift: the drifted estimate leaves the 2.5 m gate within a few
+    # keyframes, so matching every keyframe against it at once (track=False) keeps only the early matches;
+    # walking the keyframes in order, each predicted from the corrected one before, never loses the walls
+    base = _run(False, gnss_after=False, yaw_drift=0.015)[3][12:]
+    batch = _run(True, gnss_after=False, yaw_drift=0.015, track=False)[3][12:]
+    fe, pg, values, err, changed = _run(True, gnss_after=False, yaw_drift=0.015, track=True)
+    rms = lambda e: float(np.sqrt(np.mean(e ** 2)))
+    assert rms(base) > 15.0
+    assert rms(batch) > 3.0  # batch matching: metres off by the end
+    assert rms(err[12:]) < 0.35 and np.abs(err[12:]).max() < 0.5
+    assert changed[0] is True and changed[-1] is False
+    s = fe.summary()
+    assert s["matches"]["tracking: keyframes corrected"] >= 50
+    assert s["keyframes_with_factor"] == 60

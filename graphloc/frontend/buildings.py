@@ -27,10 +27,11 @@ import gtsam
 import numpy as np
 
 from ..graph import noise
-from ..graph.pose_graph import PoseGraph, X
+from ..graph.pose_graph import PoseGraph, V, X
 from ..lines.association import AssociationResult, associate
 from ..lines.factor import LineMeasurements, line_factor, pose_correction
 from ..lines.segments import Segments, extract_segments
+from ..lines.tracking import LineTracker
 from ..lines.virtual_scan import virtual_scan
 from ..types import LidarScan, Stamped
 from .base import Frontend, FrontendContext
@@ -133,45 +134,57 @@ class BuildingLinesFrontend(Frontend):
         self._last_values, self._last_pg = values, pg
         if self.prior is None:
             return False
+        ac = self.cfg.association
+        first = all(kf.matches is None for kf in self.keyframes.values())
+        if not ac.track_corrections:
+            changed = False
+            for i in sorted(self.keyframes):
+                if (self.keyframes[i].matches is None or self.cfg.reassociate) and values.exists(X(i)):
+                    changed |= self._match_keyframe(pg, i, values, insert_into=values)
+            return changed
+        changed, tracked = self._track(pg, values)
+        if first and ac.seed_from_tracking and tracked:
+            self._seed(pg, values, tracked)
+            changed = True
+        return changed
+
+    def _track(self, pg: PoseGraph, values: gtsam.Values) -> tuple[bool, dict[int, gtsam.Pose3]]:
+        """Sequential matching (graphloc.lines.tracking): every keyframe in time order, matched at the pose
+        its predecessors' line alignments imply; returns whether any matches changed and the tracked poses."""
+        ac, fc = self.cfg.association, self.cfg.factor
+        tr = LineTracker(ac.track_sigma_xy, np.radians(ac.track_sigma_yaw_deg), ac.track_drift_xy,
+                         np.radians(ac.track_drift_yaw_deg), ac.track_gate_chi2)
         changed = False
-        C = gtsam.Pose3()  # correction carried along the drive (association only, see _track)
-        for i in sorted(self.keyframes):
-            kf = self.keyframes[i]
-            if kf.matches is not None and not self.cfg.reassociate:
-                continue
+        tracked: dict[int, gtsam.Pose3] = {}
+        for i in range(len(pg)):
             if not values.exists(X(i)):
                 continue
             T = values.atPose3(X(i))
-            changed |= self._match_keyframe(pg, i, values, insert_into=values,
-                                            pose=C.compose(T) if self.cfg.association.track_corrections else None)
-            if self.cfg.association.track_corrections:
-                C = self._track(kf, C, T, values)
-        return changed
+            pred = tr.predict(T)
+            kf = self.keyframes.get(i)
+            if kf is not None and (kf.matches is None or self.cfg.reassociate):
+                changed |= self._match_keyframe(pg, i, values, insert_into=values, pose=pred)
+            m = self.measurements(kf) if kf is not None else None
+            if m is not None:
+                areas = tuple(int(a) for a in np.unique(m.area))
+                local = np.searchsorted(np.array(areas), m.area)
+                mm = LineMeasurements(m.points, m.normal, m.anchor, m.sigma, local, m.segment)
+                offs = [self._offset(values, a) for a in areas] if self.cfg.offset.enabled else []
+                centres = np.stack([self._area_centre[a] for a in areas])
+                robust_k = fc.robust_k if fc.robust != "none" else None
+                if not tr.update(T, offs, centres, mm, robust_k, ac.max_distance):
+                    self.match_counts["tracking: alignment refused or ill-posed"] += 1
+            tracked[i] = tr.C.compose(T)
+        self.match_counts["tracking: keyframes corrected"] += tr.updates
+        return changed, tracked
 
-    def _track(self, kf: KeyframeLines, C: gtsam.Pose3, T: gtsam.Pose3, values: gtsam.Values) -> gtsam.Pose3:
-        """Carry the local line alignment forward: an estimate that drifted (odometry through an outage,
-        before any line factor) is re-aligned keyframe by keyframe, so the next keyframe is matched from
-        where the last one's facades put it, not from the drifted estimate."""
-        m = self.measurements(kf)
-        if m is None or len(kf.matches) < self.cfg.factor.correction_min_matches:
-            return C
-        areas = tuple(int(a) for a in np.unique(m.area))
-        local = np.searchsorted(np.array(areas), m.area)
-        mm = LineMeasurements(m.points, m.normal, m.anchor, m.sigma, local, m.segment)
-        offs = [self._offset(values, a) for a in areas] if self.cfg.offset.enabled else []
-        centres = np.stack([self._area_centre[a] for a in areas])
-        out = pose_correction(C.compose(T), offs, centres, mm, self.cfg.factor.correction_loose_sigma)
-        if out is None:
-            return C
-        pose, cov = out
-        ac = self.cfg.association
-        # only a well-conditioned alignment (not a corridor's free along-street axis) and a plausible step
-        if np.sqrt(np.linalg.eigvalsh(cov[3:5, 3:5]).max()) > ac.track_max_sigma:
-            return C
-        Cn = pose.compose(T.inverse())
-        if np.linalg.norm(Cn.translation()[:2] - C.translation()[:2]) > ac.max_distance:
-            return C
-        return Cn
+    def _seed(self, pg: PoseGraph, values: gtsam.Values, tracked: dict[int, gtsam.Pose3]) -> None:
+        """Start the next optimisation from the tracked poses (velocities turned with them)."""
+        for i, P in tracked.items():
+            if pg.has_nav_states and values.exists(V(i)):
+                dR = P.rotation().compose(values.atPose3(X(i)).rotation().inverse())
+                values.update(V(i), dR.rotate(values.atVector(V(i))))
+            values.update(X(i), P)
 
     # -- matching ----------------------------------------------------------------------------
 

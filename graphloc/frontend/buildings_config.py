@@ -71,10 +71,22 @@ class AssociationConfig(_Model):
     collinear_tol: float = Field(0.5, ge=0.0, description="two edges on one line within this: not ambiguous")
     check_facing: bool = Field(True, description="the sensor must be on the outward side of the edge")
     one_to_one: bool = Field(True, description="each prior edge takes at most one segment per keyframe")
-    track_corrections: bool = Field(True, description="batch: match each keyframe from the pose the previous "
-                                                      "keyframe's line alignment implies, so drift beyond the "
-                                                      "distance gate is caught up keyframe by keyframe")
-    track_max_sigma: float = Field(0.3, gt=0.0, description="an alignment this uncertain (m, worst axis) is not carried")
+    track_corrections: bool = Field(True, description="batch: walk the keyframes in time order, match each one "
+                                                      "from the pose the previous keyframes' line alignments imply "
+                                                      "(graphloc.lines.tracking), so drift never builds up past "
+                                                      "the distance gate")
+    track_sigma_xy: float = Field(2.0, gt=0.0, description="tracking: sigma of the estimate at the start, m")
+    track_sigma_yaw_deg: float = Field(2.0, gt=0.0, description="tracking: its yaw sigma at the start, deg")
+    track_drift_xy: float = Field(0.02, ge=0.0, description="tracking: position sigma growth per metre travelled "
+                                                             "(LiDAR odometry drift, ~1 %, with margin)")
+    track_drift_yaw_deg: float = Field(0.02, ge=0.0, description="tracking: yaw sigma growth per metre, deg "
+                                                                 "(LiDAR odometry ~0.005 deg/m, with margin)")
+    track_gate_chi2: float = Field(16.27, gt=0.0, description="tracking: a correction past this Mahalanobis "
+                                                              "distance (3 dof; 16.27 = 99.9 %) from the "
+                                                              "prediction is refused")
+    seed_from_tracking: bool = Field(True, description="batch, first round: start the next optimisation from the "
+                                                       "tracked poses (a drifted estimate is too far for the "
+                                                       "robust line factors to pull back on their own)")
 
 
 class LineFactorConfig(_Model):

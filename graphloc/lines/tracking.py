@@ -1,0 +1,145 @@
+"""Sequential line tracking: match each keyframe from where the previous keyframes' facades put it.
+
+Why: a batch estimate that drifted through a GNSS outage is metres off by the time it reaches the
+middle of the outage; matching every keyframe against that estimate at once finds nothing past the
+distance gate, and the few matches left cannot pull the trajectory back. Walking the keyframes in
+time order instead, each one is predicted from the previous, already corrected one (the estimate's
+own relative motion, i.e. the odometry), matched, and corrected, so the error the gate sees is only
+the drift since the last keyframe with facades.
+
+The state is a planar correction ``C`` (world frame, applied as ``C * T_i`` to the estimate) and its
+3x3 covariance over ``[dx, dy, dyaw]`` about the body origin. It is a small extended Kalman filter:
+
+- predict: the covariance grows with the distance travelled (``drift_xy`` m and ``drift_yaw`` rad
+  per metre, added to the standard deviation: odometry drift is a bias far more than a random walk),
+  and a yaw uncertainty becomes a position uncertainty as the vehicle moves away;
+- update: Gauss-Newton on the matched points' point-to-line residuals plus the prediction as a
+  prior, with Cauchy weights (a wrong match is down-weighted, not trusted). In a straight canyon the
+  lines fix only the cross-street position and the yaw; the along-street axis keeps the prediction.
+  A correction the prediction does not allow (Mahalanobis distance past ``gate_chi2``, 3 dof) is
+  refused and counted: one wrong match under an arcade must not turn the heading by ten degrees.
+
+The map offset variables are held at their current values here; the smoother estimates them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import gtsam
+import numpy as np
+
+from .factor import LineMeasurements
+
+__all__ = ["planar_alignment", "LineTracker"]
+
+_J = np.array([[0.0, -1.0], [1.0, 0.0]])
+
+
+def _lines_in_world(offsets: Sequence[gtsam.Pose2], centres: np.ndarray, m: LineMeasurements):
+    """Each measurement's line (n_w . w = d_w) moved from the published map into the world by its area offset."""
+    if not offsets:
+        return m.normal, (m.normal * m.anchor).sum(1)
+    centres = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
+    RD = np.stack([o.rotation().matrix() for o in offsets])[m.area]
+    tD = np.stack([np.array([o.x(), o.y()]) for o in offsets])[m.area]
+    c = centres[m.area]
+    nw = np.einsum("nji,nj->ni", RD, m.normal)
+    dw = (m.normal * m.anchor).sum(1) - (m.normal * (c + tD - np.einsum("nij,nj->ni", RD, c))).sum(1)
+    return nw, dw
+
+
+def planar_alignment(pose: gtsam.Pose3, offsets: Sequence[gtsam.Pose2], centres: np.ndarray, m: LineMeasurements,
+                     prior_cov: Optional[np.ndarray] = None, robust_k: Optional[float] = None,
+                     iterations: int = 5, min_eig: float = 1e-3) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """Planar correction ``x = [dx, dy, dyaw]`` (world, about the body origin) aligning the points to their lines.
+
+    With ``prior_cov`` the correction also pays ``x^T prior_cov^-1 x`` (the prediction); with ``robust_k``
+    each residual gets a Cauchy weight of that width in sigmas. Returns ``(x, information)`` with the 3x3
+    information of the solution, or None when the system does not fix x, y and yaw.
+    """
+    nw, dw = _lines_in_world(offsets, centres, m)
+    T = pose.matrix()
+    b = T[:2, 3]
+    q0 = m.points @ T[:2, :3].T  # body-origin-relative world offsets of the points
+    W0 = 1.0 / m.sigma ** 2
+    Pinv = np.linalg.inv(prior_cov) if prior_cov is not None else np.zeros((3, 3))
+    x = np.zeros(3)
+    A = Pinv
+    for _ in range(iterations):
+        c_, s_ = np.cos(x[2]), np.sin(x[2])
+        q = q0 @ np.array([[c_, -s_], [s_, c_]]).T
+        r = (nw * (b + q + x[:2])).sum(1) - dw
+        W = W0 if robust_k is None else W0 / (1.0 + r * r * W0 / robust_k ** 2)
+        Jm = np.column_stack([nw, (nw * (q @ _J.T)).sum(1)])
+        A = Jm.T @ (Jm * W[:, None]) + Pinv
+        if np.linalg.eigvalsh(A).min() < min_eig * W0.max():
+            return None
+        step = np.linalg.solve(A, Jm.T @ (r * W) + Pinv @ x)
+        x = x - step
+        if np.abs(step).max() < 1e-6:
+            break
+    return x, A
+
+
+def apply_correction(pose: gtsam.Pose3, x: np.ndarray) -> gtsam.Pose3:
+    """The pose moved by the planar correction x = [dx, dy, dyaw] (world, about its own origin)."""
+    R = gtsam.Rot3.Yaw(float(x[2])).compose(pose.rotation())
+    t = pose.translation()
+    return gtsam.Pose3(R, gtsam.Point3(t[0] + x[0], t[1] + x[1], t[2]))
+
+
+@dataclass
+class LineTracker:
+    """The correction carried along the drive (see the module docstring) and its covariance."""
+
+    sigma_xy: float = 2.0
+    sigma_yaw: float = 0.03
+    drift_xy: float = 0.02
+    drift_yaw: float = 0.0003
+    gate_chi2: float = 16.27  # 3 dof, 99.9 %
+    C: gtsam.Pose3 = field(default_factory=gtsam.Pose3)
+    P: Optional[np.ndarray] = None
+    _last_xy: Optional[np.ndarray] = None
+    updates: int = 0
+    rejected: int = 0
+
+    def __post_init__(self) -> None:
+        if self.P is None:
+            self.P = np.diag([self.sigma_xy ** 2, self.sigma_xy ** 2, self.sigma_yaw ** 2])
+
+    def predict(self, T: gtsam.Pose3) -> gtsam.Pose3:
+        """The corrected pose of the estimate ``T``; grows the covariance by the distance since the last call."""
+        pred = self.C.compose(T)
+        xy = pred.translation()[:2]
+        if self._last_xy is not None:
+            d = xy - self._last_xy
+            dist = float(np.hypot(*d))
+            F = np.array([[1.0, 0.0, -d[1]], [0.0, 1.0, d[0]], [0.0, 0.0, 1.0]])  # yaw error moves the new origin
+            P = F @ self.P @ F.T
+            s = np.sqrt(np.diag(P))
+            grow = np.array([self.drift_xy, self.drift_xy, self.drift_yaw]) * dist
+            P += np.diag((s + grow) ** 2 - s ** 2)
+            self.P = 0.5 * (P + P.T)
+        self._last_xy = xy
+        return pred
+
+    def update(self, T: gtsam.Pose3, offsets: Sequence[gtsam.Pose2], centres: np.ndarray, m: LineMeasurements,
+               robust_k: Optional[float], max_step: float) -> bool:
+        """Fuse one keyframe's matched lines (measured at the predicted pose ``C * T``); False if not used."""
+        pred = self.C.compose(T)
+        out = planar_alignment(pred, offsets, centres, m, prior_cov=self.P, robust_k=robust_k)
+        if out is None:
+            return False
+        x, A = out
+        if np.hypot(x[0], x[1]) > max_step or float(x @ np.linalg.solve(self.P, x)) > self.gate_chi2:
+            self.rejected += 1
+            return False  # a jump the prediction does not allow: the matches were not what they seemed
+        corrected = apply_correction(pred, x)
+        self.C = corrected.compose(T.inverse())
+        self.P = np.linalg.inv(A)
+        self.P = 0.5 * (self.P + self.P.T)
+        self._last_xy = corrected.translation()[:2]
+        self.updates += 1
+        return True
