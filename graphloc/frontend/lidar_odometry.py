@@ -14,6 +14,7 @@ from typing import Callable, Optional
 
 import gtsam
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..config import LidarConfig
 from ..graph import noise
@@ -196,10 +197,11 @@ class LidarOdometryFrontend(Frontend):
         # the local map changes slowly between keyframes: thin it again only every few keyframes
         cache = getattr(self, "_map_cache", None)
         if cache is None or i - cache[0] >= self.cfg.cov_map_refresh:
-            cache = (i, voxel_down_sample(self.odom.local_map.point_cloud(), self.kiss_config.mapping.voxel_size))
+            pts = voxel_down_sample(self.odom.local_map.point_cloud(), self.kiss_config.mapping.voxel_size)
+            cache = (i, pts, cKDTree(pts[:, :2] if self._planar else pts))
             self._map_cache = cache
-        map_pts = cache[1]
-        geo = point_to_plane_information(self._last_dense, self.poses[-1], map_pts,
+        map_pts, map_tree = cache[1], cache[2]
+        geo = point_to_plane_information(self._last_dense, self.poses[-1], map_pts, map_tree=map_tree,
                                          k=self.cfg.cov_neighbours, max_points=self.cfg.cov_max_points,
                                          max_distance=4.0 * self.kiss_config.mapping.voxel_size,
                                          sigma_floor=self.cfg.cov_sigma_floor_m, planar=bool(self._planar))

@@ -10,6 +10,7 @@ the graph needs to let GNSS or the building map take over there.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -32,13 +33,15 @@ class RegistrationGeometry:
 def point_to_plane_information(source: np.ndarray, world_T_sensor: np.ndarray, map_points: np.ndarray,
                                k: int = 8, max_points: int = 1500, max_distance: float = 1.0,
                                sigma_floor: float = 0.02, planar: bool = False,
-                               rng_seed: int = 0) -> RegistrationGeometry:
+                               rng_seed: int = 0, map_tree: Optional[cKDTree] = None) -> RegistrationGeometry:
     """Information of the pose of ``source`` (sensor frame) registered at ``world_T_sensor`` against ``map_points``.
 
     Residual per point: r = n . (R p + t - q), with n, q the normal and centroid of its k nearest
     map neighbours. Perturbing the pose on the right, T Exp([w, v]), gives the Jacobian row
     [p x m, m] with m = R^T n (the normal in the sensor frame). ``planar`` estimates normals in
     the xy plane (2D scans, where a 3D fit of collinear points has no defined normal).
+    ``map_tree``: a KD-tree already built over ``map_points`` (xy only when ``planar``): the local
+    map changes slowly, and building the tree is most of this function's cost on a 3D scan.
     """
     src = np.asarray(source, dtype=np.float64).reshape(-1, 3)
     mp = np.asarray(map_points, dtype=np.float64).reshape(-1, 3)
@@ -50,7 +53,7 @@ def point_to_plane_information(source: np.ndarray, world_T_sensor: np.ndarray, m
     R, t = world_T_sensor[:3, :3], world_T_sensor[:3, 3]
     pw = src @ R.T + t
     dims = 2 if planar else 3
-    tree = cKDTree(mp[:, :dims])
+    tree = map_tree if map_tree is not None else cKDTree(mp[:, :dims])
     dist, nn = tree.query(pw[:, :dims], k=k)
     # a close first neighbour (a correspondence), and a neighbourhood still local enough to be one surface
     ok = (dist[:, 0] <= 0.4 * max_distance) & (dist[:, -1] <= max_distance)

@@ -49,11 +49,17 @@ class IncrementalSmoother:
         p.setFactorization(factorization)
         p.setRelinearizeThreshold(relinearize_threshold)
         p.relinearizeSkip = int(relinearize_skip)
+        # reuse the slots of marginalised factors: without it iSAM2's factor list only grows, and each
+        # update slows down over hours (gtsam issues #1452, #1935); bench/bench_online_soak.py shows it
+        p.findUnusedFactorSlots = True
         self.lag_s = float(lag_s)
         self.smoother = gtsam.IncrementalFixedLagSmoother(self.lag_s, p)
         self.extra_iterations = int(extra_iterations)
         self.next_factor = 0  # first PoseGraph factor index not yet handed over
-        self.sent_keys: set[int] = set()  # every variable ever added (marginalised ones included)
+        # variables added and not yet forgotten; keyframe variables (x, v, b) that left the window
+        # are folded into a per-letter watermark so the set stays the size of the window
+        self.sent_keys: set[int] = set()
+        self._gone_below: dict[str, int] = {}
         self.rejections = Rejections()
         self.updates = 0
         self.update_s = 0.0
@@ -86,15 +92,15 @@ class IncrementalSmoother:
             if f is None:  # removed before it was ever sent (gated)
                 continue
             keys = [int(k) for k in f.keys()]
-            stale = [k for k in keys if k in self.sent_keys and k not in in_window]
-            missing = [k for k in keys if k not in self.sent_keys and not pg.values.exists(k)]
+            stale = [k for k in keys if (k in self.sent_keys and k not in in_window) or self._forgotten(k)]
+            missing = [k for k in keys if k not in self.sent_keys and not stale and not pg.values.exists(k)]
             if stale or missing:
                 reason = "key_outside_lag" if stale else "key_without_value"
                 self.rejections.add(reason, f"factor {idx} ({pg.tags[idx]})")
                 refused.append(idx)
                 continue
             for k in keys:
-                if k not in self.sent_keys and not values.exists(k):
+                if k not in self.sent_keys and not self._forgotten(k) and not values.exists(k):
                     values.insert(k, pg.values.atPose3(k) if _key_index(k)[0] in "xX" else _copy_value(pg.values, k))
                     new_keys.append(k)
                 stamps[k] = self._key_time(pg, k, t_new)
@@ -109,9 +115,37 @@ class IncrementalSmoother:
             self.sent_keys.update(new_keys)
             self.updates += 1
             self._estimate = None
+            if self.updates % 100 == 0:
+                self._fold_marginalised()
         dt = time.perf_counter() - t0
         self.update_s += dt
         return SyncResult(sent, new_keys, refused, dt)
+
+    def _forgotten(self, key: int) -> bool:
+        c, i = _key_index(key)
+        return i < self._gone_below.get(c, 0)
+
+    def _fold_marginalised(self) -> None:
+        """Move keyframe variables that left the window out of ``sent_keys`` into the watermark.
+
+        Marginalisation follows time, and keyframe indices follow time, so every x/v/b index below
+        the oldest one still in the window is gone for good; landmarks stay in the set (a map's worth).
+        """
+        window = self.window_keys()
+        oldest: dict[str, int] = {}
+        for k in window:
+            c, i = _key_index(k)
+            if c in "xvb":
+                oldest[c] = min(oldest.get(c, i), i)
+        gone = []
+        for k in self.sent_keys:
+            c, i = _key_index(k)
+            if c in oldest and i < oldest[c] and k not in window:
+                gone.append(k)
+        for k in gone:
+            c, i = _key_index(k)
+            self._gone_below[c] = max(self._gone_below.get(c, 0), i + 1)
+            self.sent_keys.discard(k)
 
     # -- reading -----------------------------------------------------------------------------
 
@@ -132,7 +166,7 @@ class IncrementalSmoother:
 
     def marginalised(self, keys: Iterable[int]) -> list[int]:
         w = self.window_keys()
-        return [k for k in keys if k in self.sent_keys and k not in w]
+        return [k for k in keys if (k in self.sent_keys and k not in w) or self._forgotten(k)]
 
 
 def _copy_value(values: gtsam.Values, key: int):
