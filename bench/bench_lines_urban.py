@@ -1,15 +1,26 @@
 """Building lines on a simulated urban drive with a GNSS outage: ATE with and without, map errors.
 
     .venv/bin/python bench/bench_lines_urban.py --sim DIR [--make-sim] [--length 1500] [--outage 600]
+        [--gnss sim|white] [--maps exact shift2m_rot1deg missing20_extra5] [--rit] [--no-tracking]
 
-One batch run ``OfflinePipeline(cfg, ["lidar", "gnss", "buildings"], datum=prior.datum)`` on the
-simulator's bag (VLP-16 preset, KISS-ICP odometry) gives the graph; the same graph without its
-building factors is the lidar+gnss baseline (building factors only enter after the first
-optimisation, so the baseline's first estimate is exactly what a run without them gives). Then the
-building factors are rebuilt against each published map (exact, shifted 2 m + rotated 1 deg,
-20 % missing + 5 % extra) from the stored segments, and re-optimised. Prints ATE (whole run and
-over the outage), the offset estimate and ms per keyframe. Use --make-sim to simulate first
-(Helsinki, true world = OSM minus 5 % of the buildings that the published map still shows).
+Default (``--odometry gt-perturbed``): keyframes every second sweep of the simulator's bag (VLP-16),
+segments extracted by the buildings frontend (cached in DIR/lines_cache.pkl), odometry made from
+ground truth with a KISS-ICP-like drift that scales with distance (1 % scale, 1e-4 rad/m yaw bias,
+white noise per sqrt(m)), IMU gravity attitude on roll/pitch, and the bag's GNSS fixes (altitude
+off: the sim's is biased ~+20 m by NLOS). The same graph is optimised without building lines, then
+with them against each published map (exact; shifted 2 m + rotated 1 deg; 20 % missing + 5 %
+extra), and with the exact map and no offset variable (a map known to be right). Prints, per row,
+ATE over the whole run and over the outage (3D and horizontal, unaligned), the map offset error,
+ms per keyframe, and the ratios the issue's goals ask for.
+
+``--gnss white`` replaces each fix by the truth plus white noise of its reported covariance: a
+control that separates what the lines do from the sim GNSS's mean error over the drive (its
+Gauss-Markov errors, correlated over a minute, do not average out in the 3 minutes before the
+outage, and the map offset is only observable against GNSS). ``--no-tracking`` matches every
+keyframe against the estimate at once (the first version's batch matching) for comparison.
+``--odometry kiss-icp`` runs the whole OfflinePipeline on the bag instead (slow: ~10 min).
+Use --make-sim to simulate first (Helsinki, true world = OSM minus 5 % of the buildings that the
+published map still shows).
 """
 
 from __future__ import annotations
@@ -272,7 +283,7 @@ def gt_odometry(a) -> None:
     for name in which:
         prior = maps[name]
         fe.timing_s.pop("association", None), fe.timing_s.pop("factor", None), fe.timing_s.pop("tracking", None)
-        fe.n_timed.pop("association", None), fe.n_timed.pop("factor", None)
+        fe.n_timed.pop("association", None), fe.n_timed.pop("factor", None), fe.n_timed.pop("tracking", None)
         fe.match_counts.clear()
         t0 = time.perf_counter()
         base_v, v, nr = rebuild(R, fe, prior, a.rounds)
@@ -298,6 +309,13 @@ def gt_odometry(a) -> None:
             print(f"GeoJSON: {len(gj['features'])} features")
             if a.figure:
                 figure(a.figure, pg, v, base_v, gt, maps["exact"], man)
+    if "exact" in which and not a.no_trusted:
+        # the same exact map with no offset variable: what a surveyed map (known to be right) gives; with the
+        # offset free, the map follows the GNSS's mean error over the drive instead
+        fe.cfg.offset.enabled = False
+        _, v, nr = rebuild(R, fe, maps["exact"], a.rounds)
+        rows["exact, offset off (map trusted)"] = outage_ate(traj(pg, v, datum), gt, man)
+        fe.cfg.offset.enabled = True
     if a.rit:
         for name in [m for m in ("exact", "shift2m_rot1deg") if m in which]:
             _, v, nr = rebuild(R, fe, maps[name], a.rounds, mode="pose_correction")
@@ -370,6 +388,7 @@ def main() -> None:
     ap.add_argument("--rit", action="store_true", help="also the RIT pose-correction mode")
     ap.add_argument("--no-tracking", action="store_true", help="batch matching against the estimate, no sequential pass")
     ap.add_argument("--no-cache", action="store_true")
+    ap.add_argument("--no-trusted", action="store_true", help="skip the exact map with the offset variable off")
     ap.add_argument("--gnss", choices=["sim", "white"], default="sim",
                     help="sim: the bag's fixes (NLOS, Gauss-Markov: biased over minutes); white: truth + white noise "
                          "of each fix's reported covariance (a controlled experiment)")

@@ -4,8 +4,12 @@ Extraction (virtual scan -> RDP -> segments, :mod:`graphloc.lines`) runs in ``on
 scan whose time equals the keyframe's. Association needs the pose in the world frame, so:
 
 - batch (``OfflinePipeline``): the pipeline moves the dead-reckoned guess into the world only after
-  the whole stream, so matching happens in ``after_optimise`` against the current estimate; every
-  round re-matches every keyframe (``reassociate``) and swaps the factors whose matches changed;
+  the whole stream, so matching happens in ``after_optimise``. It walks the keyframes in time order
+  (``association.track_corrections``, :mod:`graphloc.lines.tracking`): each is matched at the pose its
+  predecessors' line alignments imply, not at the estimate, which may have drifted metres past the
+  distance gate through a GNSS outage; on the first round the tracked poses also seed the next
+  optimisation (``seed_from_tracking``). Every round re-matches every keyframe (``reassociate``) and
+  swaps the factors whose matches changed;
 - online (the daemon): with ``associate_on_keyframe="always"``, or ``"auto"`` while the driver
   sets ``context.extras["world_anchored"] = True`` (GNSS has tied the graph to the world), the new
   keyframe is matched at once against its predicted pose ``pg.values[X(i)]``.
@@ -164,6 +168,7 @@ class BuildingLinesFrontend(Frontend):
             kf = self.keyframes.get(i)
             if kf is not None and (kf.matches is None or self.cfg.reassociate):
                 changed |= self._match_keyframe(pg, i, values, insert_into=values, pose=pred)
+            t0 = time.perf_counter()
             m = self.measurements(kf) if kf is not None else None
             if m is not None:
                 areas = tuple(int(a) for a in np.unique(m.area))
@@ -174,6 +179,8 @@ class BuildingLinesFrontend(Frontend):
                 robust_k = fc.robust_k if fc.robust != "none" else None
                 if not tr.update(T, offs, centres, mm, robust_k, ac.max_distance):
                     self.match_counts["tracking: alignment refused or ill-posed"] += 1
+                self.timing_s["tracking"] += time.perf_counter() - t0
+                self.n_timed["tracking"] += 1
             tracked[i] = tr.C.compose(T)
         self.match_counts["tracking: keyframes corrected"] += tr.updates
         return changed, tracked
