@@ -109,3 +109,50 @@ def test_fast_gicp_pair_segments_agree_under_the_reference_transform():
     assert out["segments_a"] == 2 and out["segments_b"] == 1 and out["pairs"] == 1
     assert out["median_distance_m"] < 0.1
     assert min(out["a"]["length_m"]) > 4.0
+
+
+def test_deskew_straightens_a_wall_swept_while_driving():
+    # a wall across the road at x = 20, swept in 0.1 s by a sensor doing 10 m/s along x, turning at 0.5 rad/s:
+    # each return is taken from where the sensor was at its own time
+    from graphloc.lines.virtual_scan import deskew_points
+
+    ys = np.linspace(-8, 8, 400)
+    tp = 100.0 + np.linspace(0.0, 0.1, len(ys))
+    t_ref = 100.05
+    v, w = 10.0, 0.5
+    pts = []
+    for y, t in zip(ys, tp):
+        dt = t - t_ref
+        th = w * dt
+        pos = np.array([v * dt, 0.0])  # sensor position at t in the t_ref frame (first order)
+        R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+        q = R.T @ (np.array([20.0, y]) - pos)  # the wall point in the sensor frame at t
+        pts.append([q[0], q[1], 1.0])
+    pts = np.array(pts)
+    raw_spread = np.ptp(pts[:, 0])
+    fixed = deskew_points(pts, tp, t_ref, np.array([0.0, 0.0, w, v, 0.0, 0.0]))
+    assert raw_spread > 0.9  # a metre of smear across the sweep
+    assert np.abs(fixed[:, 0] - 20.0).max() < 0.02 and np.abs(fixed[:, 1] - ys).max() < 0.02
+    assert deskew_points(pts, None, t_ref, np.zeros(6)) is pts
+
+
+def test_frontend_takes_the_sweep_of_a_mid_sweep_keyframe():
+    import gtsam
+
+    from graphloc.frontend.base import FrontendContext
+    from graphloc.frontend.buildings import BuildingLinesFrontend
+    from graphloc.graph.pose_graph import PoseGraph
+    from graphloc.types import LidarScan
+
+    rng = np.random.default_rng(3)
+    fe = BuildingLinesFrontend(BuildingLinesConfig(), FrontendContext())
+    pg = PoseGraph()
+    p = _street(rng)
+    fe.push(LidarScan(t=10.0, points=p, point_times=np.linspace(10.0, 10.1, len(p))))
+    pg.add_keyframe(10.05, gtsam.Pose3())  # KISS-ICP's deskewed pose: mid-sweep
+    fe.on_keyframe(pg, 0)
+    assert 0 in fe.keyframes and len(fe.keyframes[0].segments) >= 2
+    fe.push(LidarScan(t=11.0, points=p, point_times=np.linspace(11.0, 11.1, len(p))))
+    pg.add_keyframe(11.5, gtsam.Pose3())  # another sensor's keyframe after the sweep
+    fe.on_keyframe(pg, 1)
+    assert 1 not in fe.keyframes

@@ -124,7 +124,12 @@ class BuildingLinesConfig(_Model):
     prior_path: Optional[str] = Field(None, description="prior file (priors.load_prior); context.extras['prior'] wins")
     extrinsic_xyz: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="body_T_lidar translation, m")
     extrinsic_rpy: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="body_T_lidar roll/pitch/yaw, rad")
-    scan_time_tol_s: float = Field(1e-4, ge=0.0, description="keyframe time must equal the scan time this closely")
+    scan_time_tol_s: float = Field(1e-4, ge=0.0, description="keyframe time must equal the scan time (or lie "
+                                                             "within its sweep) this closely")
+    deskew: bool = Field(True, description="move each sweep's points to the keyframe time with the predicted "
+                                           "motion (needs point_times)")
+    deskew_max_dt_s: float = Field(0.5, gt=0.0, description="no deskew when the previous keyframe is older "
+                                                            "(its motion says little about this sweep)")
     associate_on_keyframe: Literal["auto", "always", "never"] = Field(
         "auto", description="associate as each keyframe arrives (online daemon): 'auto' does it when "
                             "context.extras['world_anchored'] is true; batch runs associate in after_optimise")

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..frontend.buildings_config import VirtualScanConfig
 
-__all__ = ["VirtualScan", "virtual_scan", "ground_plane", "is_planar"]
+__all__ = ["VirtualScan", "virtual_scan", "ground_plane", "is_planar", "deskew_points"]
 
 
 @dataclass(frozen=True)
@@ -102,3 +102,19 @@ def virtual_scan(points: np.ndarray, cfg: VirtualScanConfig) -> VirtualScan:
     bs = b[o]
     sel = o[np.flatnonzero(np.r_[True, bs[1:] != bs[:-1]])]
     return VirtualScan(p[sel], rr[sel], b[sel], B, plane, n_in)
+
+
+def deskew_points(points: np.ndarray, point_times: Optional[np.ndarray], t_ref: float,
+                  twist: Optional[np.ndarray]) -> np.ndarray:
+    """Sweep points moved into the sensor frame at ``t_ref`` under a constant sensor twist.
+
+    A spinning sensor takes 0.1 s per sweep: at 10 m/s the last returns are a metre from where the
+    first ones were taken, enough to bend a facade across the gate. ``twist`` is [omega, v] in the
+    sensor frame (rad/s, m/s); first order in the motion, p' = p + (omega x p + v) (t - t_ref), within
+    a centimetre over one sweep at city speeds and turn rates. No times or no twist: the points as they are.
+    """
+    if point_times is None or twist is None or len(point_times) != len(points):
+        return points
+    dt = (np.asarray(point_times, dtype=np.float64) - t_ref)[:, None]
+    w, v = np.asarray(twist[:3], dtype=np.float64), np.asarray(twist[3:], dtype=np.float64)
+    return points + (np.cross(w[None], points) + v[None]) * dt
