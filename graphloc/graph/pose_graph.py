@@ -8,6 +8,7 @@ and remove factors (GNSS gating) without knowing what any frontend did.
 from __future__ import annotations
 
 import bisect
+from array import array
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -22,7 +23,8 @@ __all__ = ["PoseGraph", "X", "V", "B"]
 class PoseGraph:
     graph: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
     values: gtsam.Values = field(default_factory=gtsam.Values)
-    times: list[float] = field(default_factory=list)
+    # a packed float64 array, not a list of float objects: 8 bytes a keyframe, not 32, on a daemon's long drive
+    times: array = field(default_factory=lambda: array("d"))
     tags: list[str] = field(default_factory=list)  # sensor tag per factor index
     meta: list[dict] = field(default_factory=list)  # per factor: measurement details for residual reports
     has_nav_states: bool = False

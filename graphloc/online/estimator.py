@@ -90,7 +90,8 @@ class OnlineEstimator:
 
     def __init__(self, cfg: Optional[GraphlocConfig] = None, sensors: Optional[Sequence[str]] = None,
                  datum: Optional[Datum] = None, online: Optional[OnlineConfig] = None, mode: str = "mapping",
-                 saved_map: Optional[SavedMap] = None, predict: bool = True, prior=None) -> None:
+                 saved_map: Optional[SavedMap] = None, predict: bool = True, prior=None,
+                 record_trajectory: bool = True) -> None:
         if mode not in ("mapping", "localization"):
             raise ValueError(f"mode must be mapping or localization, not {mode!r}")
         if mode == "localization" and saved_map is None:
@@ -110,7 +111,8 @@ class OnlineEstimator:
         self.rejections = Rejections()  # the estimator's own (smoother, gating, relocalization)
         self.aligned = False
         self.frame = "odom"
-        self.published = TrajectoryLog(self.online.trajectory_keep)
+        # the daemon's server keeps the published trajectory; its worker need not hold a second copy
+        self.published = TrajectoryLog(self.online.trajectory_keep if record_trajectory else 100)
         self.last: Optional[PoseOut] = None
         self._cov: Optional[np.ndarray] = None
         self._reloc: Optional[tuple[gtsam.Pose3, np.ndarray]] = None

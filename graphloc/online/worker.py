@@ -21,7 +21,7 @@ from typing import Any
 __all__ = ["worker_main", "build_estimator"]
 
 
-def build_estimator(spec: dict[str, Any], predict: bool = False):
+def build_estimator(spec: dict[str, Any], predict: bool = False, record_trajectory: bool = True):
     """The estimator a daemon spec describes (config file, sensors, mode, saved map, prior)."""
     from .config import load_daemon_config
     from .estimator import OnlineEstimator, load_saved_map
@@ -43,7 +43,7 @@ def build_estimator(spec: dict[str, Any], predict: bool = False):
             sensors.append("buildings")
     mode = "localization" if saved is not None else "mapping"
     return OnlineEstimator(cfg, sensors, datum=datum, online=online, mode=mode, saved_map=saved, predict=predict,
-                           prior=prior)
+                           prior=prior, record_trajectory=record_trajectory)
 
 
 def worker_main(in_q, out_q, spec: dict[str, Any]) -> None:
@@ -52,7 +52,7 @@ def worker_main(in_q, out_q, spec: dict[str, Any]) -> None:
     from .protocol import FrameError, decode
 
     try:
-        est = build_estimator(spec)
+        est = build_estimator(spec, record_trajectory=False)  # the server keeps the published trajectory
     except Exception as exc:  # a bad config reaches the server as a message, then the process ends
         out_q.put(("error", f"estimator could not start: {type(exc).__name__}: {exc}"))
         return
