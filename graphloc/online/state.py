@@ -53,13 +53,15 @@ class PoseOut:
 class TrajectoryLog:
     """Published keyframe poses (t, xyz, quaternion) in compact float arrays, capped at ``keep`` rows.
 
-    Kept small on purpose (8 floats a keyframe, about 2 MB an hour at 10 Hz): it feeds /map and
-    the live page, while the smoother itself forgets everything older than its lag.
+    Kept small on purpose: the stamp as float64, position and quaternion as float32 (1 mm steps
+    10 km from the datum, enough for /map and the live page): 36 bytes a keyframe, about 1.3 MB an
+    hour at 10 Hz. The smoother itself forgets everything older than its lag.
     """
 
     def __init__(self, keep: int = 200_000) -> None:
         self.keep = int(keep)
-        self.rows = np.zeros((0, 8))
+        self._t = np.zeros(0)
+        self._pq = np.zeros((0, 7), np.float32)
         self._buf: list[np.ndarray] = []
         self.frames: list[str] = []
 
@@ -71,15 +73,21 @@ class TrajectoryLog:
 
     def _flush(self) -> None:
         if self._buf:
-            self.rows = np.vstack([self.rows, np.asarray(self._buf)])[-self.keep:]
+            b = np.asarray(self._buf)
+            self._t = np.concatenate([self._t, b[:, 0]])[-self.keep:]
+            self._pq = np.concatenate([self._pq, b[:, 1:].astype(np.float32)])[-self.keep:]
             self._buf = []
+
+    @property
+    def rows(self) -> np.ndarray:
+        return np.column_stack([self._t, self._pq.astype(np.float64)]) if len(self._t) else np.zeros((0, 8))
 
     def array(self) -> np.ndarray:
         self._flush()
         return self.rows
 
     def __len__(self) -> int:
-        return len(self.rows) + len(self._buf)
+        return len(self._t) + len(self._buf)
 
     def trajectory(self, datum=None) -> Trajectory:
         a = self.array()
@@ -91,4 +99,5 @@ class TrajectoryLog:
 
     def reset_to(self, rows: np.ndarray) -> None:
         self._buf = []
-        self.rows = np.asarray(rows, float).reshape(-1, 8)
+        r = np.asarray(rows, float).reshape(-1, 8)
+        self._t, self._pq = r[:, 0].copy(), r[:, 1:].astype(np.float32)
