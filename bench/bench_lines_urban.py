@@ -216,7 +216,6 @@ def perturbed_graph(a, data, datum, lever):
             pg.add(gtsam.AttitudeFactorPose3(X(k), gtsam.Unit3(up), noise.from_sigmas([att, att]),
                                              gtsam.Unit3(R.matrix().T @ up)), "imu_attitude")
     n_fix = 0
-    gt_t = data["times"]
     for t, enu, cov in data["fixes"]:
         i, dt = pg.nearest(t)
         if abs(dt) > 0.01:
