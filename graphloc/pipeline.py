@@ -180,10 +180,13 @@ class OfflinePipeline:
         else:
             pos = np.column_stack([np.interp(t, tf, pf[:, k]) for k in range(3)])
             vel = np.gradient(pos, t, axis=0) if len(t) > 1 else np.zeros_like(pos)
+        gyro_seed = self._gyro_heading_seed(t, vel)
         for i in range(len(pg)):
             R_ahrs = self._orientation(t[i])
             if R_ahrs is not None and any(fe.absolute_yaw() for fe in self.frontends.values()):
                 R = gtsam.Rot3(R_ahrs)
+            elif gyro_seed is not None:
+                R = gyro_seed[i]
             else:
                 v = vel[i]
                 R = gtsam.Rot3.Yaw(float(np.arctan2(v[1], v[0]))) if np.linalg.norm(v[:2]) > 0.5 else (
@@ -191,3 +194,44 @@ class OfflinePipeline:
             pg.values.update(X(i), gtsam.Pose3(R, gtsam.Point3(*pos[i])))
             if pg.has_nav_states:
                 pg.values.update(V(i), vel[i])
+
+    def _gyro_heading_seed(self, t: np.ndarray, vel: np.ndarray, window_s: float = 30.0,
+                           min_speed: float = 2.0) -> Optional[list]:
+        """world_R_body per keyframe: the gyro's chained rotation, turned onto the GNSS course.
+
+        Headings taken from the fixes' velocity alone flip at walking pace (the velocity of a noisy
+        track points anywhere), and the gyro then sees half-turns between keyframes a fifth of a
+        second apart: LM starts a billion error units away and stops at its iteration cap with the
+        yaw still drifting (simulated canyon drive: 60 deg at the median). The gyro's rotation is
+        good over seconds and drifts slowly with its bias; the course is good only when moving.
+        So: chain the gyro, and at each keyframe rotate the chain about z by the speed-weighted
+        circular mean of (course - chained yaw) over the fast keyframes within ``window_s``.
+        """
+        imu = self.frontends.get("imu")
+        if imu is None or len(t) < 2 or not hasattr(imu, "gyro_rotation"):
+            return None
+        chain = [gtsam.Rot3()]
+        for i in range(1, len(t)):
+            dR = imu.gyro_rotation(float(t[i - 1]), float(t[i]))
+            chain.append(chain[-1].compose(dR) if dR is not None else chain[-1])
+        yaw_chain = np.array([np.arctan2(R.matrix()[1, 0], R.matrix()[0, 0]) for R in chain])
+        speed = np.linalg.norm(vel[:, :2], axis=1)
+        fast = speed > min_speed
+        if fast.sum() < 3:
+            return None
+        d = np.arctan2(vel[:, 1], vel[:, 0]) - yaw_chain
+        w = np.where(fast, speed, 0.0)
+        c, s = w * np.cos(d), w * np.sin(d)
+        # windowed sums by cumulative sums over time
+        cc, cs, cw = (np.concatenate([[0.0], np.cumsum(x)]) for x in (c, s, w))
+        lo = np.searchsorted(t, t - window_s, side="left")
+        hi = np.searchsorted(t, t + window_s, side="right")
+        out = []
+        last = None
+        for i in range(len(t)):
+            wsum = cw[hi[i]] - cw[lo[i]]
+            if wsum > 0:
+                last = float(np.arctan2(cs[hi[i]] - cs[lo[i]], cc[hi[i]] - cc[lo[i]]))
+            off = last if last is not None else float(np.arctan2(s[fast].sum(), c[fast].sum()))
+            out.append(gtsam.Rot3.Yaw(off).compose(chain[i]))
+        return out
