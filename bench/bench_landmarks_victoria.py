@@ -1,17 +1,27 @@
 """Victoria Park (real: a car in a Sydney park, tree trunks from a laser): association with the ids hidden.
 
-    .venv/bin/python bench/bench_landmarks_victoria.py [--methods icnn,jcbb,hybrid] [--poses N]
+    .venv/bin/python bench/bench_landmarks_victoria.py [--methods icnn,jcbb,hybrid] [--poses 2000]
+        [--no-drift] [--file-noise | --obs-sigma M] [--gate P]
 
 The file gives landmark ids; the landmark frontend is run with them hidden (ICNN, JCBB, hybrid)
 and scored against them: pairwise precision and recall of "these two sightings are the same tree",
 landmark count, and the trajectory difference to a GTSAM batch solution that uses the given ids
 (``gtsam.load2D`` of the same file: its own noise models) and to the same frontend fed the given ids
 (method ``given``: isolates the effect of association from that of the noise model).
+
+What decides the figures (measured on the first 2000 poses):
+- the file's odometry turns a few mrad per metre too little for hundreds of metres: a yaw
+  drift-rate state (``DriftModel``) makes the frontend's filtered marginals consistent (NEES of
+  the given-id run against its smoothed solution 62 -> 2);
+- each new keyframe starts at the current estimate moved by the odometry, not at the global dead
+  reckoning (70 m off), and candidate landmarks are read from iSAM2 at every association;
+- the sighting sigma (file: 0.63 m) and the gate; with 1 tree per pose JCBB equals ICNN.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from collections import Counter
 
@@ -23,22 +33,29 @@ from graphloc.frontend.landmarks import LandmarkFrontend
 from graphloc.frontend.landmarks_config import LandmarkConfig
 from graphloc.graph import noise
 from graphloc.graph.pose_graph import PoseGraph, X
-from graphloc.landmarks.victoria_park import read_victoria_park
+from typing import Optional
+
+from gtsam.symbol_shorthand import L
+
+from graphloc.landmarks.victoria_park import DriftModel, read_victoria_park
 
 
-ODOM_COV_SCALE = 1.0  # the file's own odometry covariances (scaling them up did not help: x25 diverged)
+def vp_config(method: str, gate: float = 0.999) -> LandmarkConfig:
+    """Trees: no colour, sightings up to ~20 m (the file's), odometry good for a few metres only.
 
-
-def vp_config(method: str) -> LandmarkConfig:
-    """Trees: no colour, sightings up to ~80 m, odometry good for a few metres only."""
+    Gate 0.999: one tree per pose is the rule here, so JCBB has nothing to check jointly and a
+    re-sighting missed after a loop becomes a duplicate for good (recall 0.43 at 0.99, 0.96 at 0.999)."""
     cfg = LandmarkConfig(inputs=["landmark"])
     cfg.association.method = method
     cfg.association.pose_sigma_xy_m = 0.3
     cfg.association.pose_sigma_yaw_rad = 0.01
     cfg.association.use_marginals = True
+    cfg.association.refresh_candidates = True
+    cfg.association.refresh_margin_m = 20.0
     cfg.association.confirm_after = 2
     cfg.association.tentative_timeout_keyframes = 300
     cfg.association.new_landmark_min_separation_m = 1.5
+    cfg.association.gate_probability = gate
     cfg.association.loop_closure_label = None
     cfg.detection.max_range = 80.0
     cfg.detection.z_sigma_m = 0.5
@@ -46,26 +63,36 @@ def vp_config(method: str) -> LandmarkConfig:
     return cfg
 
 
-def run_frontend(vp, method: str, n_poses: int) -> tuple[np.ndarray, LandmarkFrontend, float, gtsam.Values]:
-    """PoseGraph with the file's odometry (its covariances), the frontend on the tree sightings, then LM."""
-    fe = LandmarkFrontend(vp_config(method), FrontendContext())
+def run_frontend(vp, method: str, n_poses: int, drift: Optional[DriftModel], obs_scale: float = 1.0,
+                 gate: float = 0.999) -> tuple[np.ndarray, LandmarkFrontend, float, gtsam.Values]:
+    """PoseGraph with the file's odometry (its covariances; with ``drift``: plus a yaw drift-rate
+    state), the frontend on the tree sightings (covariance x ``obs_scale``), then batch LM."""
+    fe = LandmarkFrontend(vp_config(method, gate), FrontendContext())
     pg = PoseGraph()
-    dr = vp.dead_reckoning()
     obs_by_pose: dict[int, list] = {}
     for m in vp.messages():
         if m.kind == "landmark":
+            m = dataclasses.replace(m, covariance=m.covariance * obs_scale)
             obs_by_pose.setdefault(int(round(m.t)), []).append(m)
     t0 = time.perf_counter()
     for i in range(n_poses):
-        x, y, th = dr[i]
-        pg.add_keyframe(float(i), gtsam.Pose3(gtsam.Rot3.Yaw(th), gtsam.Point3(x, y, 0.0)))
-        if i > 0:
+        if i == 0:
+            guess = gtsam.Pose3()
+        else:  # the current estimate moved by the odometry step, as a live driver predicts (not the
+            # global dead reckoning: 70 m off after 2000 poses, a linearisation point iSAM2 never recovers from)
             dx, dy, dth = vp.odometry[i - 1]
-            c = vp.odometry_cov[i - 1] * ODOM_COV_SCALE
-            cov6 = np.diag([1e-6, 1e-6, c[2, 2], c[0, 0], c[1, 1], 1e-6])
-            cov6[3, 4] = cov6[4, 3] = c[0, 1]
-            pg.add(gtsam.BetweenFactorPose3(X(i - 1), X(i), gtsam.Pose3(gtsam.Rot3.Yaw(dth), gtsam.Point3(dx, dy, 0.0)),
-                                            noise.from_covariance(cov6)), "odom")
+            guess = pg.pose(i - 1).compose(gtsam.Pose3(gtsam.Rot3.Yaw(dth), gtsam.Point3(dx, dy, 0.0)))
+        pg.add_keyframe(float(i), guess)
+        if i > 0:
+            if drift is not None:
+                drift.add_step(pg, vp, i)
+            else:
+                dx, dy, dth = vp.odometry[i - 1]
+                c = vp.odometry_cov[i - 1]
+                cov6 = np.diag([1e-6, 1e-6, c[2, 2], c[0, 0], c[1, 1], 1e-6])
+                cov6[3, 4] = cov6[4, 3] = c[0, 1]
+                pg.add(gtsam.BetweenFactorPose3(X(i - 1), X(i), gtsam.Pose3(gtsam.Rot3.Yaw(dth), gtsam.Point3(dx, dy, 0.0)),
+                                                noise.from_covariance(cov6)), "odom")
         fe.on_keyframe(pg, i)
         for m in obs_by_pose.get(i, []):
             fe.push(m)
@@ -77,6 +104,19 @@ def run_frontend(vp, method: str, n_poses: int) -> tuple[np.ndarray, LandmarkFro
     values = gtsam.LevenbergMarquardtOptimizer(pg.graph, pg.values, params).optimize()
     xy = np.array([values.atPose3(X(i)).translation()[:2] for i in range(n_poses)])
     return xy, fe, wall, values
+
+
+def calibrate_obs_scale(vp, drift: Optional[DriftModel], n_poses: int = 600, inlier_m: float = 2.0) -> tuple[float, float]:
+    """Sighting noise from our own id-free solution: ICNN over the first ``n_poses`` with the file's
+    covariance, then the RMS scatter (per axis) of the associated sightings about their optimised
+    trees, sightings off by more than ``inlier_m`` left out (wrong associations of that run: the MAD,
+    0.10-0.14 m, is too tight a gate on these heavy tails). Returns (covariance scale, sigma m). No ids are read."""
+    _, fe, _, values = run_frontend(vp, "icnn", n_poses, drift, 1.0, gate=0.99)
+    res = np.array([values.atPose3(X(k)).transformTo(values.atPoint3(L(j)))[:2] - p
+                    for k, j, p, _ in fe.associations if values.exists(L(j))])
+    res = res[np.linalg.norm(res, axis=1) < inlier_m]
+    sigma = float(np.sqrt(np.mean(res ** 2)))
+    return sigma ** 2 / float(np.median(vp.obs_cov[:, 0, 0])), sigma
 
 
 def gtsam_reference(path: str, pose_ids: np.ndarray) -> np.ndarray:
@@ -115,22 +155,42 @@ def pairwise_pr(truth: list[int], est: list[int]) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--methods", default="icnn,jcbb,hybrid")
-    ap.add_argument("--poses", type=int, default=0, help="first N poses only (0: all)")
+    ap.add_argument("--poses", type=int, default=2000, help="first N poses only (0: all 6969)")
+    ap.add_argument("--no-drift", action="store_true", help="the file's odometry alone (no yaw drift-rate state)")
+    ap.add_argument("--file-noise", action="store_true", help="the file's sighting covariance, not the calibrated one")
+    ap.add_argument("--obs-sigma", type=float, default=0.0, help="sighting sigma (m) instead of the calibration")
+    ap.add_argument("--gate", type=float, default=0.999, help="chi-square gate probability")
     a = ap.parse_args()
     path = gtsam.findExampleDataFile("victoria_park.txt")
     vp = read_victoria_park(path)
     n = a.poses or vp.n_poses
     in_range = vp.obs_pose < n
     n_true = len(set(vp.obs_id[in_range]))
-    print(f"Victoria Park: {n} poses, {int(in_range.sum())} tree sightings of {n_true} trees (ids given)")
+    n_multi = int(sum(1 for c in Counter(vp.obs_id[in_range]).values() if c >= 2))
+    print(f"Victoria Park: {n} poses, {int(in_range.sum())} tree sightings of {n_true} trees ({n_multi} seen twice or more; "
+          "ids given, hidden from icnn/jcbb/hybrid)")
+    drift = None if a.no_drift else DriftModel()
+    if drift is not None:
+        print(f"odometry: file covariances + yaw drift rate per {drift.segment} poses (prior {drift.prior_sigma} rad/m, "
+              f"walk {drift.walk_sigma_per_sqrt_m} rad/m/sqrt(m))")
+    scale = 1.0
+    if a.obs_sigma > 0:
+        scale = a.obs_sigma ** 2 / float(np.median(vp.obs_cov[:, 0, 0]))
+        print(f"sighting noise: {a.obs_sigma:.3f} m (given) -> covariance x {scale:.3f}")
+    elif not a.file_noise:
+        scale, sigma = calibrate_obs_scale(vp, drift)
+        print(f"sighting noise: file sigma {np.sqrt(np.median(vp.obs_cov[:, 0, 0])):.3f} m; id-free calibration (icnn, "
+              f"first 600 poses, inlier RMS) {sigma:.3f} m -> covariance x {scale:.3f}")
+    print(f"gate probability {a.gate}")
     ref = gtsam_reference(path, vp.pose_ids[:n])
-    given_xy, given_fe, _, _ = run_frontend(vp, "given", n)
-    print(f"given ids, same frontend: {len(given_fe.lms)} landmarks; vs GTSAM load2D batch: mean "
-          f"{np.linalg.norm(given_xy - ref, axis=1).mean():.3f} m, max {np.linalg.norm(given_xy - ref, axis=1).max():.3f} m")
+    given_xy, given_fe, _, _ = run_frontend(vp, "given", n, drift, scale, a.gate)
+    dgr = np.linalg.norm(given_xy - ref, axis=1)
+    print(f"given ids, same frontend: {len(given_fe.lms)} landmarks; vs GTSAM load2D batch (its own noise: bearing "
+          f"sigma 0.2 rad): mean {dgr.mean():.3f} m, max {dgr.max():.3f} m")
     print(f"{'method':7s} {'landmarks':>9s} {'precision':>9s} {'recall':>7s} {'used':>6s} {'vs GTSAM mean/max m':>20s} "
           f"{'vs given mean/max m':>20s} {'p50 ms':>7s} {'p99 ms':>7s} {'wall s':>7s}")
     for method in a.methods.split(","):
-        xy, fe, wall, _ = run_frontend(vp, method, n)
+        xy, fe, wall, _ = run_frontend(vp, method, n, drift, scale, a.gate)
         truth = [int(tr) for (_, _, _, tr) in fe.associations]
         est = [int(j) for (_, j, _, _) in fe.associations]
         # sightings that never became a factor are singletons in the estimate

@@ -164,3 +164,46 @@ def test_victoria_park_reader_and_given_ids(tmp_path):
     assert len(fe.lms) == sum(1 for c in seen.values() if c >= cfg.association.confirm_after)
     w = fe.wrong_associations()
     assert w["wrong_sightings"] == 0 and w["split_landmarks"] == 0
+
+
+def test_victoria_park_drift_factor_jacobians_and_bias_recovery():
+    """The yaw drift-rate odometry factor: analytic Jacobians match numeric ones, and a chain whose
+    true steps turn 5 mrad/m more than measured, pinned at both ends, recovers that rate."""
+    from graphloc.graph.pose_graph import X
+    from graphloc.landmarks.victoria_park import W, biased_odometry_factor
+
+    f = biased_odometry_factor(0, 1, 0, np.array([0.6, 0.01, 0.05]), np.diag([1e-4, 4e-6, 4e-6]))
+    v = gtsam.Values()
+    v.insert(X(0), gtsam.Pose3(gtsam.Rot3.Ypr(0.3, 0.01, -0.02), gtsam.Point3(1, 2, 0.1)))
+    v.insert(X(1), gtsam.Pose3(gtsam.Rot3.Ypr(0.37, 0.0, 0.01), gtsam.Point3(1.5, 2.4, 0.1)))
+    v.insert(W(0), np.array([0.02]))
+    A, _ = f.linearize(v).jacobian()
+    e0 = f.unwhitenedError(v)
+    cols = []
+    for key, dim in [(X(0), 6), (X(1), 6), (W(0), 1)]:
+        for d in range(dim):
+            vv = gtsam.Values(v)
+            if dim == 6:
+                dv = np.zeros(6)
+                dv[d] = 1e-6
+                vv.update(key, v.atPose3(key).retract(dv))
+            else:
+                vv.update(key, v.atVector(key) + 1e-6)
+            cols.append((f.unwhitenedError(vv) - e0) / 1e-6)
+    Rw = np.linalg.cholesky(np.linalg.inv(f.noiseModel().covariance())).T
+    assert np.abs(Rw @ np.array(cols).T - A).max() < 1e-3 * np.abs(A).max()
+
+    g = gtsam.NonlinearFactorGraph()
+    vals = gtsam.Values()
+    beta, step = 0.005, np.array([1.0, 0.0, 0.0])
+    truth = gtsam.Pose3()
+    for i in range(41):
+        vals.insert(X(i), gtsam.Pose3())
+        if i:
+            truth = truth.compose(gtsam.Pose3(gtsam.Rot3.Yaw(beta * 1.0), gtsam.Point3(1.0, 0, 0)))
+            g.add(biased_odometry_factor(i - 1, i, 0, step, np.diag([1e-4, 1e-4, 1e-6])))
+        if i in (0, 40):
+            g.add(gtsam.PriorFactorPose3(X(i), truth, gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
+    vals.insert(W(0), np.zeros(1))
+    res = gtsam.LevenbergMarquardtOptimizer(g, vals).optimize()
+    assert abs(res.atVector(W(0))[0] - beta) < 2e-4

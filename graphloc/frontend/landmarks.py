@@ -203,7 +203,10 @@ class LandmarkFrontend(Frontend):
             return pg.values.atVector(key)
         if c == "b":
             return pg.values.atConstantBias(key)
-        return None
+        try:  # other drivers' vector states (e.g. an odometry drift rate)
+            return pg.values.atVector(key)
+        except (RuntimeError, TypeError, ValueError):
+            return None
 
     def _sync(self, pg: PoseGraph) -> set:
         """Copy the factors other frontends added since the last keyframe into the next iSAM2 batch."""
@@ -443,11 +446,25 @@ class LandmarkFrontend(Frontend):
         Tm = T.matrix()
         Rw, tw = Tm[:3, :3], Tm[:3, 3]
         h3 = (xyz - tw) @ Rw
-        near = np.flatnonzero(np.hypot(h3[:, 0], h3[:, 1]) < self.cfg.detection.max_range + 3.0)
+        near = np.flatnonzero(np.hypot(h3[:, 0], h3[:, 1]) < self.cfg.detection.max_range + ac.refresh_margin_m)
         if not len(near):
             return out
         lms = [lms[n] for n in near]
-        h = h3[near, :2]
+        if ac.refresh_candidates:
+            # the cached positions are refreshed every 50 keyframes; after a loop closure the map
+            # moves by metres in between, so candidates are read from iSAM2 now
+            for lm in lms:
+                if L(lm.j) in self._in_isam:
+                    lm.xyz = self.isam.calculateEstimatePoint3(L(lm.j))
+            xyz = np.array([lm.xyz for lm in lms])
+            h3 = (xyz - tw) @ Rw
+            keep = np.flatnonzero(np.hypot(h3[:, 0], h3[:, 1]) < self.cfg.detection.max_range + 3.0)
+            if not len(keep):
+                return out
+            lms = [lms[n] for n in keep]
+            h = h3[keep, :2]
+        else:
+            h = h3[near, :2]
         c, s = np.cos(_yaw(Rw)), np.sin(_yaw(Rw))
         R2 = np.array([[c, -s], [s, c]])
         pose_cov = np.diag([ac.pose_sigma_xy_m ** 2, ac.pose_sigma_xy_m ** 2, ac.pose_sigma_yaw_rad ** 2])

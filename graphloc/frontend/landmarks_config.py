@@ -89,6 +89,11 @@ class AssociationConfig(_M):
     pose_sigma_yaw_rad: float = Field(0.01, ge=0.0)
     use_marginals: bool = Field(False, description="gate with the iSAM2 marginals of pose and landmark (long loops "
                                 "with big drift, Victoria Park) instead of the fixed pose sigmas (cone tracks: fast)")
+    refresh_candidates: bool = Field(False, description="read candidate landmark positions from iSAM2 at every "
+                                     "association (loops that move the map by metres: Victoria Park) instead of the "
+                                     "positions cached every 50 keyframes (cone tracks: fast)")
+    refresh_margin_m: float = Field(3.0, ge=0.0, description="landmarks this far beyond max_range are candidates "
+                                    "(their cached position may be stale by up to this much)")
     jcbb_max_nodes: int = Field(5000, ge=10, description="branch-and-bound budget per keyframe; best so far is kept")
     use_colour: bool = Field(True, description="colour is a constraint: incompatible colours never associate")
     min_colour_agreement: float = Field(0.2, ge=0.0, le=1.0, description="P(same colour) below this forbids a pairing")
