@@ -35,7 +35,7 @@ def simulate(layout: str, laps: int, out: Path) -> Path:
     return d
 
 
-def run(d: Path, layout: str, lidar: str, method: str) -> dict:
+def run(d: Path, layout: str, lidar: str, method: str, odom: tuple[float, float] | None = None) -> dict:
     from graphloc.config import GraphlocConfig
     from graphloc.io.rosbag import RosbagSource
     from graphloc.io.trajectory_files import read_trajectory
@@ -43,6 +43,8 @@ def run(d: Path, layout: str, lidar: str, method: str) -> dict:
     from graphloc.sim.cones import read_layout
 
     cfg = GraphlocConfig()
+    if odom is not None:  # (translation per m, yaw per rad): the wheel frontend's noise model
+        cfg.sensors.odom.sigma_translation_per_m, cfg.sensors.odom.sigma_rotation_per_rad = odom
     lm = cfg.sensors.landmarks
     lm.association.method = method
     topic = "/scan" if lidar == "2d" else "/points"
@@ -88,6 +90,8 @@ def main() -> None:
     ap.add_argument("--methods", default="icnn,jcbb,hybrid")
     ap.add_argument("--out", type=Path, default=REPO / "out" / "bench_landmarks")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--odom-sigma", default="", help="PER_M,PER_RAD: wheel odometry noise in the graph (default: "
+                    "the config's 0.05,0.1; the simulator's wheels are 1 %% speed scale, 2 %% yaw-rate scale, 0.02 m/s noise)")
     a = ap.parse_args()
     if not LAYOUTS.is_dir():
         raise SystemExit(f"{LAYOUTS} absent")
@@ -99,7 +103,7 @@ def main() -> None:
         d = simulate(layout, a.laps, a.out)
         for lidar in a.lidars.split(","):
             for method in a.methods.split(","):
-                r = run(d, layout, lidar, method)
+                r = run(d, layout, lidar, method, tuple(float(x) for x in a.odom_sigma.split(",")) if a.odom_sigma else None)
                 rows.append(r)
                 print(f"{layout:15s} {lidar:5s} {method:7s} {r['keyframes']:5d} {r['pose_err_mean_mm']:8.1f} "
                       f"{r['pose_err_p95_mm']:6.1f} {r['cone_err_mean_mm']:8.1f} {r['cones_found']:4d}/{r['true_cones']:<4d} "
