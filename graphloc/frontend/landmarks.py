@@ -203,10 +203,9 @@ class LandmarkFrontend(Frontend):
             return pg.values.atVector(key)
         if c == "b":
             return pg.values.atConstantBias(key)
-        try:  # other drivers' vector states (e.g. an odometry drift rate)
+        if c == "w":  # odometry yaw drift rate (graphloc.landmarks.victoria_park), a Vector1
             return pg.values.atVector(key)
-        except (RuntimeError, TypeError, ValueError):
-            return None
+        return None
 
     def _sync(self, pg: PoseGraph) -> set:
         """Copy the factors other frontends added since the last keyframe into the next iSAM2 batch."""
