@@ -175,6 +175,8 @@ def _copy_value(values: gtsam.Values, key: int):
         return values.atVector(key)
     if c in "bB":
         return values.atConstantBias(key)
+    if c in "oO":  # a map-offset variable (building lines: Pose2 per area)
+        return values.atPose2(key)
     if c in "lL":
         try:
             return values.atPoint3(key)

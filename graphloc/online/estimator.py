@@ -294,6 +294,8 @@ class OnlineEstimator:
                                            noise.from_sigmas([self.cfg.sensors.imu.velocity_prior_sigma] * 3)), "prior")
         self.aligned = True
         self.frame = "world" if (anchored or gnss is None) else "odom"
+        # frontends that match against world-frame maps (building lines) start once the graph is tied to the world
+        self.builder.ctx.extras["world_anchored"] = bool(anchored)
         self._batch_initialise()
         return True
 

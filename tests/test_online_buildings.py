@@ -1,0 +1,59 @@
+"""The daemon's estimator matches building lines once GNSS has tied it to the world (same frontend as batch)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import REPO
+from graphloc.config import GraphlocConfig
+from graphloc.io.source import open_source
+from graphloc.io.trajectory_files import read_trajectory
+from graphloc.eval import metrics as M
+from graphloc.online.estimator import OnlineEstimator
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    from graphloc.sim.config import ImuConfig, RouteConfig, UrbanSimConfig, lidar_preset
+    from graphloc.sim.urban import simulate_urban
+
+    out = tmp_path_factory.mktemp("sim_online_lines")
+    cfg = UrbanSimConfig(route=RouteConfig(length=120.0), lidar=lidar_preset("vlp16", columns=450),
+                         imu=ImuConfig(rate_hz=100.0))
+    return simulate_urban(out, osm=REPO / "data" / "sim" / "bavaria_small.osm", config=cfg)
+
+
+def _run(drive, prior, sensors):
+    cfg = GraphlocConfig()
+    cfg.sensors.lidar.extrinsic.xyz = (0.0, 0.0, 1.9)
+    cfg.sensors.imu.extrinsic.xyz = (0.8, 0.2, 0.6)
+    cfg.sensors.imu.orientation = "none"
+    cfg.sensors.imu.preintegration = True
+    cfg.sensors.gnss.lever_arm = (0.3, 0.0, 1.7)
+    est = OnlineEstimator(cfg, sensors, datum=prior.datum, prior=prior)
+    for m in open_source(drive.bag):
+        est.push(m)
+    return est
+
+
+def test_building_lines_enter_the_online_graph(drive):
+    from priors import load_prior
+
+    prior = load_prior(drive.files["map_published_prior"])
+    est = _run(drive, prior, ["lidar", "imu", "gnss", "buildings"])
+    assert est.frame == "world" and est.builder.ctx.extras.get("world_anchored") is True
+    s = est.frontends["buildings"].summary()
+    # most keyframes after alignment see a facade of the Bavarian extract and get a line factor
+    # before the estimator told the frontend it was anchored, no keyframe ever got one (0 of 210)
+    assert s["keyframes_with_scan"] > 100 and s["keyframes_with_factor"] >= 0.5 * s["keyframes_with_scan"]
+    assert s["matches"]["accepted"] >= 200
+    counts = est.pg.count_by_tag()
+    assert counts.get("buildings", 0) == s["keyframes_with_factor"] and counts.get("buildings_offset", 0) == 1
+    # the map-offset variable went through the smoother without killing it
+    assert "smoother_update_failed" not in est.rejections.counts
+    gt = read_trajectory(drive.ground_truth)
+    a = M.ate(est.trajectory(), gt, align="none", max_dt=0.02)
+    b = M.ate(_run(drive, prior, ["lidar", "imu", "gnss"]).trajectory(), gt, align="none", max_dt=0.02)
+    # the world placement is the canyon GNSS's (metres, biased); the lines must not make it worse
+    assert a.stats.rmse <= b.stats.rmse + 0.3
