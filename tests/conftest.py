@@ -39,3 +39,13 @@ def make_drive(n: int = 400, seed: int = 0, dt: float = 0.1, speed: float = 8.0)
     noisy[:, :3, 3] += rng.normal(0, 0.3, (n, 3)) + np.linspace(0, 1, n)[:, None] * np.array([3.0, -2.0, 0.5])
     noisy[:, :3, :3] = noisy[:, :3, :3] @ Rotation.from_rotvec(rng.normal(0, 0.01, (n, 3))).as_matrix()
     return gt, Trajectory(t, noisy)
+
+
+def bavaria_drive(out: Path, length: float, columns: int = 450):
+    """A short simulated drive (VLP-16 at ``columns``, 10 Hz; IMU 100 Hz; canyon GNSS 5 Hz) through data/sim/bavaria_small.osm."""
+    from graphloc.sim.config import ImuConfig, RouteConfig, UrbanSimConfig, lidar_preset
+    from graphloc.sim.urban import simulate_urban
+
+    cfg = UrbanSimConfig(route=RouteConfig(length=length), lidar=lidar_preset("vlp16", columns=columns),
+                         imu=ImuConfig(rate_hz=100.0))
+    return simulate_urban(out, osm=REPO / "data" / "sim" / "bavaria_small.osm", config=cfg)

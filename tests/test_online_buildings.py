@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import REPO
+from conftest import REPO, bavaria_drive
 from graphloc.config import GraphlocConfig
 from graphloc.io.source import open_source
 from graphloc.io.trajectory_files import read_trajectory
@@ -15,13 +15,7 @@ from graphloc.online.estimator import OnlineEstimator
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
-    from graphloc.sim.config import ImuConfig, RouteConfig, UrbanSimConfig, lidar_preset
-    from graphloc.sim.urban import simulate_urban
-
-    out = tmp_path_factory.mktemp("sim_online_lines")
-    cfg = UrbanSimConfig(route=RouteConfig(length=120.0), lidar=lidar_preset("vlp16", columns=450),
-                         imu=ImuConfig(rate_hz=100.0))
-    return simulate_urban(out, osm=REPO / "data" / "sim" / "bavaria_small.osm", config=cfg)
+    return bavaria_drive(tmp_path_factory.mktemp("sim_online_lines"), 120.0)
 
 
 def _run(drive, prior, sensors):

@@ -16,7 +16,7 @@ import httpx
 import numpy as np
 import pytest
 
-from conftest import BUNDLED, REPO
+from conftest import BUNDLED, REPO, bavaria_drive
 from graphloc.io.source import open_source
 from graphloc.online.client import DaemonClient
 from graphloc.online.journal import Journal
@@ -190,12 +190,7 @@ online:
 
 def simulated_drive(out: Path, length: float = 120.0, columns: int = 450):
     """A short KISS-ICP drive through the bundled Bavarian extract (10 Hz LiDAR, 100 Hz IMU, 5 Hz GNSS)."""
-    from graphloc.sim.config import ImuConfig, RouteConfig, UrbanSimConfig, lidar_preset
-    from graphloc.sim.urban import simulate_urban
-
-    cfg = UrbanSimConfig(route=RouteConfig(length=length), lidar=lidar_preset("vlp16", columns=columns),
-                         imu=ImuConfig(rate_hz=100.0))
-    res = simulate_urban(out, osm=REPO / "data" / "sim" / "bavaria_small.osm", config=cfg)
+    res = bavaria_drive(out, length, columns)
     (out / "daemon.yaml").write_text(SIM_YAML)
     return res
 

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import REPO
+from conftest import REPO, bavaria_drive
 from graphloc.config import load_config
 from graphloc.eval import metrics as M
 from graphloc.io.source import open_source
@@ -17,13 +17,7 @@ from graphloc.pipeline import OfflinePipeline
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
-    from graphloc.sim.config import ImuConfig, RouteConfig, UrbanSimConfig, lidar_preset
-    from graphloc.sim.urban import simulate_urban
-
-    out = tmp_path_factory.mktemp("sim_gnss_imu")
-    cfg = UrbanSimConfig(route=RouteConfig(length=300.0), lidar=lidar_preset("vlp16", columns=450),
-                         imu=ImuConfig(rate_hz=100.0))
-    return simulate_urban(out, osm=REPO / "data" / "sim" / "bavaria_small.osm", config=cfg)
+    return bavaria_drive(tmp_path_factory.mktemp("sim_gnss_imu"), 300.0)
 
 
 def _yaw_deg(P: np.ndarray) -> np.ndarray:
