@@ -35,7 +35,8 @@ def simulate(layout: str, laps: int, out: Path) -> Path:
     return d
 
 
-def run(d: Path, layout: str, lidar: str, method: str, odom: tuple[float, float] | None = None) -> dict:
+def run(d: Path, layout: str, lidar: str, method: str, odom: tuple[float, float] | None = None,
+        marginals: bool = False) -> dict:
     from graphloc.config import GraphlocConfig
     from graphloc.io.rosbag import RosbagSource
     from graphloc.io.trajectory_files import read_trajectory
@@ -47,6 +48,9 @@ def run(d: Path, layout: str, lidar: str, method: str, odom: tuple[float, float]
         cfg.sensors.odom.sigma_translation_per_m, cfg.sensors.odom.sigma_rotation_per_rad = odom
     lm = cfg.sensors.landmarks
     lm.association.method = method
+    if marginals:  # gate with iSAM2 marginals and fresh candidate positions (long laps, big drift)
+        lm.association.use_marginals = True
+        lm.association.refresh_candidates = True
     topic = "/scan" if lidar == "2d" else "/points"
     if lidar == "3d":
         lm.mount.xyz = (0.0, 0.0, 1.2)  # TrackSimConfig's VLP-16 mount
@@ -90,6 +94,7 @@ def main() -> None:
     ap.add_argument("--methods", default="icnn,jcbb,hybrid")
     ap.add_argument("--out", type=Path, default=REPO / "out" / "bench_landmarks")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--marginals", action="store_true", help="association gates from the iSAM2 marginals")
     ap.add_argument("--odom-sigma", default="", help="PER_M,PER_RAD: wheel odometry noise in the graph (default: "
                     "the config's 0.05,0.1; the simulator's wheels are 1 %% speed scale, 2 %% yaw-rate scale, 0.02 m/s noise)")
     a = ap.parse_args()
@@ -103,7 +108,8 @@ def main() -> None:
         d = simulate(layout, a.laps, a.out)
         for lidar in a.lidars.split(","):
             for method in a.methods.split(","):
-                r = run(d, layout, lidar, method, tuple(float(x) for x in a.odom_sigma.split(",")) if a.odom_sigma else None)
+                r = run(d, layout, lidar, method, tuple(float(x) for x in a.odom_sigma.split(",")) if a.odom_sigma else None,
+                      a.marginals)
                 rows.append(r)
                 print(f"{layout:15s} {lidar:5s} {method:7s} {r['keyframes']:5d} {r['pose_err_mean_mm']:8.1f} "
                       f"{r['pose_err_p95_mm']:6.1f} {r['cone_err_mean_mm']:8.1f} {r['cones_found']:4d}/{r['true_cones']:<4d} "
