@@ -26,7 +26,8 @@ from typing import Optional, Sequence
 import gtsam
 import numpy as np
 
-__all__ = ["LineMeasurements", "robust_residual", "line_error", "line_factor", "pose_correction"]
+__all__ = ["LineMeasurements", "robust_residual", "line_error", "line_factor", "planar_alignment",
+           "apply_correction", "pose_correction"]
 
 _J = np.array([[0.0, -1.0], [1.0, 0.0]])
 
@@ -128,6 +129,59 @@ def line_factor(pose_key: int, offset_keys: Sequence[int], centres: np.ndarray, 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(m)), keys, fn)
 
 
+def _lines_in_world(offsets: Sequence[gtsam.Pose2], centres: np.ndarray, m: LineMeasurements):
+    """Each measurement's line (n_w . w = d_w) moved from the published map into the world by its area offset."""
+    if not offsets:
+        return m.normal, (m.normal * m.anchor).sum(1)
+    centres = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
+    RD = np.stack([o.rotation().matrix() for o in offsets])[m.area]
+    tD = np.stack([np.array([o.x(), o.y()]) for o in offsets])[m.area]
+    c = centres[m.area]
+    nw = np.einsum("nji,nj->ni", RD, m.normal)
+    dw = (m.normal * m.anchor).sum(1) - (m.normal * (c + tD - np.einsum("nij,nj->ni", RD, c))).sum(1)
+    return nw, dw
+
+
+def planar_alignment(pose: gtsam.Pose3, offsets: Sequence[gtsam.Pose2], centres: np.ndarray, m: LineMeasurements,
+                     prior_cov: Optional[np.ndarray] = None, robust_k: Optional[float] = None,
+                     iterations: int = 5, min_eig: float = 1e-3) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """Planar correction ``x = [dx, dy, dyaw]`` (world, about the body origin) aligning the points to their lines.
+
+    With ``prior_cov`` the correction also pays ``x^T prior_cov^-1 x`` (the prediction); with ``robust_k``
+    each residual gets a Cauchy weight of that width in sigmas. Returns ``(x, information)`` with the 3x3
+    information of the solution, or None when the system does not fix x, y and yaw.
+    """
+    nw, dw = _lines_in_world(offsets, centres, m)
+    T = pose.matrix()
+    b = T[:2, 3]
+    q0 = m.points @ T[:2, :3].T  # body-origin-relative world offsets of the points
+    W0 = 1.0 / m.sigma ** 2
+    Pinv = np.linalg.inv(prior_cov) if prior_cov is not None else np.zeros((3, 3))
+    x = np.zeros(3)
+    A = Pinv
+    for _ in range(iterations):
+        c_, s_ = np.cos(x[2]), np.sin(x[2])
+        q = q0 @ np.array([[c_, -s_], [s_, c_]]).T
+        r = (nw * (b + q + x[:2])).sum(1) - dw
+        W = W0 if robust_k is None else W0 / (1.0 + r * r * W0 / robust_k ** 2)
+        Jm = np.column_stack([nw, (nw * (q @ _J.T)).sum(1)])
+        A = Jm.T @ (Jm * W[:, None]) + Pinv
+        if np.linalg.eigvalsh(A).min() < min_eig * W0.max():
+            return None
+        step = np.linalg.solve(A, Jm.T @ (r * W) + Pinv @ x)
+        x = x - step
+        if np.abs(step).max() < 1e-6:
+            break
+    return x, A
+
+
+def apply_correction(pose: gtsam.Pose3, x: np.ndarray) -> gtsam.Pose3:
+    """The pose moved by the planar correction x = [dx, dy, dyaw] (world, about its own origin)."""
+    R = gtsam.Rot3.Yaw(float(x[2])).compose(pose.rotation())
+    t = pose.translation()
+    return gtsam.Pose3(R, gtsam.Point3(t[0] + x[0], t[1] + x[1], t[2]))
+
+
 def pose_correction(pose: gtsam.Pose3, offsets: Sequence[gtsam.Pose2], centres: np.ndarray, m: LineMeasurements,
                     loose_sigma: float, iterations: int = 3, min_eig: float = 1e-3):
     """RIT-style: planar alignment of the matched points to their lines -> (corrected Pose3, 6x6 covariance).
@@ -135,37 +189,13 @@ def pose_correction(pose: gtsam.Pose3, offsets: Sequence[gtsam.Pose2], centres: 
     Returns None when the lines do not fix x, y and yaw (all parallel, or too few).
     The covariance is in GTSAM's Pose3 tangent at the corrected pose ([rot, trans], body frame).
     """
-    centres = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
-    # the map lines moved into the world by the current offsets: a point c + R_D (w - c) + t_D = m
-    # lies on n.m = n.a  <=>  (R_D^T n) . w = n.a - n.(c + t_D - R_D c)
-    if offsets:
-        RD = np.stack([o.rotation().matrix() for o in offsets])[m.area]
-        tD = np.stack([np.array([o.x(), o.y()]) for o in offsets])[m.area]
-        c = centres[m.area]
-        nw = np.einsum("nji,nj->ni", RD, m.normal)
-        dw = (m.normal * m.anchor).sum(1) - (m.normal * (c + tD - np.einsum("nij,nj->ni", RD, c))).sum(1)
-    else:
-        nw, dw = m.normal, (m.normal * m.anchor).sum(1)
-    T = pose.matrix()
-    R, t = T[:3, :3], T[:3, 3]
-    b = t[:2]
-    q0 = m.points @ R[:2].T  # body-origin-relative world offsets of the points
-    x = np.zeros(3)  # dx, dy, dyaw (world), about the body origin
-    W = 1.0 / m.sigma ** 2
-    for _ in range(iterations):
-        c_, s_ = np.cos(x[2]), np.sin(x[2])
-        Rz = np.array([[c_, -s_], [s_, c_]])
-        q = q0 @ Rz.T
-        r = (nw * (b + q + x[:2])).sum(1) - dw
-        Jm = np.column_stack([nw, (nw * (q @ _J.T)).sum(1)])
-        A = Jm.T @ (Jm * W[:, None])
-        if np.linalg.eigvalsh(A).min() < min_eig * W.max():
-            return None
-        x -= np.linalg.solve(A, Jm.T @ (r * W))
+    out = planar_alignment(pose, offsets, centres, m, iterations=iterations, min_eig=min_eig)
+    if out is None:
+        return None
+    x, A = out
     cov3 = np.linalg.inv(A)  # [dx, dy, dyaw]
-    Rz3 = gtsam.Rot3.Yaw(float(x[2]))
-    Rn = Rz3.matrix() @ R
-    corrected = gtsam.Pose3(gtsam.Rot3(Rn), gtsam.Point3(t[0] + x[0], t[1] + x[1], t[2]))
+    corrected = apply_correction(pose, x)
+    Rn = corrected.rotation().matrix()
     # world-frame covariance over [wx, wy, wz, vx, vy, vz]; then into the body tangent
     Cw = np.diag([loose_sigma ** 2, loose_sigma ** 2, 0.0, 0.0, 0.0, loose_sigma ** 2])
     idx = [2, 3, 4]  # wz, vx, vy  <- dyaw, dx, dy

@@ -30,64 +30,9 @@ from typing import Optional, Sequence
 import gtsam
 import numpy as np
 
-from .factor import LineMeasurements
+from .factor import LineMeasurements, apply_correction, planar_alignment
 
-__all__ = ["planar_alignment", "LineTracker"]
-
-_J = np.array([[0.0, -1.0], [1.0, 0.0]])
-
-
-def _lines_in_world(offsets: Sequence[gtsam.Pose2], centres: np.ndarray, m: LineMeasurements):
-    """Each measurement's line (n_w . w = d_w) moved from the published map into the world by its area offset."""
-    if not offsets:
-        return m.normal, (m.normal * m.anchor).sum(1)
-    centres = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
-    RD = np.stack([o.rotation().matrix() for o in offsets])[m.area]
-    tD = np.stack([np.array([o.x(), o.y()]) for o in offsets])[m.area]
-    c = centres[m.area]
-    nw = np.einsum("nji,nj->ni", RD, m.normal)
-    dw = (m.normal * m.anchor).sum(1) - (m.normal * (c + tD - np.einsum("nij,nj->ni", RD, c))).sum(1)
-    return nw, dw
-
-
-def planar_alignment(pose: gtsam.Pose3, offsets: Sequence[gtsam.Pose2], centres: np.ndarray, m: LineMeasurements,
-                     prior_cov: Optional[np.ndarray] = None, robust_k: Optional[float] = None,
-                     iterations: int = 5, min_eig: float = 1e-3) -> Optional[tuple[np.ndarray, np.ndarray]]:
-    """Planar correction ``x = [dx, dy, dyaw]`` (world, about the body origin) aligning the points to their lines.
-
-    With ``prior_cov`` the correction also pays ``x^T prior_cov^-1 x`` (the prediction); with ``robust_k``
-    each residual gets a Cauchy weight of that width in sigmas. Returns ``(x, information)`` with the 3x3
-    information of the solution, or None when the system does not fix x, y and yaw.
-    """
-    nw, dw = _lines_in_world(offsets, centres, m)
-    T = pose.matrix()
-    b = T[:2, 3]
-    q0 = m.points @ T[:2, :3].T  # body-origin-relative world offsets of the points
-    W0 = 1.0 / m.sigma ** 2
-    Pinv = np.linalg.inv(prior_cov) if prior_cov is not None else np.zeros((3, 3))
-    x = np.zeros(3)
-    A = Pinv
-    for _ in range(iterations):
-        c_, s_ = np.cos(x[2]), np.sin(x[2])
-        q = q0 @ np.array([[c_, -s_], [s_, c_]]).T
-        r = (nw * (b + q + x[:2])).sum(1) - dw
-        W = W0 if robust_k is None else W0 / (1.0 + r * r * W0 / robust_k ** 2)
-        Jm = np.column_stack([nw, (nw * (q @ _J.T)).sum(1)])
-        A = Jm.T @ (Jm * W[:, None]) + Pinv
-        if np.linalg.eigvalsh(A).min() < min_eig * W0.max():
-            return None
-        step = np.linalg.solve(A, Jm.T @ (r * W) + Pinv @ x)
-        x = x - step
-        if np.abs(step).max() < 1e-6:
-            break
-    return x, A
-
-
-def apply_correction(pose: gtsam.Pose3, x: np.ndarray) -> gtsam.Pose3:
-    """The pose moved by the planar correction x = [dx, dy, dyaw] (world, about its own origin)."""
-    R = gtsam.Rot3.Yaw(float(x[2])).compose(pose.rotation())
-    t = pose.translation()
-    return gtsam.Pose3(R, gtsam.Point3(t[0] + x[0], t[1] + x[1], t[2]))
+__all__ = ["planar_alignment", "apply_correction", "LineTracker"]  # the alignment lives in .factor
 
 
 @dataclass
