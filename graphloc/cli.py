@@ -214,10 +214,7 @@ def optimise_cmd(
         except Exception as exc:  # a bad prior file is a clear error, not a traceback
             _fail(f"{prior}: cannot load prior ({exc})")
     try:
-        import importlib.util
-
-        if (prior is not None and "buildings" not in use and cfg.sensors.buildings.enabled and "lidar" in use
-                and importlib.util.find_spec("graphloc.frontend.buildings") is not None):
+        if prior is not None and "buildings" not in use and cfg.sensors.buildings.enabled and "lidar" in use:
             use.append("buildings")
         pipe = OfflinePipeline(cfg, use, datum=datum)
         if prior is not None:

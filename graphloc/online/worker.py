@@ -36,14 +36,8 @@ def build_estimator(spec: dict[str, Any], predict: bool = False, record_trajecto
         datum = prior.datum
     saved = load_saved_map(spec["map"]) if spec.get("map") else None
     sensors = list(spec.get("sensors") or ["lidar", "imu", "gnss"])
-    # building lines online are opt-in (``--sensors lidar,imu,gnss,buildings``): on the 600 m Bavarian
-    # drive they cost ~20 ms a scan in iSAM2 relinearisation (Python factors) on 2 cores, and the
-    # daemon fell further behind real time (bench/bench_online_latency.py)
-    if prior is not None and spec.get("buildings", False):
-        import importlib.util
-
-        if importlib.util.find_spec("graphloc.frontend.buildings") is not None and "buildings" not in sensors:
-            sensors.append("buildings")
+    # building lines online are opt-in (``--sensors lidar,imu,gnss,buildings``): their Python factors cost
+    # ~20 ms a scan in iSAM2 relinearisation on 2 cores (bench/bench_online_latency.py)
     mode = "localization" if saved is not None else "mapping"
     return OnlineEstimator(cfg, sensors, datum=datum, online=online, mode=mode, saved_map=saved, predict=predict,
                            prior=prior, record_trajectory=record_trajectory)
