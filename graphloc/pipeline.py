@@ -208,13 +208,13 @@ class OfflinePipeline:
         circular mean of (course - chained yaw) over the fast keyframes within ``window_s``.
         """
         imu = self.frontends.get("imu")
-        if imu is None or len(t) < 2 or not hasattr(imu, "gyro_rotation"):
+        if imu is None or len(t) < 2:
             return None
         chain = [gtsam.Rot3()]
         for i in range(1, len(t)):
             dR = imu.gyro_rotation(float(t[i - 1]), float(t[i]))
             chain.append(chain[-1].compose(dR) if dR is not None else chain[-1])
-        yaw_chain = np.array([np.arctan2(R.matrix()[1, 0], R.matrix()[0, 0]) for R in chain])
+        yaw_chain = np.array([R.yaw() for R in chain])
         speed = np.linalg.norm(vel[:, :2], axis=1)
         fast = speed > min_speed
         if fast.sum() < 3:

@@ -106,8 +106,9 @@ class ImuFrontend(Frontend):
         R = R @ Rotation.from_rotvec(w_body * dt).as_matrix()
         return R, self.orient_sigma[best]
 
-    def _gyro_rotation(self, t0: float, t1: float) -> Optional[gtsam.Rot3]:
-        """body(t0)_R_body(t1) from the gyro, zero-order hold between samples."""
+    def gyro_rotation(self, t0: float, t1: float) -> Optional[gtsam.Rot3]:
+        """body(t0)_R_body(t1) from the gyro alone, zero-order hold between samples (gyro factors, and
+        other frontends' initial guesses)."""
         if not self.times or t0 < self.times[0] - self.cfg.max_gap_s or t1 > self.times[-1] + self.cfg.max_gap_s:
             return None
         k = max(0, bisect.bisect_right(self.times, t0) - 1)
@@ -127,10 +128,6 @@ class ImuFrontend(Frontend):
                 break
         return gtsam.Rot3(R)
 
-    def gyro_rotation(self, t0: float, t1: float) -> Optional[gtsam.Rot3]:
-        """body(t0)_R_body(t1) from the gyro alone, for other frontends' initial guesses."""
-        return self._gyro_rotation(t0, t1)
-
     def _use_gyro_between(self) -> bool:
         g = self.cfg.gyro_between
         if g == "auto":
@@ -139,7 +136,7 @@ class ImuFrontend(Frontend):
 
     def predict(self, t0: float, t1: float) -> Optional[gtsam.Pose3]:
         # rotation only: an IMU alone predicts translation badly; the driver uses this when nothing else moves
-        R = self._gyro_rotation(t0, t1)
+        R = self.gyro_rotation(t0, t1)
         return None if R is None else gtsam.Pose3(R, gtsam.Point3(0, 0, 0))
 
     def absolute_yaw(self) -> bool:
@@ -217,7 +214,7 @@ class ImuFrontend(Frontend):
             return
         t0 = pg.times[i - 1]
         if self._use_gyro_between():
-            dR = self._gyro_rotation(t0, t)
+            dR = self.gyro_rotation(t0, t)
             if dR is None:
                 self.rejections.add("imu_gap_over_interval", f"keyframes {i - 1}->{i}")
             else:
