@@ -10,6 +10,7 @@ code as planar point sets: z, roll and pitch are then held by the plane.
 from __future__ import annotations
 
 import bisect
+import functools
 from typing import Callable, Optional
 
 import gtsam
@@ -27,6 +28,25 @@ from .registration_covariance import point_to_plane_information
 __all__ = ["LidarOdometryFrontend"]
 
 
+@functools.lru_cache(maxsize=1)
+def _kiss_keeping_frame():
+    """KissICP that keeps the frame it thinned at half a voxel (its local map's input).
+
+    The registration covariance and the maps need those points; thinning the frame a second time
+    here cost ~1 ms a scan on a VLP-16 sweep, on the hot path of every scan.
+    """
+    from kiss_icp.kiss_icp import KissICP
+
+    class _KissICP(KissICP):
+        frame_downsample: Optional[np.ndarray] = None
+
+        def voxelize(self, iframe):
+            source, self.frame_downsample = super().voxelize(iframe)
+            return source, self.frame_downsample
+
+    return _KissICP
+
+
 class LidarOdometryFrontend(Frontend):
     kind = "lidar"
     tag = "lidar"
@@ -35,7 +55,6 @@ class LidarOdometryFrontend(Frontend):
     def __init__(self, cfg: LidarConfig, context: FrontendContext) -> None:
         super().__init__(context)
         from kiss_icp.config import load_config as kiss_load_config
-        from kiss_icp.kiss_icp import KissICP
 
         self.cfg = cfg
         kc = kiss_load_config(None)
@@ -47,7 +66,7 @@ class LidarOdometryFrontend(Frontend):
         if cfg.fixed_threshold is not None:
             kc.adaptive_threshold.fixed_threshold = cfg.fixed_threshold
         self.kiss_config = kc
-        self.odom = KissICP(kc)
+        self.odom = _kiss_keeping_frame()(kc)
         self.body_T_lidar = extrinsic_pose(cfg.extrinsic.xyz, cfg.extrinsic.rpy)
         self._T_bl = self.body_T_lidar.matrix()
         self._T_lb = np.linalg.inv(self._T_bl)
@@ -126,12 +145,10 @@ class LidarOdometryFrontend(Frontend):
             if d is not None:
                 self.odom.last_delta = d
         t0 = time.perf_counter()
-        frame, source = self.odom.register_frame(pts, ts)
+        _, source = self.odom.register_frame(pts, ts)
         self.register_s += time.perf_counter() - t0
-        from kiss_icp.voxelization import voxel_down_sample
-
         # the registration keypoints are few on a 2D scan: the covariance uses the denser frame
-        dense = voxel_down_sample(np.asarray(frame), 0.5 * self.kiss_config.mapping.voxel_size)
+        dense = self.odom.frame_downsample
         self.times.append(self._pose_time(msg, finite))
         self.poses.append(self.odom.last_pose.copy())
         self._last_msg = msg
