@@ -67,6 +67,7 @@ class LidarOdometryFrontend(Frontend):
             kc.adaptive_threshold.fixed_threshold = cfg.fixed_threshold
         self.kiss_config = kc
         self.odom = _kiss_keeping_frame()(kc)
+        self._map_cache: Optional[tuple] = None
         self.body_T_lidar = extrinsic_pose(cfg.extrinsic.xyz, cfg.extrinsic.rpy)
         self._T_bl = self.body_T_lidar.matrix()
         self._T_lb = np.linalg.inv(self._T_bl)
@@ -88,7 +89,7 @@ class LidarOdometryFrontend(Frontend):
         mp = self.cfg.motion_prior
         return mp == "odometry" or (mp == "auto" and (self.motion_hint is not None or self.rotation_hint is not None))
 
-    def _prior_delta(self, msg: LidarScan) -> Optional[np.ndarray]:
+    def _prior_delta(self, msg: LidarScan, t1: float) -> Optional[np.ndarray]:
         """Motion since the last scan, in the lidar frame, for KISS-ICP's deskew and initial guess.
 
         Translation from the wheel odometry (or the scan's own odometry pose), rotation from the gyro
@@ -97,7 +98,7 @@ class LidarOdometryFrontend(Frontend):
         """
         if self._last_msg is None:
             return None
-        t0, t1 = self.times[-1], self._pose_time(msg)
+        t0 = self.times[-1]
         d_body = None
         prev_odom = getattr(self._last_msg, "odom_pose", None)
         cur_odom = getattr(msg, "odom_pose", None)
@@ -123,25 +124,30 @@ class LidarOdometryFrontend(Frontend):
         if not isinstance(msg, LidarScan):
             return
         pts = msg.points
-        finite = np.all(np.isfinite(pts), axis=1)
-        if not finite.all():
+        finite = None
+        # one sum is ~5x cheaper than a per-point isfinite on a 30k-point sweep; NaN or inf anywhere
+        # makes it non-finite, and only then are the bad points found and dropped
+        if not np.isfinite(pts.sum()):
+            finite = np.all(np.isfinite(pts), axis=1)
             self.rejections.add("nan_points_dropped", msg.origin)
             pts = pts[finite]
         if len(pts) < 10:
             self.rejections.add("empty_scan", msg.origin)
             return
-        if self.times and self._pose_time(msg, finite) <= self.times[-1]:
+        t_pose = self._pose_time(msg, finite)
+        if self.times and t_pose <= self.times[-1]:
             self.rejections.add("time_not_increasing", msg.origin)
             return
         if self._planar is None:
             self._planar = self.cfg.planar == "yes" or (self.cfg.planar == "auto" and bool(np.all(pts[:, 2] == 0.0)))
         ts = np.zeros(0)
         if self.cfg.deskew and msg.point_times is not None:
-            pt = np.asarray(msg.point_times, dtype=np.float64)[finite]
+            pt = np.asarray(msg.point_times, dtype=np.float64)
+            pt = pt if finite is None else pt[finite]
             span = pt.max() - pt.min()
             ts = (pt - pt.min()) / span if span > 0 else np.zeros(0)  # KISS-ICP wants [0, 1] within the sweep
         if self._use_odometry_prior():
-            d = self._prior_delta(msg)
+            d = self._prior_delta(msg, t_pose)
             if d is not None:
                 self.odom.last_delta = d
         t0 = time.perf_counter()
@@ -149,7 +155,7 @@ class LidarOdometryFrontend(Frontend):
         self.register_s += time.perf_counter() - t0
         # the registration keypoints are few on a 2D scan: the covariance uses the denser frame
         dense = self.odom.frame_downsample
-        self.times.append(self._pose_time(msg, finite))
+        self.times.append(t_pose)
         self.poses.append(self.odom.last_pose.copy())
         self._last_msg = msg
         self._last_source = np.asarray(source)
@@ -212,7 +218,7 @@ class LidarOdometryFrontend(Frontend):
         # one point per voxel: a neighbourhood of k then spans several voxels and shows the surface,
         # not the blob of up to max_points_per_voxel repeated hits of one spot
         # the local map changes slowly between keyframes: thin it again only every few keyframes
-        cache = getattr(self, "_map_cache", None)
+        cache = self._map_cache
         if cache is None or i - cache[0] >= self.cfg.cov_map_refresh:
             pts = voxel_down_sample(self.odom.local_map.point_cloud(), self.kiss_config.mapping.voxel_size)
             cache = (i, pts, cKDTree(pts[:, :2] if self._planar else pts))
