@@ -4,7 +4,8 @@
 
 Per layout: ``simulate_track`` (real eufs layouts from ../shared/data/fs_cone_tracks_eufs; RPLidar-A2-like
 2D scanner on /scan and a VLP-16 on /points, wheel odometry; camera off), then the offline pipeline
-with sensors odom + landmarks for each association method and each LiDAR. Pose error: mean 2D
+with sensors odom + landmarks (+ imu for --wheel calibrated: the slip per acceleration) for each
+association method and each LiDAR. Pose error: mean 2D
 distance of the keyframe poses to the ground truth after an SE(3) (Umeyama) alignment; cone error:
 mean distance of each map cone (same alignment) to its true cone. Bags are cached in --out.
 """
@@ -36,7 +37,7 @@ def simulate(layout: str, laps: int, out: Path) -> Path:
 
 
 def run(d: Path, layout: str, lidar: str, method: str, odom: tuple[float, float] | None = None,
-        marginals: bool = False) -> dict:
+        marginals: bool = False, wheel_calibration: bool = False) -> dict:
     from graphloc.config import GraphlocConfig
     from graphloc.io.rosbag import RosbagSource
     from graphloc.io.trajectory_files import read_trajectory
@@ -46,6 +47,8 @@ def run(d: Path, layout: str, lidar: str, method: str, odom: tuple[float, float]
     cfg = GraphlocConfig()
     if odom is not None:  # (translation per m, yaw per rad): the wheel frontend's noise model
         cfg.sensors.odom.sigma_translation_per_m, cfg.sensors.odom.sigma_rotation_per_rad = odom
+    # speed scale, slip per acceleration and yaw-rate scale as states (graphloc.frontend.wheel_calibration)
+    cfg.sensors.odom.calibration = wheel_calibration
     lm = cfg.sensors.landmarks
     lm.association.method = method
     if marginals:  # gate with iSAM2 marginals and fresh candidate positions (long laps, big drift)
@@ -54,9 +57,18 @@ def run(d: Path, layout: str, lidar: str, method: str, odom: tuple[float, float]
     topic = "/scan" if lidar == "2d" else "/points"
     if lidar == "3d":
         lm.mount.xyz = (0.0, 0.0, 1.2)  # TrackSimConfig's VLP-16 mount
-    msgs = list(RosbagSource(d / "bag", topics={"lidar": topic, "odom": "/wheel/odom"}))
+    topics, sensors = {"lidar": topic, "odom": "/wheel/odom"}, ["odom", "landmarks"]
+    if wheel_calibration:
+        # the accelerometer sees the traction force that makes the tyres slip (slip per acceleration);
+        # only that: no gyro factors (its bias is not estimated without preintegration)
+        from graphloc.sim.config import TrackSimConfig
+
+        topics["imu"], sensors = "/imu/data", ["odom", "imu", "landmarks"]
+        cfg.sensors.imu.extrinsic.xyz = tuple(TrackSimConfig().imu.mount.xyz)
+        cfg.sensors.imu.gyro_between = "off"
+    msgs = list(RosbagSource(d / "bag", topics=topics))
     t0 = time.perf_counter()
-    res = OfflinePipeline(cfg, ["odom", "landmarks"]).run(msgs)
+    res = OfflinePipeline(cfg, sensors).run(msgs)
     wall = time.perf_counter() - t0
     ref = read_trajectory(d / "ground_truth.tum").interpolate(res.trajectory.timestamps)
     al, T, _ = res.trajectory.align_to(ref, "se3")
@@ -97,6 +109,9 @@ def main() -> None:
     ap.add_argument("--marginals", action="store_true", help="association gates from the iSAM2 marginals")
     ap.add_argument("--odom-sigma", default="", help="PER_M,PER_RAD: wheel odometry noise in the graph (default: "
                     "the config's 0.05,0.1; the simulator's wheels are 1 %% speed scale, 2 %% yaw-rate scale, 0.02 m/s noise)")
+    ap.add_argument("--wheel", choices=["white", "calibrated"], default="calibrated",
+                    help="wheel odometry model: white noise per metre (the old default), or speed scale, slip and "
+                    "yaw-rate scale as states with steps at the encoders' white noise")
     a = ap.parse_args()
     if not LAYOUTS.is_dir():
         raise SystemExit(f"{LAYOUTS} absent")
@@ -109,7 +124,7 @@ def main() -> None:
         for lidar in a.lidars.split(","):
             for method in a.methods.split(","):
                 r = run(d, layout, lidar, method, tuple(float(x) for x in a.odom_sigma.split(",")) if a.odom_sigma else None,
-                      a.marginals)
+                      a.marginals, a.wheel == "calibrated")
                 rows.append(r)
                 print(f"{layout:15s} {lidar:5s} {method:7s} {r['keyframes']:5d} {r['pose_err_mean_mm']:8.1f} "
                       f"{r['pose_err_p95_mm']:6.1f} {r['cone_err_mean_mm']:8.1f} {r['cones_found']:4d}/{r['true_cones']:<4d} "

@@ -53,6 +53,9 @@ class GraphBuilder:
             self.frontends["lidar"].motion_hint = self.frontends["odom"].predict  # type: ignore[attr-defined]
         if "lidar" in self.frontends and "imu" in self.frontends:
             self.frontends["lidar"].rotation_hint = self.frontends["imu"].gyro_rotation  # type: ignore[attr-defined]
+        if "odom" in self.frontends and "imu" in self.frontends:
+            # wheel slip follows the traction force the accelerometer sees (wheel calibration)
+            self.frontends["odom"].accel_hint = self.frontends["imu"].forward_accel  # type: ignore[attr-defined]
         if "gnss" in self.frontends:
             self.frontends["gnss"].motion_hint = self._motion  # type: ignore[attr-defined]
         self.trigger = self._trigger_kind()

@@ -106,6 +106,28 @@ class ImuFrontend(Frontend):
         R = R @ Rotation.from_rotvec(w_body * dt).as_matrix()
         return R, self.orient_sigma[best]
 
+    def forward_accel(self, t0: float, t1: float) -> Optional[float]:
+        """Mean forward specific force of the body origin over [t0, t1], m/s^2 (gravity left in).
+
+        For wheel slip (graphloc.frontend.wheel_calibration): the accelerometer sees the traction
+        force that makes the tyres slip. The lever arm r of the mount is taken out: the sensor feels
+        w x (w x r) + dw/dt x r more than the body origin does (1 m/s^2 at 1.2 rad/s and r = 0.8 m).
+        """
+        if not self.times or t1 <= t0 or t0 < self.times[0] or t1 > self.times[-1] + self.cfg.max_gap_s:
+            return None
+        a = max(0, bisect.bisect_right(self.times, t0) - 1)
+        b = max(a + 1, bisect.bisect_left(self.times, t1))
+        if self.times[min(b, len(self.times) - 1)] - self.times[a] > (t1 - t0) + 2 * self.cfg.max_gap_s:
+            return None
+        r = np.asarray(self.body_T_imu.translation(), dtype=np.float64)
+        f = np.mean([self.R_bi @ self.acc[k] for k in range(a, min(b, len(self.acc)))], axis=0)
+        ws = [self.R_bi @ self.gyro[k] for k in range(a, min(b, len(self.gyro)))]
+        w = np.mean(ws, axis=0)
+        lo, hi = a, min(b, len(self.gyro) - 1)
+        span = self.times[hi] - self.times[lo]
+        wdot = (self.R_bi @ (self.gyro[hi] - self.gyro[lo])) / span if span > 0 else np.zeros(3)
+        return float((f - np.cross(w, np.cross(w, r)) - np.cross(wdot, r))[0])
+
     def gyro_rotation(self, t0: float, t1: float) -> Optional[gtsam.Rot3]:
         """body(t0)_R_body(t1) from the gyro alone, zero-order hold between samples (gyro factors, and
         other frontends' initial guesses)."""

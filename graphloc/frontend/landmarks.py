@@ -203,7 +203,7 @@ class LandmarkFrontend(Frontend):
             return pg.values.atVector(key)
         if c == "b":
             return pg.values.atConstantBias(key)
-        if c == "w":  # odometry yaw drift rate (graphloc.landmarks.victoria_park), a Vector1
+        if c in "ws":  # odometry yaw drift rate (landmarks.victoria_park), wheel calibration (frontend.wheel_calibration)
             return pg.values.atVector(key)
         return None
 

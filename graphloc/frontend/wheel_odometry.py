@@ -4,12 +4,14 @@ Why both modes: robot_localization-style setups trust only the velocities (the c
 integrated pose has its own drift and frame), while CARMEN logs carry only poses.
 Noise grows with distance travelled and angle turned, as wheel slip does; roll and pitch are
 left loose because wheels know nothing of tilt (the IMU's attitude factors fix them).
+With ``calibration`` on, the systematic errors (speed scale, slip per acceleration, yaw-rate scale)
+are states and the steps only carry the encoders' white noise (graphloc.frontend.wheel_calibration).
 """
 
 from __future__ import annotations
 
 import bisect
-from typing import Optional
+from typing import Callable, Optional
 
 import gtsam
 import numpy as np
@@ -19,12 +21,17 @@ from ..graph import noise
 from ..graph.pose_graph import PoseGraph, X
 from ..types import Stamped, WheelOdometry
 from .base import Frontend, FrontendContext
+from .wheel_calibration import S, calibrated_odometry_factor
 
 __all__ = ["WheelOdometryFrontend", "integrate_twist"]
 
 
-def integrate_twist(times: list[float], twists: list[np.ndarray], t0: float, t1: float) -> gtsam.Pose3:
-    """body(t0)_T_body(t1) from body twists [v, w] held constant from each stamp to the next."""
+def integrate_twist(times: list[float], twists: list[np.ndarray], t0: float, t1: float,
+                    linear: bool = False) -> gtsam.Pose3:
+    """body(t0)_T_body(t1) from body twists [v, w] held constant from each stamp to the next, or
+    (``linear``) interpolated linearly between stamps, each piece at its midpoint twist: the
+    second-order rule for samples of the instantaneous velocity (holding them lags by half a
+    sample period: 1.6 mrad of yaw over a 15 Hz step entering a curve at 2.4 rad/s^2)."""
     T = gtsam.Pose3()
     if t1 <= t0 or not times:
         return T
@@ -35,7 +42,11 @@ def integrate_twist(times: list[float], twists: list[np.ndarray], t0: float, t1:
         seg_end = min(t1, t_next)
         dt = seg_end - t
         if dt > 0:
-            v, w = twists[k][:3], twists[k][3:]
+            tw = twists[k]
+            if linear and k + 1 < len(times) and times[k + 1] > times[k]:
+                f = min(1.0, max(0.0, (0.5 * (t + seg_end) - times[k]) / (times[k + 1] - times[k])))
+                tw = (1.0 - f) * twists[k] + f * twists[k + 1]
+            v, w = tw[:3], tw[3:]
             T = T.compose(gtsam.Pose3.Expmap(np.concatenate([w * dt, v * dt])))
         t = seg_end
         if k + 1 < len(times) and t >= t_next:
@@ -56,6 +67,14 @@ class WheelOdometryFrontend(Frontend):
         self.times: list[float] = []
         self.twists: list[np.ndarray] = []
         self.poses: list[gtsam.Pose3] = []
+        if cfg.calibration and cfg.use != "twist":
+            raise ValueError("wheel odometry calibration needs use='twist' (speeds give the step's acceleration)")
+        ti = cfg.twist_integration
+        self._linear = ti == "linear" or (ti == "auto" and cfg.calibration)
+        self._seg_m: dict[int, float] = {}  # metres driven per calibration segment
+        # mean forward acceleration over [t0, t1] from an accelerometer (the IMU frontend's forward_accel):
+        # what makes the tyres slip; without it the step's acceleration comes from the speeds
+        self.accel_hint: Optional[Callable[[float, float], Optional[float]]] = None
 
     def push(self, msg: Stamped) -> None:
         if not isinstance(msg, WheelOdometry):
@@ -108,7 +127,7 @@ class WheelOdometryFrontend(Frontend):
             k = bisect.bisect_right(self.times, t1) - 1
             if k < 0 or t1 - self.times[max(k, 0)] > self.cfg.max_gap_s:
                 return None
-            return integrate_twist(self.times, self.twists, t0, t1)
+            return integrate_twist(self.times, self.twists, t0, t1, self._linear)
         a, b = self._pose_at(t0), self._pose_at(t1)
         if a is None or b is None:
             return None
@@ -136,4 +155,91 @@ class WheelOdometryFrontend(Frontend):
         if delta is None:
             self.rejections.add("no_odometry_over_interval", f"keyframes {i - 1}->{i} ({t0:.3f}..{t1:.3f})")
             return
+        if self.cfg.calibration:
+            self._calibrated_step(pg, i, t0, t1, delta)
+            return
         pg.add(gtsam.BetweenFactorPose3(X(i - 1), X(i), delta, self._noise(delta)), self.tag, t=t1)
+
+    # -- calibrated steps ----------------------------------------------------------------------
+    def _speed_at(self, t: float) -> tuple[float, int]:
+        """Mean forward speed of the samples within +- accel_window_s of t, and how many there were."""
+        w = self.cfg.accel_window_s
+        a, b = bisect.bisect_left(self.times, t - w), bisect.bisect_right(self.times, t + w)
+        if b <= a:
+            k = max(0, min(len(self.times) - 1, bisect.bisect_right(self.times, t) - 1))
+            return float(self.twists[k][0]), 1
+        return float(np.mean([tw[0] for tw in self.twists[a:b]])), b - a
+
+    def _held(self, t0: float, t1: float) -> list[tuple[int, float, float]]:
+        """(sample, start, end) of each held twist sample within [t0, t1], as integrate_twist holds them."""
+        k = max(0, bisect.bisect_right(self.times, t0) - 1)
+        out, t = [], t0
+        while t < t1:
+            t_next = self.times[k + 1] if k + 1 < len(self.times) else t1
+            end = min(t1, t_next)
+            if end > t:
+                out.append((k, t, end))
+            t = end
+            if k + 1 >= len(self.times):
+                break
+            k += 1
+        return out
+
+    def _slip_distance(self, t0: float, t1: float, v0: float, v1: float) -> tuple[float, bool]:
+        """integral of v * a dt over the step: the distance the slip adds, per unit of k.
+
+        From the accelerometer when there is one (it sees a change of traction at once); else
+        d(v^2/2) from the end speeds, which a jump of slip inside the step corrupts."""
+        if self.accel_hint is not None:
+            q = 0.0
+            for k, a, b in self._held(t0, t1):
+                acc = self.accel_hint(a, b)
+                if acc is None:
+                    break
+                q += float(self.twists[k][0]) * acc * (b - a)
+            else:
+                return q, True
+            self.rejections.add("no_accel_for_slip", f"{t0:.3f}..{t1:.3f}")
+        return 0.5 * (v1 * v1 - v0 * v0), False
+
+    def _sample_dt2(self, t0: float, t1: float) -> float:
+        """Sum of the squared spans each held sample covers within [t0, t1]: white noise of one
+        sample integrates to sigma * sqrt(this)."""
+        return float(sum((b - a) ** 2 for _, a, b in self._held(t0, t1)))
+
+    def _calibrated_noise(self, delta: gtsam.Pose3, t0: float, t1: float, v0: float, v1: float, n_w: int,
+                          from_accel: bool):
+        c = self.cfg
+        dist = float(np.linalg.norm(delta.translation()))
+        root = np.sqrt(self._sample_dt2(t0, t1))
+        # forward: the encoders' white noise, and, without an accelerometer, the noise of the slip
+        # term k * d(v^2/2) from the averaged end speeds (k at its prior sigma)
+        s_q = 0.0 if from_accel else (c.calibration_prior_sigma[1] * np.hypot(v0, v1) * c.speed_noise_sigma
+                                      / np.sqrt(max(n_w, 1)))
+        s_fwd = max(c.calibrated_sigma_min_m, float(np.hypot(c.speed_noise_sigma * root, s_q)))
+        s_lat = max(c.calibrated_sigma_min_m, c.calibrated_lateral_per_m * dist)
+        s_yaw = max(c.calibrated_sigma_min_rad, c.yaw_rate_noise_sigma * root)
+        base = noise.from_sigmas([c.sigma_roll_pitch, c.sigma_roll_pitch, s_yaw, s_fwd, s_lat, s_lat])
+        return noise.robust(base, c.calibration_robust, c.robust_k)
+
+    def _calibrated_step(self, pg: PoseGraph, i: int, t0: float, t1: float, delta: gtsam.Pose3) -> None:
+        c = self.cfg
+        s = (i - 1) // c.calibration_segment
+        dist = float(np.linalg.norm(delta.translation()))
+        if not pg.values.exists(S(s)):
+            pg.values.insert(S(s), np.zeros(3))
+            if s == 0 or not pg.values.exists(S(s - 1)):
+                pg.add(gtsam.PriorFactorVector(S(s), np.zeros(3), noise.from_sigmas(c.calibration_prior_sigma)),
+                       self.tag + "_calibration", t=t1)
+            else:
+                seg = max(self._seg_m.get(s - 1, 0.0), 1.0)
+                walk = np.asarray(c.calibration_walk_per_sqrt_m) * np.sqrt(seg)
+                pg.add(gtsam.BetweenFactorVector(S(s - 1), S(s), np.zeros(3), noise.from_sigmas(walk)),
+                       self.tag + "_calibration", t=t1)
+        self._seg_m[s] = self._seg_m.get(s, 0.0) + dist
+        v0, n0 = self._speed_at(t0)
+        v1, n1 = self._speed_at(t1)
+        q, from_accel = self._slip_distance(t0, t1, v0, v1)
+        accel = q / dist if dist > 1e-3 else 0.0
+        model = self._calibrated_noise(delta, t0, t1, v0, v1, min(n0, n1), from_accel)
+        pg.add(calibrated_odometry_factor(i - 1, i, s, delta, accel, model), self.tag, t=t1)
