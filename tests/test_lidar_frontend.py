@@ -65,3 +65,23 @@ def test_bad_scans_are_counted_not_fatal():
     fe.push(LidarScan(t=0.0, points=pts[5:], origin="c"))
     assert fe.rejections["nan_points_dropped"] == 1 and fe.rejections["empty_scan"] == 1
     assert fe.rejections["time_not_increasing"] == 1 and fe.accepted == 1
+
+
+def test_local_map_thinning_matches_kiss_voxel_down_sample():
+    """The covariance map keeps exactly the points KISS-ICP's own voxel_down_sample would keep."""
+    from kiss_icp.mapping import VoxelHashMap
+    from kiss_icp.voxelization import voxel_down_sample
+
+    from graphloc.frontend.lidar_odometry import first_point_per_voxel
+
+    rng = np.random.default_rng(3)
+    for voxel in (1.0, 0.8, 0.25):
+        vm = VoxelHashMap(voxel, 100.0, 20)
+        for _ in range(5):  # several scans into the same voxels, negative coordinates included
+            vm.update(rng.uniform(-30, 30, (20000, 3)) * np.array([1, 1, 0.1]), np.eye(4))
+        cloud = vm.point_cloud()
+        mine = first_point_per_voxel(cloud, voxel)
+        ref = voxel_down_sample(cloud, voxel)
+        assert len(cloud) > len(mine)  # voxels hold several points: there is something to thin
+        assert len(mine) == len(ref)
+        assert {tuple(p) for p in mine.round(12)} == {tuple(p) for p in ref.round(12)}
