@@ -45,6 +45,19 @@ def quantiles(metrics_text: str) -> dict:
     return out
 
 
+def stage_quantiles(metrics_text: str) -> dict:
+    """graphloc_stage_latency_seconds as {kind: {stage: {p50_ms, p99_ms}}}."""
+    out: dict = {}
+    for line in metrics_text.splitlines():
+        if line.startswith("graphloc_stage_latency_seconds{"):
+            lab, v = line.split("} ")
+            kind = lab.split('kind="')[1].split('"')[0]
+            stage = lab.split('stage="')[1].split('"')[0]
+            q = lab.split('quantile="')[1].split('"')[0]
+            out.setdefault(kind, {}).setdefault(stage, {})[f"p{int(float(q) * 100)}_ms"] = round(float(v) * 1e3, 2)
+    return out
+
+
 def ate(traj, gt) -> dict:
     a = M.ate(traj, gt, align="none", max_dt=0.01)
     b = M.ate(traj, gt, align="se3", max_dt=0.01)
@@ -70,7 +83,8 @@ def run_daemon(state: Path, msgs, rate: float, *args: str, screenshot: Path | No
                             f"http://127.0.0.1:{d.port}/"], capture_output=True, timeout=120)
     finally:
         d.stop()
-    return {"result": r, "wall_s": round(wall, 1), "latency_server": quantiles(m), "latency_client_round_trip": {
+    return {"result": r, "wall_s": round(wall, 1), "latency_server": quantiles(m), "stages": stage_quantiles(m),
+            "latency_client_round_trip": {
         k: {"p50_ms": round(v["p50"], 2), "p99_ms": round(v["p99"], 2), "n": v["n"]} for k, v in r.round_trip_ms().items()},
         "health": h, "rejected": rej, "client_rejected": r.stats.rejected}
 
@@ -114,7 +128,7 @@ def main() -> None:
                     screenshot=shot)
     tr = on["result"].keyframe_trajectory()
     fig["online"] = {"rate": a.rate, "lidar_queue_max": a.lidar_queue_max, **ate(tr, gt), "wall_s": on["wall_s"], "latency_server": on["latency_server"],
-                     "latency_client_round_trip": on["latency_client_round_trip"], "rejected": on["rejected"],
+                     "stages": on["stages"], "latency_client_round_trip": on["latency_client_round_trip"], "rejected": on["rejected"],
                      "keyframes": on["health"]["estimator"]["keyframes"], "screenshot": str(shot) if shot.exists() else None}
     print(json.dumps({"online": fig["online"]}), flush=True)
     if a.skip_husky:

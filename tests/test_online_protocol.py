@@ -100,3 +100,11 @@ def test_prometheus_text_has_quantiles_and_counters():
     assert 'graphloc_pose_latency_seconds{kind="imu",quantile="0.99"} 0.09901' in txt
     assert 'graphloc_pose_latency_seconds_count{kind="imu"} 100' in txt
     assert 'graphloc_queue_depth{queue="estimator"} 3' in txt and "# TYPE graphloc_rejections_total counter" in txt
+    assert "graphloc_stage_latency_seconds" not in txt  # no stage samples yet: no empty summary
+    st = LatencyStats(window=100)
+    for v in range(1, 101):
+        st.add("lidar:queue_wait", v / 1000.0)
+        st.add("lidar:estimator", 2 * v / 1000.0)
+    txt = render_prometheus(lat, {}, {}, st)
+    assert 'graphloc_stage_latency_seconds{kind="lidar",stage="queue_wait",quantile="0.5"} 0.0505' in txt
+    assert 'graphloc_stage_latency_seconds{kind="lidar",stage="estimator",quantile="0.99"} 0.19802' in txt

@@ -50,8 +50,10 @@ def _labels(d: dict) -> str:
 
 
 def render_prometheus(latency: LatencyStats, gauges: dict[str, tuple[str, list[tuple[dict, float]]]],
-                      counters: dict[str, tuple[str, list[tuple[dict, float]]]]) -> str:
-    """Text format: a summary ``graphloc_pose_latency_seconds`` by kind (plus kind="all"), then gauges and counters."""
+                      counters: dict[str, tuple[str, list[tuple[dict, float]]]],
+                      stages: Optional[LatencyStats] = None) -> str:
+    """Text format: a summary ``graphloc_pose_latency_seconds`` by kind (plus kind="all"), the stage summary
+    ``graphloc_stage_latency_seconds`` by kind and stage (samples keyed "kind:stage"), then gauges and counters."""
     out = ["# HELP graphloc_pose_latency_seconds Message receipt to pose out, sliding window.",
            "# TYPE graphloc_pose_latency_seconds summary"]
     kinds = sorted(latency.samples)
@@ -63,6 +65,14 @@ def render_prometheus(latency: LatencyStats, gauges: dict[str, tuple[str, list[t
         s = sum(latency.total.values()) if kind == "all" else latency.total.get(kind, 0.0)
         out.append(f"graphloc_pose_latency_seconds_sum{_labels({'kind': kind})} {s:.6g}")
         out.append(f"graphloc_pose_latency_seconds_count{_labels({'kind': kind})} {n}")
+    if stages is not None and stages.samples:
+        out += ["# HELP graphloc_stage_latency_seconds Where the latency goes: queue_wait (receipt to the estimator "
+                "taking the message), estimator (its processing), result_return (back to the server).",
+                "# TYPE graphloc_stage_latency_seconds summary"]
+        for key in sorted(stages.samples):
+            kind, _, stage = key.partition(":")
+            for q, v in stages.quantiles(key).items():
+                out.append(f"graphloc_stage_latency_seconds{_labels({'kind': kind, 'stage': stage, 'quantile': q})} {v:.6g}")
     for name, (help_, rows) in gauges.items():
         out += [f"# HELP {name} {help_}", f"# TYPE {name} gauge"]
         out += [f"{name}{_labels(lab)} {v:.6g}" for lab, v in rows]

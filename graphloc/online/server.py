@@ -98,6 +98,8 @@ class Daemon:
         self.guard = TimeOrderGuard(self.guard_rej, 0.0)
         self.propagator = ImuPropagator(self.cfg.sensors.imu) if "imu" in settings.sensors else None
         self.latency = LatencyStats(self.online.latency_window)
+        # where a message's latency goes: waiting for the estimator, in it, and its result's way back
+        self.stages = LatencyStats(self.online.latency_window)
         self.trajectory = TrajectoryLog(self.online.trajectory_keep)
         self.accepted: dict[str, int] = {}
         self.last_pose: Optional[PoseOut] = None
@@ -225,9 +227,14 @@ class Daemon:
     def _on_result(self, item: tuple) -> None:
         op = item[0]
         if op == "done":
-            _, seq, poses, replay = item
+            _, seq, poses, replay = item[:4]
             self.in_flight = max(0, self.in_flight - 1)
             rec = self.pending.pop(seq, None)
+            if rec is not None and len(item) > 4 and not replay:
+                t_start, t_end = item[4]
+                self.stages.add(f"{rec[1]}:queue_wait", t_start - rec[0])
+                self.stages.add(f"{rec[1]}:estimator", t_end - t_start)
+                self.stages.add(f"{rec[1]}:result_return", time.perf_counter() - t_end)
             if rec is not None and rec[1] == "lidar":
                 self.lidar_in_flight = max(0, self.lidar_in_flight - 1)
             for d in poses:
@@ -370,7 +377,7 @@ class Daemon:
             "graphloc_rejections_total": ("Rejected messages and measurements, by source and reason.", rej_rows),
             "graphloc_journal_records_total": ("Records in the write-ahead journal.", [({}, float(self.journal.records))]),
         }
-        return render_prometheus(self.latency, gauges, counters)
+        return render_prometheus(self.latency, gauges, counters, self.stages)
 
     def map_json(self, step: int = 1) -> dict[str, Any]:
         a = self.trajectory.array()[:: max(1, step)]

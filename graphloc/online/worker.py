@@ -8,7 +8,7 @@ queue, FIFO so the estimator sees messages in journal order):
     ("relocalize", pose_4x4_list, sigmas)
     ("stop",)
 
-Output items: ("ready", status), ("done", seq, [pose dicts], replay), ("stats", status, rejected),
+Output items: ("ready", status), ("done", seq, [pose dicts], replay, (t_start, t_end)), ("stats", status, rejected),
 ("error", text). Nothing a message does can end the loop: an exception is counted and reported.
 """
 
@@ -73,6 +73,7 @@ def worker_main(in_q, out_q, spec: dict[str, Any]) -> None:
             break
         if op == "msg":
             _, seq, buf, replay = item
+            t_start = time.perf_counter()  # CLOCK_MONOTONIC: the server's clock too (stage latencies)
             poses: list[dict] = []
             try:
                 msg = decode(buf, max_points=max_points).msg
@@ -86,7 +87,7 @@ def worker_main(in_q, out_q, spec: dict[str, Any]) -> None:
                 errors[key] = errors.get(key, 0) + 1
                 if errors[key] <= 3:
                     out_q.put(("error", f"seq {seq}: {traceback.format_exc(limit=3)}"))
-            out_q.put(("done", seq, poses, replay))
+            out_q.put(("done", seq, poses, replay, (t_start, time.perf_counter())))
         elif op == "relocalize":
             try:
                 est.relocalize(np.asarray(item[1], float).reshape(4, 4), item[2] if len(item) > 2 and item[2] else
