@@ -24,8 +24,9 @@ def messages():
 def run(messages):
     est = OnlineEstimator(load_config(CFG), ["odom", "imu", "gnss"], online=OnlineConfig(lag_s=5.0, prune_every=20))
     imu_poses, kf_poses, first_world = [], [], None
+    est.early_poses = []  # the pre-smoother answers, in order with the keyframe poses
     for k, m in enumerate(messages):
-        for p in est.push(m):
+        for p in est.push(m, early=lambda q: (est.early_poses.append(q), kf_poses.append(q))):
             (imu_poses if p.source == "imu" else kf_poses).append(p)
             if first_world is None and p.frame == "world":
                 first_world = k
@@ -49,6 +50,20 @@ def test_aligns_causally_then_publishes_world_poses(run, messages):
     xy = np.array([p.pose[:2, 3] for p in world])
     d = [np.linalg.norm(xy[np.argmin(abs(t_kf - f.t))] - f.enu[:2]) for f in fixes[-50:]]
     assert np.sqrt(np.mean(np.square(d))) < 2.0
+
+
+def test_each_keyframe_answers_first_with_its_odometry_pose(run):
+    """The pre-smoother answer: one per world keyframe, just before that keyframe's smoothed pose, and close to it."""
+    est, _, kf, _ = run
+    early = est.early_poses
+    world = [p for p in kf if p.source == "keyframe"]
+    assert len(early) >= len(world) - 1 and all(p.source == "odometry" and p.frame == "world" for p in early)
+    order = [p for p in kf if p.source in ("odometry", "keyframe")]
+    pairs = [(a, b) for a, b in zip(order, order[1:]) if a.source == "odometry"]
+    assert len(pairs) == len(early) and all(b.source == "keyframe" and b.keyframe == a.keyframe and b.t == a.t for a, b in pairs)
+    # one wheel-odometry step from the last smoothed pose: the smoother moves it by centimetres, not metres
+    d = np.array([np.linalg.norm(a.pose[:3, 3] - b.pose[:3, 3]) for a, b in pairs])
+    assert np.median(d) < 0.01 and np.percentile(d, 99) < 0.5
 
 
 def test_imu_rate_poses_between_keyframes_with_covariance(run):

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import gtsam
 import numpy as np
@@ -130,8 +130,13 @@ class OnlineEstimator:
 
     # -- input -------------------------------------------------------------------------------
 
-    def push(self, msg: Stamped) -> list[PoseOut]:
-        """One time-ordered message in; the poses it produced out (keyframe and/or IMU prediction)."""
+    def push(self, msg: Stamped, early: Optional[Callable[[PoseOut], None]] = None) -> list[PoseOut]:
+        """One time-ordered message in; the poses it produced out (keyframe and/or IMU prediction).
+
+        ``early``: called with the new keyframe's registered pose (the last smoothed pose moved by
+        this scan's odometry) before the smoother update, so a caller can send it on while iSAM2
+        runs; the smoothed pose follows in the returned list.
+        """
         self.messages += 1
         out: list[PoseOut] = []
         if self.mode == "localization" and not self.aligned and self._reloc is None and isinstance(msg, (GnssFix, LocalPositionFix)):
@@ -139,7 +144,7 @@ class OnlineEstimator:
         i = self.builder.push(msg)
         if i is not None:
             t0 = time.perf_counter()
-            p = self._on_keyframe(i)
+            p = self._on_keyframe(i, early)
             self.keyframe_s.append(time.perf_counter() - t0)
             if len(self.keyframe_s) > 5000:
                 del self.keyframe_s[:2500]
@@ -184,7 +189,7 @@ class OnlineEstimator:
     def _dead_reckoned(self, i: int) -> PoseOut:
         return PoseOut(self.pg.times[i], self.pg.pose(i).matrix(), None, source="dead_reckoning", frame="odom", keyframe=i)
 
-    def _on_keyframe(self, i: int) -> Optional[PoseOut]:
+    def _on_keyframe(self, i: int, early: Optional[Callable[[PoseOut], None]] = None) -> Optional[PoseOut]:
         if not self.aligned and not self._try_align(i):
             p = self._dead_reckoned(i)
             self.last = p
@@ -194,6 +199,11 @@ class OnlineEstimator:
             self._reloc = None
             self.pg.add(gtsam.PriorFactorPose3(X(i), P, noise.from_sigmas(sig)), "relocalization")
             self.pg.values.update(X(i), P)
+        elif early is not None and self.last is not None and self.last.source == "keyframe" and self.last.keyframe == i - 1:
+            # the builder seeded X(i) as the smoothed X(i-1) moved by the odometry: the pose a
+            # LiDAR-odometry node would publish now; the covariance is the last smoothed one's
+            early(PoseOut(self.pg.times[i], self.pg.pose(i).matrix(), None if self._cov is None else self._cov.copy(),
+                          self.last.velocity, self.last.bias, source="odometry", frame=self.frame, keyframe=i))
         self._gate_new_fixes()
         try:
             self.smoother.sync(self.pg)

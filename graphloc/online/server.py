@@ -100,6 +100,7 @@ class Daemon:
         self.latency = LatencyStats(self.online.latency_window)
         # where a message's latency goes: waiting for the estimator, in it, and its result's way back
         self.stages = LatencyStats(self.online.latency_window)
+        self.answered: set[int] = set()  # seqs whose early (pre-smoother) pose went out
         self.trajectory = TrajectoryLog(self.online.trajectory_keep)
         self.accepted: dict[str, int] = {}
         self.last_pose: Optional[PoseOut] = None
@@ -226,7 +227,18 @@ class Daemon:
 
     def _on_result(self, item: tuple) -> None:
         op = item[0]
-        if op == "done":
+        if op == "early":
+            # the first answer to a message: its latency is this one's; the smoothed pose follows
+            _, seq, d, replay = item
+            rec = self.pending.get(seq)
+            p = PoseOut.from_json(d)
+            if self.propagator is not None:
+                self.propagator.reset(p)
+            self.last_pose = p
+            if rec is not None and not replay:
+                self._publish(d, rec)
+                self.answered.add(seq)
+        elif op == "done":
             _, seq, poses, replay = item[:4]
             self.in_flight = max(0, self.in_flight - 1)
             rec = self.pending.pop(seq, None)
@@ -235,6 +247,12 @@ class Daemon:
                 self.stages.add(f"{rec[1]}:queue_wait", t_start - rec[0])
                 self.stages.add(f"{rec[1]}:estimator", t_end - t_start)
                 self.stages.add(f"{rec[1]}:result_return", time.perf_counter() - t_end)
+            pub_rec = rec
+            if seq in self.answered:
+                self.answered.discard(seq)
+                if rec is not None and poses:
+                    self.stages.add(f"{rec[1]}:smoothed", time.perf_counter() - rec[0])
+                pub_rec = None  # the latency was taken at the early answer
             if rec is not None and rec[1] == "lidar":
                 self.lidar_in_flight = max(0, self.lidar_in_flight - 1)
             for d in poses:
@@ -247,7 +265,7 @@ class Daemon:
                     self.trajectory.add(p)
                 self.last_pose = p
                 if not replay:
-                    self._publish(d, rec)
+                    self._publish(d, pub_rec)
             if replay:
                 self.replay_left -= 1
                 if self.replay_left <= 0 and self.state == "recovering":

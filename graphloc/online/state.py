@@ -26,7 +26,7 @@ class PoseOut:
     cov: Optional[np.ndarray] = None
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
     bias: np.ndarray = field(default_factory=lambda: np.zeros(6))
-    source: str = "keyframe"  # keyframe | imu | dead_reckoning
+    source: str = "keyframe"  # keyframe | odometry (a keyframe before its smoother update) | imu | dead_reckoning
     frame: str = "world"  # world once aligned; odom while waiting for the GNSS course
     keyframe: int = -1
     seq: Optional[int] = None  # the message this answers (set by the server)

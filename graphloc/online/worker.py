@@ -8,7 +8,8 @@ queue, FIFO so the estimator sees messages in journal order):
     ("relocalize", pose_4x4_list, sigmas)
     ("stop",)
 
-Output items: ("ready", status), ("done", seq, [pose dicts], replay, (t_start, t_end)), ("stats", status, rejected),
+Output items: ("ready", status), ("early", seq, pose dict, replay) (a keyframe's odometry pose before its
+smoother update), ("done", seq, [pose dicts], replay, (t_start, t_end)), ("stats", status, rejected),
 ("error", text). Nothing a message does can end the loop: an exception is counted and reported.
 """
 
@@ -75,9 +76,14 @@ def worker_main(in_q, out_q, spec: dict[str, Any]) -> None:
             _, seq, buf, replay = item
             t_start = time.perf_counter()  # CLOCK_MONOTONIC: the server's clock too (stage latencies)
             poses: list[dict] = []
+            def early(p, seq=seq, replay=replay):
+                # sent before the smoother update: a client has the scan's pose while iSAM2 runs
+                p.seq = seq
+                out_q.put(("early", seq, p.to_json(), replay))
+
             try:
                 msg = decode(buf, max_points=max_points).msg
-                for p in est.push(msg):
+                for p in est.push(msg, early=early):
                     p.seq = seq
                     poses.append(p.to_json())
             except FrameError as exc:  # cannot happen for journaled frames; counted if it does
