@@ -41,7 +41,7 @@ class IncrementalSmoother:
     """``gtsam.IncrementalFixedLagSmoother`` over a PoseGraph that grows at its end."""
 
     def __init__(self, lag_s: float = 10.0, relinearize_threshold: float = 0.05, relinearize_skip: int = 1,
-                 extra_iterations: int = 0, factorization: str = "QR") -> None:
+                 extra_iterations: int = 0, factorization: str = "QR", keep_map_variables: bool = True) -> None:
         p = gtsam.ISAM2Params()
         # QR, not GTSAM's default Cholesky: IMU bias random walks make the information matrix span
         # ~1e14 (bias steps 1e12, a loose X(0) prior 1e-4), where Cholesky finds a negative pivot and
@@ -60,6 +60,11 @@ class IncrementalSmoother:
         # are folded into a per-letter watermark so the set stays the size of the window
         self.sent_keys: set[int] = set()
         self._gone_below: dict[str, int] = {}
+        # landmarks (l) and map offsets (o) never leave the window: a cone seen again a lap later is
+        # the loop closure, and marginalising it after lag_s would refuse every later sighting. They
+        # are a map's worth of variables (hundreds), not a trajectory's; re-stamped at each update.
+        self.keep_map_variables = bool(keep_map_variables)
+        self._map_keys: set[int] = set()
         self.rejections = Rejections()
         self.updates = 0
         self.update_s = 0.0
@@ -107,8 +112,12 @@ class IncrementalSmoother:
             graph.add(f)
             sent.append(idx)
         self.next_factor = end
+        if self.keep_map_variables:
+            self._map_keys.update(k for k in new_keys if _key_index(k)[0] in "lLoO")
         # keyframes that no factor names yet still enter (with their timestamp) when a factor does
         if graph.size() or values.size():
+            for k in self._map_keys:
+                stamps[k] = t_new
             self.smoother.update(graph, values, stamps)
             for _ in range(self.extra_iterations):
                 self.smoother.update()

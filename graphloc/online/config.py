@@ -23,6 +23,8 @@ class OnlineConfig(BaseModel):
     lag_s: float = Field(10.0, gt=0.0, description="fixed-lag window: variables older than this are marginalised")
     relinearize_threshold: float = Field(0.05, gt=0.0)
     relinearize_skip: int = Field(1, ge=1)
+    keep_map_variables: bool = Field(True, description="landmarks and map offsets never leave the window (a cone seen a "
+                                     "lap later closes the loop); they are a map's worth of variables, not a trajectory's")
     covariance_every: int = Field(1, ge=1, description="marginal covariance of the newest pose every N keyframes")
     align_timeout_s: float = Field(30.0, gt=0.0, description="start unrotated if no GNSS course by then")
     gate_probability: Optional[float] = Field(0.999, gt=0.5, lt=1.0, description="online chi-square gate on fixes; None: off")

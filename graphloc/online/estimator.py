@@ -126,7 +126,8 @@ class OnlineEstimator:
 
     def _new_smoother(self) -> IncrementalSmoother:
         o = self.online
-        return IncrementalSmoother(o.lag_s, o.relinearize_threshold, o.relinearize_skip)
+        return IncrementalSmoother(o.lag_s, o.relinearize_threshold, o.relinearize_skip,
+                                   keep_map_variables=o.keep_map_variables)
 
     # -- input -------------------------------------------------------------------------------
 
