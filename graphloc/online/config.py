@@ -23,6 +23,9 @@ class OnlineConfig(BaseModel):
     lag_s: float = Field(10.0, gt=0.0, description="fixed-lag window: variables older than this are marginalised")
     relinearize_threshold: float = Field(0.05, gt=0.0)
     relinearize_skip: int = Field(1, ge=1)
+    factorization: Literal["auto", "QR", "CHOLESKY"] = Field(
+        "auto", description="iSAM2 factorization; auto: QR with IMU bias states (Cholesky meets negative pivots "
+        "there), Cholesky otherwise (3x faster with a cone map's dense landmark marginals)")
     keep_map_variables: bool = Field(True, description="landmarks and map offsets never leave the window (a cone seen a "
                                      "lap later closes the loop); they are a map's worth of variables, not a trajectory's")
     covariance_every: int = Field(1, ge=1, description="marginal covariance of the newest pose every N keyframes")

@@ -126,7 +126,10 @@ class OnlineEstimator:
 
     def _new_smoother(self) -> IncrementalSmoother:
         o = self.online
-        return IncrementalSmoother(o.lag_s, o.relinearize_threshold, o.relinearize_skip,
+        fac = o.factorization
+        if fac == "auto":  # QR only where IMU bias states make the system ill-conditioned (incremental.py)
+            fac = "QR" if self.builder._nav_states() else "CHOLESKY"
+        return IncrementalSmoother(o.lag_s, o.relinearize_threshold, o.relinearize_skip, factorization=fac,
                                    keep_map_variables=o.keep_map_variables)
 
     # -- input -------------------------------------------------------------------------------
