@@ -85,3 +85,22 @@ def test_local_map_thinning_matches_kiss_voxel_down_sample():
         assert len(cloud) > len(mine)  # voxels hold several points: there is something to thin
         assert len(mine) == len(ref)
         assert {tuple(p) for p in mine.round(12)} == {tuple(p) for p in ref.round(12)}
+
+
+def test_closed_form_eigenpairs_match_lapack():
+    """The covariance's plane normals: closed form against numpy's eigh on planes, lines, blobs, 2D and 3D."""
+    from graphloc.frontend.registration_covariance import smallest_eigenpairs
+
+    rng = np.random.default_rng(7)
+    for dims in (2, 3):
+        scales = rng.uniform(1e-4, 3.0, (4000, dims))
+        scales[:1000, 0] = 1e-5  # flat (plane / line) neighbourhoods, as on walls
+        Q, _ = np.linalg.qr(rng.normal(size=(4000, dims, dims)))
+        A = Q @ (scales[:, :, None] * np.eye(dims)) @ Q.transpose(0, 2, 1)
+        w, v = np.linalg.eigh(A)
+        w0, w1, n = smallest_eigenpairs(A)
+        assert np.allclose(w0, w[:, 0], atol=1e-9 * w[:, -1].max()) and np.allclose(w1, w[:, 1], atol=1e-9 * w[:, -1].max())
+        gap = (w[:, 1] - w[:, 0]) / w[:, -1]
+        ok = gap > 1e-3  # where the smallest eigenvalue is distinct, its eigenvector is defined
+        assert np.all(np.abs(np.einsum("ni,ni->n", n[ok], v[ok, :, 0])) > 1 - 1e-6)
+        assert np.allclose(np.linalg.norm(n, axis=1), 1.0)

@@ -134,7 +134,7 @@ class ImuFrontend(Frontend):
         if not self.times or t0 < self.times[0] - self.cfg.max_gap_s or t1 > self.times[-1] + self.cfg.max_gap_s:
             return None
         k = max(0, bisect.bisect_right(self.times, t0) - 1)
-        R = np.eye(3)
+        steps: list[np.ndarray] = []
         t = t0
         while t < t1:
             t_next = self.times[k + 1] if k + 1 < len(self.times) else t1
@@ -142,12 +142,16 @@ class ImuFrontend(Frontend):
                 return None
             seg = min(t1, t_next) - t
             if seg > 0:
-                R = R @ Rotation.from_rotvec(self.R_bi @ self.gyro[k] * seg).as_matrix()
+                steps.append(self.gyro[k] * seg)
             t = min(t1, t_next)
             if k + 1 < len(self.times) and t >= t_next:
                 k += 1
             else:
                 break
+        R = np.eye(3)
+        if steps:  # one batched exponential map (it runs for every LiDAR scan): then the products in order
+            for Rk in Rotation.from_rotvec(np.asarray(steps) @ self.R_bi.T).as_matrix():
+                R = R @ Rk
         return gtsam.Rot3(R)
 
     def _use_gyro_between(self) -> bool:

@@ -15,7 +15,7 @@ from typing import Optional
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["RegistrationGeometry", "point_to_plane_information"]
+__all__ = ["RegistrationGeometry", "point_to_plane_information", "smallest_eigenpairs"]
 
 
 @dataclass
@@ -28,6 +28,49 @@ class RegistrationGeometry:
         """Inverse of the information with a tiny ridge so a fully degenerate axis stays finite."""
         info = 0.5 * (self.information + self.information.T)
         return np.linalg.inv(info + eps * np.eye(6))
+
+
+def smallest_eigenpairs(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Smallest and second-smallest eigenvalue of each symmetric 2x2 or 3x3 matrix, and the smallest's unit eigenvector.
+
+    Closed form (Smith 1961 for 3x3: eigenvalues from the trace, the deviatoric part and its
+    determinant; the eigenvector as the largest cross product of two rows of A - w0 I): LAPACK's
+    batched ``eigh`` costs ~1 us a matrix, 0.5 ms a keyframe here, ten times this. Where the two
+    smallest eigenvalues coincide the eigenvector is arbitrary, as it is for ``eigh``; such
+    neighbourhoods are not flat and the caller drops them.
+    """
+    A = np.asarray(cov, dtype=np.float64)
+    if A.shape[1:] == (2, 2):
+        a, b, c = A[:, 0, 0], A[:, 0, 1], A[:, 1, 1]
+        m, r = 0.5 * (a + c), np.hypot(0.5 * (a - c), b)
+        w0, w1 = m - r, m + r
+        v1 = np.stack([b, w0 - a], axis=1)
+        v2 = np.stack([w0 - c, b], axis=1)
+        v = np.where((np.einsum("ni,ni->n", v1, v1) >= np.einsum("ni,ni->n", v2, v2))[:, None], v1, v2)
+        n = np.linalg.norm(v, axis=1)
+        v = np.where(n[:, None] > 0, v / np.where(n > 0, n, 1.0)[:, None], np.array([1.0, 0.0]))
+        return w0, w1, v
+    a00, a11, a22 = A[:, 0, 0], A[:, 1, 1], A[:, 2, 2]
+    a01, a02, a12 = A[:, 0, 1], A[:, 0, 2], A[:, 1, 2]
+    q = (a00 + a11 + a22) / 3.0
+    p1 = a01 ** 2 + a02 ** 2 + a12 ** 2
+    p = np.sqrt(((a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1) / 6.0)
+    safe = np.where(p > 0, p, 1.0)
+    b00, b11, b22 = (a00 - q) / safe, (a11 - q) / safe, (a22 - q) / safe
+    b01, b02, b12 = a01 / safe, a02 / safe, a12 / safe
+    det = b00 * (b11 * b22 - b12 ** 2) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
+    phi = np.arccos(np.clip(0.5 * det, -1.0, 1.0)) / 3.0
+    w_max = q + 2.0 * p * np.cos(phi)
+    w0 = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    w1 = 3.0 * q - w_max - w0
+    M = A - w0[:, None, None] * np.eye(3)
+    c = np.stack([np.cross(M[:, 0], M[:, 1]), np.cross(M[:, 0], M[:, 2]), np.cross(M[:, 1], M[:, 2])], axis=1)
+    n2 = np.einsum("nki,nki->nk", c, c)
+    best = np.argmax(n2, axis=1)
+    v = c[np.arange(len(c)), best]
+    nv = np.sqrt(n2[np.arange(len(c)), best])
+    v = np.where(nv[:, None] > 0, v / np.where(nv > 0, nv, 1.0)[:, None], np.array([0.0, 0.0, 1.0]))
+    return w0, w1, v
 
 
 def point_to_plane_information(source: np.ndarray, world_T_sensor: np.ndarray, map_points: np.ndarray,
@@ -62,11 +105,11 @@ def point_to_plane_information(source: np.ndarray, world_T_sensor: np.ndarray, m
         return RegistrationGeometry(np.zeros((6, 6)), float("nan"), int(len(pw)))
     nb = mp[nn][:, :, :dims]  # (n, k, dims)
     centroid = nb.mean(axis=1)
-    cov = np.einsum("nki,nkj->nij", nb - centroid[:, None], nb - centroid[:, None]) / k
-    w, v = np.linalg.eigh(cov)
-    normal = v[:, :, 0]  # smallest eigenvalue: the plane (or line, in 2D) normal
+    d = nb - centroid[:, None]
+    cov = np.matmul(d.transpose(0, 2, 1), d) / k
+    w0, w1, normal = smallest_eigenpairs(cov)  # smallest eigenvalue: the plane (or line, in 2D) normal
     # keep only neighbourhoods that are actually planar (or straight, in 2D)
-    flat = w[:, 0] < 0.1 * np.maximum(w[:, 1], 1e-12)
+    flat = w0 < 0.1 * np.maximum(w1, 1e-12)
     if planar:
         normal = np.column_stack([normal, np.zeros(len(normal))])
         centroid = np.column_stack([centroid, pw[:, 2]])  # in-plane residual only
