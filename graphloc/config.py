@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .extrinsic import Extrinsic
 from .frontend.buildings_config import BuildingLinesConfig
+from .frontend.map_matching_config import MapMatchingConfig
 from .frontend.landmarks_config import LandmarkConfig
 
 __all__ = ["GraphlocConfig", "load_config", "ConfigError"]
@@ -188,6 +189,7 @@ class SensorsConfig(_Section):
     gnss: GnssConfig = GnssConfig()
     buildings: BuildingLinesConfig = BuildingLinesConfig()
     landmarks: LandmarkConfig = LandmarkConfig()
+    map: MapMatchingConfig = MapMatchingConfig()
 
 
 class SmootherConfig(_Section):

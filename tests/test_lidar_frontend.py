@@ -104,3 +104,21 @@ def test_closed_form_eigenpairs_match_lapack():
         ok = gap > 1e-3  # where the smallest eigenvalue is distinct, its eigenvector is defined
         assert np.all(np.abs(np.einsum("ni,ni->n", n[ok], v[ok, :, 0])) > 1 - 1e-6)
         assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
+
+
+def test_kiss_icp_deskews_to_the_end_of_the_sweep():
+    """What the keyframe time rests on: KISS-ICP 1.3 moves every point into the sensor frame of the sweep's last
+    point (normalised time 1), so its registered pose is the pose at that time."""
+    from kiss_icp.config import load_config
+    from kiss_icp.preprocess import get_preprocessor
+
+    kc = load_config(None)
+    kc.data.deskew, kc.data.max_range, kc.data.min_range = True, 100.0, 0.0
+    pts = np.array([[5.0, 0, 0], [0, 7.0, 0], [-9.0, 0, 0]])
+    delta = np.eye(4)
+    delta[0, 3] = 1.0  # the sensor moves 1 m forward over the sweep
+    out = np.asarray(get_preprocessor(kc).preprocess(pts, np.array([0.0, 0.5, 1.0]), delta))
+    assert np.allclose(out, pts - np.array([[1.0, 0, 0], [0.5, 0, 0], [0.0, 0, 0]]))
+    fe = LidarOdometryFrontend(LidarConfig(), FrontendContext())
+    scan = LidarScan(t=10.0, points=pts, point_times=np.array([10.0, 10.05, 10.1]))
+    assert fe._pose_time(scan) == 10.1

@@ -41,6 +41,7 @@ from ..types import LidarScan, Stamped
 from .base import Frontend, FrontendContext
 from .buildings_config import BuildingLinesConfig
 from .imu import extrinsic_pose
+from .sweep import scan_at, sensor_twist
 
 __all__ = ["BuildingLinesFrontend", "KeyframeLines", "O"]
 
@@ -113,37 +114,15 @@ class BuildingLinesFrontend(Frontend):
             return
         self._last = msg
 
-    def _scan_of(self, t: float) -> Optional[LidarScan]:
-        """The last scan if keyframe time t is its: its stamp, or within its sweep (KISS-ICP keys a deskewed
-        sweep at mid-sweep); None when another sensor made the keyframe."""
-        s, tol = self._last, self.cfg.scan_time_tol_s
-        if s is None:
-            return None
-        if abs(s.t - t) <= tol:
-            return s
-        pt = s.point_times
-        if pt is not None and len(pt) and float(np.min(pt)) - tol <= t <= float(np.max(pt)) + tol:
-            return s
-        return None
-
-    def _sensor_twist(self, pg: PoseGraph, i: int) -> Optional[np.ndarray]:
-        """Constant sensor twist [omega, v] (sensor frame) over the step into keyframe i, from the predicted poses."""
-        if i == 0 or not pg.values.exists(X(i - 1)):
-            return None
-        dt = pg.times[i] - pg.times[i - 1]
-        if dt <= 0 or dt > self.cfg.deskew_max_dt_s:
-            return None
-        xi_b = gtsam.Pose3.Logmap(pg.values.atPose3(X(i - 1)).between(pg.values.atPose3(X(i)))) / dt
-        return self.body_T_sensor.inverse().AdjointMap() @ xi_b
-
     def on_keyframe(self, pg: PoseGraph, i: int) -> None:
-        s = self._scan_of(pg.times[i])
+        s = scan_at(self._last, pg.times[i], self.cfg.scan_time_tol_s)
         if s is None:
             return  # keyframe made by another sensor: no scan of its own
         t0 = time.perf_counter()
         pts = s.points
         if self.cfg.deskew:
-            pts = deskew_points(pts, s.point_times, pg.times[i], self._sensor_twist(pg, i))
+            pts = deskew_points(pts, s.point_times, pg.times[i],
+                                sensor_twist(pg, i, self.body_T_sensor, self.cfg.deskew_max_dt_s))
         vs = virtual_scan(pts, self.cfg.scan)
         t1 = time.perf_counter()
         seg = extract_segments(vs, self.cfg.segments)

@@ -182,12 +182,14 @@ class LidarOdometryFrontend(Frontend):
         self.accepted += 1
 
     def _pose_time(self, msg: LidarScan, finite: Optional[np.ndarray] = None) -> float:
-        """KISS-ICP deskews to the middle of the sweep, so its pose is the pose at mid-sweep time."""
+        """KISS-ICP 1.3 deskews a sweep to its last point (normalised time 1: tests/test_lidar_frontend.py
+        checks it), so the pose it registers is the pose at the sweep's end. Half a sweep off, a 10 Hz
+        sensor at 8 m/s puts every keyframe 0.4 m behind where the other sensors see it."""
         if self.cfg.deskew and msg.point_times is not None and len(msg.point_times):
             pt = np.asarray(msg.point_times, dtype=np.float64)
             if finite is not None:
                 pt = pt[finite]
-            return float(0.5 * (pt.min() + pt.max()))
+            return float(pt.max())
         return msg.t
 
     def keyframe_time(self, msg: Stamped) -> float:

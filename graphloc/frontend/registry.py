@@ -49,6 +49,13 @@ def _landmarks(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
     return LandmarkFrontend(cfg.sensors.landmarks, ctx)
 
 
+def _map(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
+    from .map_matching import MapMatchingFrontend
+
+    ex = cfg.sensors.lidar.extrinsic  # the same sweeps as the LiDAR odometry, so the same mount
+    return MapMatchingFrontend(cfg.sensors.map, ctx, ex.xyz, ex.rpy)
+
+
 _FACTORIES: dict[str, Callable[[GraphlocConfig, FrontendContext], Frontend]] = {
     "lidar": _lidar,
     "odom": _wheel,
@@ -56,11 +63,13 @@ _FACTORIES: dict[str, Callable[[GraphlocConfig, FrontendContext], Frontend]] = {
     "gnss": _gnss,
     "buildings": _buildings,
     "landmarks": _landmarks,
+    "map": _map,
 }
 SENSOR_NAMES = tuple(_FACTORIES)
 # which message kinds each sensor's frontend reads: a log "has" a sensor when it has one of these
 SENSOR_KINDS: dict[str, tuple[str, ...]] = {"lidar": ("lidar",), "odom": ("odom",), "imu": ("imu",), "gnss": ("gnss",),
-                                            "buildings": ("lidar",), "landmarks": ("lidar", "landmark")}
+                                            "buildings": ("lidar",), "landmarks": ("lidar", "landmark"),
+                                            "map": ("lidar",)}
 CORE_SENSORS = ("lidar", "odom", "imu", "gnss")
 
 

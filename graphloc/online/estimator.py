@@ -49,6 +49,7 @@ class SavedMap:
     trajectory: Trajectory
     datum: Optional[Datum]
     source: str = ""
+    points: Optional[np.ndarray] = None  # map.ply in the map's world frame: scan-to-map matching
 
     def heading_near(self, xy: np.ndarray) -> tuple[float, float]:
         """Yaw of the map trajectory's nearest pose to ``xy`` and the distance to it."""
@@ -81,8 +82,17 @@ def load_saved_map(folder) -> SavedMap:
         except json.JSONDecodeError as exc:
             raise LogReadError(s, f"not valid JSON ({exc})") from None
         if dd:
-            datum = Datum(float(dd["lat"]), float(dd["lon"]), float(dd.get("h", dd.get("alt", 0.0))))
-    return SavedMap(traj, datum, str(d))
+            try:  # summary.json writes Datum.to_dict (lat0, lon0, h0); older exports lat, lon, h
+                datum = Datum.from_dict(dd) if "lat0" in dd else Datum(float(dd["lat"]), float(dd["lon"]),
+                                                                        float(dd.get("h", dd.get("alt", 0.0))))
+            except (KeyError, TypeError, ValueError) as exc:
+                raise LogReadError(s, f"datum {dd!r} unreadable ({exc})") from None
+    points = None
+    if (d / "map.ply").is_file():
+        from ..frontend.map_matching import read_point_map
+
+        points = read_point_map(d / "map.ply")
+    return SavedMap(traj, datum, str(d), points)
 
 
 class OnlineEstimator:
@@ -101,9 +111,14 @@ class OnlineEstimator:
         self.saved_map = saved_map
         if datum is None and saved_map is not None:
             datum = saved_map.datum
+        sensors = list(sensors) if sensors is not None else ["lidar", "odom", "imu", "gnss"]  # GraphBuilder's default
+        if mode == "localization" and saved_map.points is not None and "lidar" in sensors and "map" not in sensors:
+            sensors.append("map")  # localizing in a saved map means registering each sweep against it
         self.builder = GraphBuilder(cfg, sensors, datum)
         if prior is not None:
             self.builder.ctx.extras["prior"] = prior
+        if saved_map is not None and saved_map.points is not None:
+            self.builder.ctx.extras["point_map"] = saved_map.points
         self.cfg = self.builder.cfg
         self.pg = self.builder.pg
         self.frontends = self.builder.frontends

@@ -1,0 +1,78 @@
+"""Localization in a saved map: `graphloc optimise` writes map.ply, the daemon's estimator registers each sweep against it.
+
+A relocalization given 1 m and 2 deg off must be pulled onto the map, and stay on it, where LiDAR
+odometry alone keeps the error and drifts on (no GNSS in either run).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import bavaria_drive
+
+
+@pytest.fixture(scope="module")
+def mapped(tmp_path_factory):
+    from priors import load_prior
+    from test_online_server import SIM_YAML
+
+    from graphloc.io.source import open_source
+    from graphloc.online.config import load_daemon_config
+    from graphloc.pipeline import OfflinePipeline
+    from graphloc.run_outputs import write_run_outputs
+
+    d = tmp_path_factory.mktemp("maploc")
+    bavaria_drive(d / "sim", 150.0, 450)
+    (d / "daemon.yaml").write_text(SIM_YAML)
+    cfg, _ = load_daemon_config(d / "daemon.yaml")
+    msgs = open_source(d / "sim" / "bag").read_all()
+    res = OfflinePipeline(cfg, ["lidar", "imu", "gnss"], datum=load_prior(d / "sim" / "map_published.prior").datum).run(msgs)
+    write_run_outputs(res, d / "map")
+    return d, msgs
+
+
+def _localize(d, msgs, use_map: bool):
+    import gtsam
+
+    from graphloc.online.config import load_daemon_config
+    from graphloc.online.estimator import OnlineEstimator, load_saved_map
+
+    sm = load_saved_map(d / "map")
+    cfg, online = load_daemon_config(d / "daemon.yaml")
+    cfg.sensors.map.enabled = use_map
+    est = OnlineEstimator(cfg, ["lidar", "imu"], online=online, mode="localization", saved_map=sm)
+    est.relocalize(sm.trajectory.poses[0] @ gtsam.Pose3(gtsam.Rot3.Yaw(np.radians(2.0)), gtsam.Point3(0, 1.0, 0)).matrix())
+    kf = [p for m in msgs for p in est.push(m) if p.source == "keyframe"]
+    ts = np.array([p.t for p in kf])
+    ok = (ts >= sm.trajectory.timestamps[0]) & (ts <= sm.trajectory.timestamps[-1]) & (ts > ts[0] + 3.0)
+    ref = sm.trajectory.interpolate(ts[ok])
+    P = np.array([p.pose for p in kf])[ok]
+    err = np.linalg.norm(P[:, :2, 3] - ref.positions[:, :2], axis=1)
+    yaw = np.degrees([np.arctan2(a[1, 0], a[0, 0]) - np.arctan2(b[1, 0], b[0, 0]) for a, b in zip(P, ref.poses)])
+    return est, err, np.abs((yaw + 180) % 360 - 180)
+
+
+def test_saved_map_holds_the_pose(mapped):
+    d, msgs = mapped
+    est, err, yaw = _localize(d, msgs, use_map=True)
+    fe = est.frontends["map"]  # added by localization mode because the folder has a map.ply
+    s = fe.summary()
+    assert s["matched_keyframes"] > 0.95 * len(est.published) and sum(fe.rejections.counts.values()) <= 2
+    # measured 0.32 m mean, 0.95 m max (along plain facades the map cannot pin the along-street position)
+    assert err.mean() < 0.5 and err.max() < 1.3 and np.percentile(yaw, 95) < 0.5
+    est0, err0, yaw0 = _localize(d, msgs, use_map=False)
+    assert "map" not in est0.frontends
+    assert err0.mean() > 2.0 and err0.mean() > 6 * err.mean()  # measured 4.3 m: the 1 m, 2 deg start error and drift
+
+
+def test_bad_map_files_fail_clearly(tmp_path):
+    from graphloc.frontend.map_matching import read_point_map
+    from graphloc.io.errors import LogReadError
+
+    with pytest.raises(LogReadError, match="no such point-cloud map"):
+        read_point_map(tmp_path / "missing.ply")
+    bad = tmp_path / "bad.ply"
+    bad.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 5\n")  # truncated header
+    with pytest.raises(LogReadError):
+        read_point_map(bad)
