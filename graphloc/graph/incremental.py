@@ -180,7 +180,7 @@ class IncrementalSmoother:
 
 def _copy_value(values: gtsam.Values, key: int):
     c, _ = _key_index(key)
-    if c in "vV":
+    if c in "vVsSwW":  # velocities, wheel calibration, odometry drift rates: vectors
         return values.atVector(key)
     if c in "bB":
         return values.atConstantBias(key)
