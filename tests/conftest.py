@@ -49,3 +49,15 @@ def bavaria_drive(out: Path, length: float, columns: int = 450):
     cfg = UrbanSimConfig(route=RouteConfig(length=length), lidar=lidar_preset("vlp16", columns=columns),
                          imu=ImuConfig(rate_hz=100.0))
     return simulate_urban(out, osm=REPO / "data" / "sim" / "bavaria_small.osm", config=cfg)
+
+
+SMALL_TRACK = REPO / "data" / "sim" / "small_track.csv"
+
+
+def track_laps(out: Path, laps: int):
+    """Laps of the bundled small_track layout: the 2D RPLidar-class scanner and wheel odometry, no 3D LiDAR or camera."""
+    from graphloc.sim.config import CameraConfig, ImuConfig, TrackSimConfig
+    from graphloc.sim.track import simulate_track
+
+    cfg = TrackSimConfig(laps=laps, lidar_3d=None, camera=CameraConfig(enabled=False), imu=ImuConfig(rate_hz=50.0))
+    return simulate_track(out, SMALL_TRACK, cfg)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from conftest import track_laps
 from graphloc.io.errors import LogReadError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -20,11 +21,7 @@ LAYOUT = REPO / "data" / "sim" / "small_track.csv"
 
 @pytest.fixture(scope="module")
 def lap(tmp_path_factory):
-    from graphloc.sim.config import CameraConfig, ImuConfig, TrackSimConfig
-    from graphloc.sim.track import simulate_track
-
-    cfg = TrackSimConfig(laps=1, lidar_3d=None, camera=CameraConfig(enabled=False), imu=ImuConfig(rate_hz=50.0))
-    return simulate_track(tmp_path_factory.mktemp("lap") / "sim", LAYOUT, cfg)
+    return track_laps(tmp_path_factory.mktemp("lap") / "sim", 1)
 
 
 def _run(bag: Path, **landmarks):

@@ -12,17 +12,15 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from conftest import track_laps
+
 REPO = Path(__file__).resolve().parents[1]
 LAYOUT = REPO / "data" / "sim" / "small_track.csv"
 
 
 @pytest.fixture(scope="module")
 def laps(tmp_path_factory):
-    from graphloc.sim.config import CameraConfig, ImuConfig, TrackSimConfig
-    from graphloc.sim.track import simulate_track
-
-    cfg = TrackSimConfig(laps=2, lidar_3d=None, camera=CameraConfig(enabled=False), imu=ImuConfig(rate_hz=50.0))
-    return simulate_track(tmp_path_factory.mktemp("laps") / "sim", LAYOUT, cfg)
+    return track_laps(tmp_path_factory.mktemp("laps") / "sim", 2)
 
 
 def _causal(sim, keep_map_variables: bool):
