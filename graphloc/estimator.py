@@ -14,7 +14,7 @@ import numpy as np
 
 from .config import GraphlocConfig
 from .frontend.base import Frontend, FrontendContext
-from .frontend.registry import build_frontends
+from .frontend.registry import CORE_SENSORS, build_frontends
 from .geo import Datum
 from .graph.pose_graph import PoseGraph
 from .types import Stamped
@@ -28,7 +28,7 @@ class GraphBuilder:
     def __init__(self, cfg: Optional[GraphlocConfig] = None, sensors: Optional[Sequence[str]] = None,
                  datum: Optional[Datum] = None) -> None:
         self.cfg = (cfg or GraphlocConfig()).model_copy(deep=True)
-        sensors = tuple(sensors or ("lidar", "odom", "imu", "gnss"))
+        sensors = tuple(sensors or CORE_SENSORS)
         imu = self.cfg.sensors.imu
         if imu.orientation == "auto":
             imu.orientation = "attitude_relative_yaw" if "gnss" in sensors and self.cfg.sensors.gnss.enabled else "full"

@@ -70,17 +70,17 @@ class MapMatchingFrontend(Frontend):
         super().__init__(context)
         self.cfg = cfg
         self.body_T_sensor = extrinsic_pose(extrinsic_xyz, extrinsic_rpy)
-        self._Tbs = self.body_T_sensor.matrix()
         self._last: Optional[LidarScan] = None
-        self._map: Optional[tuple[Any, np.ndarray, cKDTree, bool]] = None
+        self._map: Optional[tuple[np.ndarray, np.ndarray, cKDTree, bool]] = None
         self._kf_seen = 0
+        self._attempts = 0  # keyframes registered (timed), matched or not
         self.matched: dict[int, dict[str, float]] = {}  # keyframe -> inlier fraction, correction, rms
         self.timing_s = 0.0
 
     # -- the map -----------------------------------------------------------------------------
 
     def _load(self):
-        """KISS-ICP voxel map (what the ICP searches) and a KD-tree (what the covariance reads), built once."""
+        """Map normals (what the point-to-plane ICP needs) and a KD-tree (crop, inliers, covariance), built once."""
         if self._map is None:
             pts = self.context.extras.get("point_map")
             if pts is None:
@@ -99,19 +99,19 @@ class MapMatchingFrontend(Frontend):
             self._map = (normals, pts, tree, planar)
         return self._map
 
-    def _register(self, src: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, float]:
+    def _register(self, src: np.ndarray, pred: np.ndarray) -> np.ndarray:
         """open3d point-to-plane ICP (Tukey kernel) of the sweep against the map within ``crop_radius_m``.
 
         Point-to-plane converges in a few iterations against a thinned map, where point-to-point
         (KISS-ICP's) crawls along the ground plane for a hundred. open3d builds its KD-tree on the
-        target at every call, hence the crop. Returns world_T_sensor and the inlier fraction.
+        target at every call, hence the crop. Returns world_T_sensor (the prediction when the crop is empty).
         """
         import open3d as o3d
 
         normals, pts, tree, planar = self._map
         idx = tree.query_ball_point(pred[:2, 3] if planar else pred[:3, 3], self.cfg.crop_radius_m)
         if len(idx) < 100:
-            return pred, 0.0
+            return pred
         idx = np.asarray(idx)
         tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[idx]))
         tgt.normals = o3d.utility.Vector3dVector(normals[idx])
@@ -120,7 +120,7 @@ class MapMatchingFrontend(Frontend):
         est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=self.cfg.kernel_m))
         res = reg.registration_icp(srcp, tgt, self.cfg.max_correspondence_m, pred, est,
                                    reg.ICPConvergenceCriteria(max_iteration=self.cfg.max_iterations))
-        return np.asarray(res.transformation), float(res.fitness)
+        return np.asarray(res.transformation)
 
     # -- stream ------------------------------------------------------------------------------
 
@@ -165,7 +165,8 @@ class MapMatchingFrontend(Frontend):
             self.rejections.add("too_few_points", f"keyframe {i}: {len(src)}")
             return
         pred = pg.values.atPose3(X(i)).compose(self.body_T_sensor)
-        T, _ = self._register(src, pred.matrix())
+        T = self._register(src, pred.matrix())
+        self._attempts += 1
         pw = src @ T[:3, :3].T + T[:3, 3]
         d, _ = tree.query(pw[:, :2] if planar else pw, k=1, distance_upper_bound=self.cfg.inlier_m)
         inl = float(np.mean(np.isfinite(d)))
@@ -201,5 +202,5 @@ class MapMatchingFrontend(Frontend):
         s = super().summary()
         c = np.array([m["correction_m"] for m in self.matched.values()]) if self.matched else np.zeros(0)
         s.update({"matched_keyframes": len(self.matched), "correction_m_p50": float(np.median(c)) if len(c) else None,
-                  "ms_per_match": 1e3 * self.timing_s / max(1, len(self.matched) + sum(self.rejections.counts.values()))})
+                  "ms_per_match": 1e3 * self.timing_s / max(1, self._attempts)})
         return s

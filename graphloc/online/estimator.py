@@ -28,6 +28,7 @@ from scipy.stats import chi2
 
 from ..config import GraphlocConfig
 from ..estimator import GraphBuilder
+from ..frontend.registry import CORE_SENSORS
 from ..geo import Datum
 from ..graph import noise
 from ..graph.incremental import IncrementalSmoother
@@ -59,8 +60,11 @@ class SavedMap:
         return float(math.atan2(R[1, 0], R[0, 0])), float(np.linalg.norm(p[k] - xy[:2]))
 
 
-def load_saved_map(folder) -> SavedMap:
-    """Read an optimise output folder (trajectory.tum + summary.json's datum) or a daemon /map export."""
+def load_saved_map(folder, points: bool = True) -> SavedMap:
+    """Read an optimise output folder (trajectory.tum + summary.json's datum) or a daemon /map export.
+
+    ``points``: also read map.ply (tens of MB through open3d): the estimator's matcher needs it, the
+    server, which only wants the datum, does not."""
     import json
     from pathlib import Path
 
@@ -87,12 +91,12 @@ def load_saved_map(folder) -> SavedMap:
                                                                         float(dd.get("h", dd.get("alt", 0.0))))
             except (KeyError, TypeError, ValueError) as exc:
                 raise LogReadError(s, f"datum {dd!r} unreadable ({exc})") from None
-    points = None
-    if (d / "map.ply").is_file():
+    cloud = None
+    if points and (d / "map.ply").is_file():
         from ..frontend.map_matching import read_point_map
 
-        points = read_point_map(d / "map.ply")
-    return SavedMap(traj, datum, str(d), points)
+        cloud = read_point_map(d / "map.ply")
+    return SavedMap(traj, datum, str(d), cloud)
 
 
 class OnlineEstimator:
@@ -111,7 +115,7 @@ class OnlineEstimator:
         self.saved_map = saved_map
         if datum is None and saved_map is not None:
             datum = saved_map.datum
-        sensors = list(sensors) if sensors is not None else ["lidar", "odom", "imu", "gnss"]  # GraphBuilder's default
+        sensors = list(sensors) if sensors is not None else list(CORE_SENSORS)  # GraphBuilder's default
         if mode == "localization" and saved_map.points is not None and "lidar" in sensors and "map" not in sensors:
             sensors.append("map")  # localizing in a saved map means registering each sweep against it
         self.builder = GraphBuilder(cfg, sensors, datum)

@@ -138,7 +138,7 @@ class Daemon:
         elif self.settings.map:
             from .estimator import load_saved_map
 
-            sm = load_saved_map(self.settings.map)
+            sm = load_saved_map(self.settings.map, points=False)  # the datum only
             self.datum = sm.datum.to_dict() if sm.datum is not None else None
 
     async def start(self) -> None:
@@ -239,11 +239,10 @@ class Daemon:
                 self._publish(d, rec)
                 self.answered.add(seq)
         elif op == "done":
-            _, seq, poses, replay = item[:4]
+            _, seq, poses, replay, (t_start, t_end) = item
             self.in_flight = max(0, self.in_flight - 1)
             rec = self.pending.pop(seq, None)
-            if rec is not None and len(item) > 4 and not replay:
-                t_start, t_end = item[4]
+            if rec is not None and not replay:
                 self.stages.add(f"{rec[1]}:queue_wait", t_start - rec[0])
                 self.stages.add(f"{rec[1]}:estimator", t_end - t_start)
                 self.stages.add(f"{rec[1]}:result_return", time.perf_counter() - t_end)
