@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -34,27 +35,28 @@ from graphloc.online.replay import replay_messages  # noqa: E402
 from graphloc.pipeline import OfflinePipeline  # noqa: E402
 
 
-def quantiles(metrics_text: str) -> dict:
-    out = {}
+def _quantile_rows(metrics_text: str, metric: str):
+    """(labels, p-key, milliseconds) of each quantile line of a Prometheus summary."""
     for line in metrics_text.splitlines():
-        if line.startswith("graphloc_pose_latency_seconds{"):
+        if line.startswith(metric + "{"):
             lab, v = line.split("} ")
-            kind = lab.split('kind="')[1].split('"')[0]
-            q = lab.split('quantile="')[1].split('"')[0]
-            out.setdefault(kind, {})[f"p{int(float(q) * 100)}_ms"] = round(float(v) * 1e3, 2)
+            labels = dict(re.findall(r'(\w+)="([^"]*)"', lab))
+            yield labels, f"p{int(float(labels['quantile']) * 100)}_ms", round(float(v) * 1e3, 2)
+
+
+def quantiles(metrics_text: str) -> dict:
+    """graphloc_pose_latency_seconds as {kind: {p50_ms, p99_ms}}."""
+    out: dict = {}
+    for lab, q, ms in _quantile_rows(metrics_text, "graphloc_pose_latency_seconds"):
+        out.setdefault(lab["kind"], {})[q] = ms
     return out
 
 
 def stage_quantiles(metrics_text: str) -> dict:
     """graphloc_stage_latency_seconds as {kind: {stage: {p50_ms, p99_ms}}}."""
     out: dict = {}
-    for line in metrics_text.splitlines():
-        if line.startswith("graphloc_stage_latency_seconds{"):
-            lab, v = line.split("} ")
-            kind = lab.split('kind="')[1].split('"')[0]
-            stage = lab.split('stage="')[1].split('"')[0]
-            q = lab.split('quantile="')[1].split('"')[0]
-            out.setdefault(kind, {}).setdefault(stage, {})[f"p{int(float(q) * 100)}_ms"] = round(float(v) * 1e3, 2)
+    for lab, q, ms in _quantile_rows(metrics_text, "graphloc_stage_latency_seconds"):
+        out.setdefault(lab["kind"], {}).setdefault(lab["stage"], {})[q] = ms
     return out
 
 

@@ -153,16 +153,15 @@ class LidarOdometryFrontend(Frontend):
         if len(pts) < 10:
             self.rejections.add("empty_scan", msg.origin)
             return
-        t_pose = self._pose_time(msg, finite)
+        pt = self._point_times(msg, finite)
+        t_pose = self._pose_time(msg, finite, pt)
         if self.times and t_pose <= self.times[-1]:
             self.rejections.add("time_not_increasing", msg.origin)
             return
         if self._planar is None:
             self._planar = self.cfg.planar == "yes" or (self.cfg.planar == "auto" and bool(np.all(pts[:, 2] == 0.0)))
         ts = np.zeros(0)
-        if self.cfg.deskew and msg.point_times is not None:
-            pt = np.asarray(msg.point_times, dtype=np.float64)
-            pt = pt if finite is None else pt[finite]
+        if pt is not None:
             span = pt.max() - pt.min()
             ts = (pt - pt.min()) / span if span > 0 else np.zeros(0)  # KISS-ICP wants [0, 1] within the sweep
         if self._use_odometry_prior():
@@ -181,16 +180,20 @@ class LidarOdometryFrontend(Frontend):
         self._last_dense = np.asarray(dense)
         self.accepted += 1
 
-    def _pose_time(self, msg: LidarScan, finite: Optional[np.ndarray] = None) -> float:
+    def _point_times(self, msg: LidarScan, finite: Optional[np.ndarray] = None) -> Optional[np.ndarray]:
+        """The kept points' times when the sweep is deskewed, else None."""
+        if not self.cfg.deskew or msg.point_times is None or not len(msg.point_times):
+            return None
+        pt = np.asarray(msg.point_times, dtype=np.float64)
+        return pt if finite is None else pt[finite]
+
+    def _pose_time(self, msg: LidarScan, finite: Optional[np.ndarray] = None,
+                   point_times: Optional[np.ndarray] = None) -> float:
         """KISS-ICP 1.3 deskews a sweep to its last point (normalised time 1: tests/test_lidar_frontend.py
         checks it), so the pose it registers is the pose at the sweep's end. Half a sweep off, a 10 Hz
         sensor at 8 m/s puts every keyframe 0.4 m behind where the other sensors see it."""
-        if self.cfg.deskew and msg.point_times is not None and len(msg.point_times):
-            pt = np.asarray(msg.point_times, dtype=np.float64)
-            if finite is not None:
-                pt = pt[finite]
-            return float(pt.max())
-        return msg.t
+        pt = point_times if point_times is not None else self._point_times(msg, finite)
+        return msg.t if pt is None else float(pt.max())
 
     def keyframe_time(self, msg: Stamped) -> float:
         if isinstance(msg, LidarScan) and self.times and self._last_msg is msg:
