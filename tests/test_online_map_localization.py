@@ -39,6 +39,7 @@ def _localize(d, msgs, use_map: bool):
     from graphloc.online.estimator import OnlineEstimator, load_saved_map
 
     sm = load_saved_map(d / "map")
+    assert sm.datum is not None and sm.points is not None  # summary.json's datum, and map.ply
     cfg, online = load_daemon_config(d / "daemon.yaml")
     cfg.sensors.map.enabled = use_map
     est = OnlineEstimator(cfg, ["lidar", "imu"], online=online, mode="localization", saved_map=sm)

@@ -86,9 +86,8 @@ def load_saved_map(folder, points: bool = True) -> SavedMap:
         except json.JSONDecodeError as exc:
             raise LogReadError(s, f"not valid JSON ({exc})") from None
         if dd:
-            try:  # summary.json writes Datum.to_dict (lat0, lon0, h0); older exports lat, lon, h
-                datum = Datum.from_dict(dd) if "lat0" in dd else Datum(float(dd["lat"]), float(dd["lon"]),
-                                                                        float(dd.get("h", dd.get("alt", 0.0))))
+            try:  # optimise's summary.json and the daemon's /map/export both write Datum.to_dict
+                datum = Datum.from_dict(dd)
             except (KeyError, TypeError, ValueError) as exc:
                 raise LogReadError(s, f"datum {dd!r} unreadable ({exc})") from None
     cloud = None

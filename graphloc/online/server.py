@@ -420,7 +420,7 @@ class Daemon:
 
         out = self.state_dir / "map_export"
         out.mkdir(parents=True, exist_ok=True)
-        datum = Datum(self.datum["lat"], self.datum["lon"], self.datum.get("h", 0.0)) if self.datum else None
+        datum = Datum.from_dict(self.datum) if self.datum else None  # self.datum is Datum.to_dict()
         traj = self.trajectory.trajectory(datum)
         if len(traj) < 2:
             raise ValueError(f"only {len(traj)} keyframe poses published: nothing to export yet")
