@@ -51,7 +51,6 @@ def main(sim_dir: Path, sensors: list[str], rounds: int = 2) -> dict:
     cfg = load_config(REPO / "data" / "configs" / "sim_urban.yaml")
     scans = [m for m in msgs if isinstance(m, LidarScan)]
     kiss_runs, opt_runs = [], []
-    res = None
     for _ in range(rounds):
         kiss_runs.append(kiss_alone(scans, cfg))
         res = None  # the previous run's graph and maps are not part of this run's peak memory
