@@ -70,8 +70,33 @@ def test_planar_isolation_and_range_gates():
     dets = detect_planar(_planar_scan([(3.0, 0.0), (3.0, 0.45)], rad), DetectionConfig(), CONE, h, rej)
     assert len(dets) == 0 and rej["not_isolated"] == 2
     rej = Rejections()
+    # the detection-stage gate is max_range plus 3 range sigmas (10 m + 3 * 2 % = 10.6 m)
     dets = detect_planar(_planar_scan([(10.5, 0.0)], rad), DetectionConfig(max_range=10.0), CONE, h, rej)
+    assert len(dets) == 1 and rej["beyond_max_range"] == 0
+    dets = detect_planar(_planar_scan([(10.8, 0.0)], rad), DetectionConfig(max_range=10.0), CONE, h, rej)
     assert len(dets) == 0 and rej["beyond_max_range"] == 1
+
+
+def test_range_gate_keeps_no_short_returns():
+    """A cone 9.9 m away seen through 2 % range noise (RPLidar A2): a hard gate at 10 m on the measured
+    range keeps the returns that came back short (-75 mm); the widened gate leaves the mean unbiased."""
+    h = 0.18
+    rad = float(CONE.radius_at(h))
+    rng = np.random.default_rng(0)
+    bias = {}
+    for sigmas in (3.0, 0.0):
+        cfg = DetectionConfig(range_gate_sigmas=sigmas)
+        errs = []
+        for _ in range(300):
+            a = rng.uniform(-np.pi, np.pi)
+            sc = _planar_scan([(9.9 * np.cos(a), 9.9 * np.sin(a))], rad, n=533)
+            f = 1 + 0.02 * rng.standard_normal(sc.n_points)
+            noisy = LidarScan(t=sc.t, points=sc.points * f[:, None], point_times=sc.point_times, ranges=sc.ranges * f,
+                              angles=sc.angles, intensity=sc.intensity, origin="synthetic")
+            errs += [float(np.hypot(*d.position[:2])) - 9.9 for d in detect_planar(noisy, cfg, CONE, h, Rejections())]
+        bias[sigmas] = float(np.mean(errs))
+    assert abs(bias[3.0]) < 0.025
+    assert bias[0.0] < -0.05
 
 
 def test_3d_ground_removed_cone_centred():

@@ -40,7 +40,7 @@ from ..landmarks import CLASSES
 from ..landmarks.association import AssociationProblem, associate
 from ..landmarks.colour import combine, load_intensity_classifier, planar_probs, profile_features, DEFAULT_INTENSITY_WEIGHTS
 from ..landmarks.cone_map import ConeMap, read_cone_map
-from ..landmarks.detection import detect, is_planar
+from ..landmarks.detection import centroid_covariance, detect, is_planar
 from ..types import LandmarkObservation, LidarScan, Stamped
 from .base import Frontend, FrontendContext
 from .landmarks_config import LandmarkConfig
@@ -58,6 +58,12 @@ class _Obs:
     probs: Optional[np.ndarray]
     truth: Optional[int]
     origin: str
+    # a LiDAR detection's own terms, so its covariance can be re-evaluated at the predicted range
+    # (detection.centroid_covariance): returns in its cluster (0: covariance given, keep it), and the
+    # sensor's rotation and origin in the body frame the detection is expressed in
+    n: int = 0
+    R_s: Optional[np.ndarray] = None
+    s0: Optional[np.ndarray] = None
 
 
 @dataclass
@@ -71,7 +77,7 @@ class _Lm:
     confirmed: bool = False
     from_map: bool = False
     truth: Counter = field(default_factory=Counter)
-    pending: list = field(default_factory=list)  # tentative: (k, p_k, cov_k, world xyz, true id)
+    pending: list = field(default_factory=list)  # tentative: (k, p_k, cov_k, world xyz, true id, _Obs, pose)
 
     @property
     def cov2(self) -> np.ndarray:
@@ -139,7 +145,8 @@ class LandmarkFrontend(Frontend):
                 probs = self._colour(d, is_planar(msg))
                 p = self.M[:3, :3] @ d.position + self.M[:3, 3]
                 cov = self.M[:3, :3] @ d.covariance @ self.M[:3, :3].T
-                self.pending.append(_Obs(d.t, p, cov, probs, None, d.origin))
+                self.pending.append(_Obs(d.t, p, cov, probs, None, d.origin, d.n_points, self.M[:3, :3].copy(),
+                                         self.M[:3, 3].copy()))
             dt = (time.perf_counter() - t0) * 1e3
             self.det_ms.append(dt)
             self._det_acc += dt
@@ -390,6 +397,8 @@ class LandmarkFrontend(Frontend):
             Rd = D.rotation().matrix()
             o.p = D.transformFrom(o.p)
             o.cov = Rd @ o.cov @ Rd.T
+            if o.n:
+                o.R_s, o.s0 = Rd @ o.R_s, D.transformFrom(o.s0)
             keep.append(o)
             z.append(o.p[:2])
             Rz.append(o.cov[:2, :2])
@@ -541,9 +550,32 @@ class LandmarkFrontend(Frontend):
         if o.truth is not None:
             lm.truth[o.truth] += 1
 
+    def _predicted(self, o: _Obs, T: gtsam.Pose3, xyz: np.ndarray) -> Optional[np.ndarray]:
+        """Where the landmark estimate puts a LiDAR detection in its sensor's frame (None: not a LiDAR one)."""
+        if not o.n:
+            return None
+        s = o.R_s.T @ (np.asarray(T.transformTo(np.asarray(xyz, dtype=np.float64))) - o.s0)
+        return s if np.all(np.isfinite(s)) and np.hypot(s[0], s[1]) > 1e-3 else None
+
+    def _factor_cov(self, o: _Obs, s: Optional[np.ndarray]) -> np.ndarray:
+        """The detection's covariance at the predicted range ``s``, not the measured one (see
+        ``centroid_covariance``: weights from measured ranges bias the map short)."""
+        if s is None:
+            return o.cov
+        return o.R_s @ centroid_covariance(s[:2], o.n, self.cfg.detection) @ o.R_s.T
+
+    def _beyond_range(self, s: Optional[np.ndarray]) -> bool:
+        """The max-range gate on the predicted range: detection kept returns to max_range plus the
+        noise so this gate, free of the measurement's own noise, decides (no short-range bias)."""
+        return s is not None and float(np.hypot(s[0], s[1])) > self.cfg.detection.max_range
+
     def _add_sighting(self, pg: PoseGraph, k: int, T: gtsam.Pose3, lm: _Lm, o: _Obs) -> None:
+        s = self._predicted(o, T, lm.xyz)
+        if self._beyond_range(s):
+            self.rejections.add("beyond_max_range_predicted", o.origin)
+            return
         self._observe(lm, k, T, o)
-        self._emit(pg, k, lm.j, o.p, o.cov, o.truth)
+        self._emit(pg, k, lm.j, o.p, self._factor_cov(o, s), o.truth)
         self.stats["matched"] += 1
 
     def _tentative(self, pg: PoseGraph, k: int, T: gtsam.Pose3, o: _Obs) -> None:
@@ -563,12 +595,15 @@ class LandmarkFrontend(Frontend):
                                             or float(o.probs @ lm.probs) >= ac.min_colour_agreement):
                 best, best_d = lm, m
         if best is None:
+            if o.n and np.hypot(*(o.R_s.T @ (o.p - o.s0))[:2]) > self.cfg.detection.max_range:
+                self.rejections.add("beyond_max_range", o.origin)  # a new cone starts inside the range
+                return
             best = _Lm(self._next_j, w.copy(), np.zeros((2, 2)), np.zeros(len(CLASSES)))
             self._next_j += 1
             self.tentative[best.j] = best
             self.stats["tentative_started"] += 1
         self._observe(best, k, T, o)
-        best.pending.append((k, o.p.copy(), o.cov.copy(), w, o.truth))
+        best.pending.append((k, o.p.copy(), o.cov.copy(), w, o.truth, o, T))
         best.xyz = np.mean([q[3] for q in best.pending], axis=0)
         if len(best.pending) >= ac.confirm_after:
             self._confirm(pg, best)
@@ -579,8 +614,12 @@ class LandmarkFrontend(Frontend):
         self.lms[lm.j] = lm
         pg.values.insert(L(lm.j), lm.xyz)
         self._new_v.insert(L(lm.j), lm.xyz)
-        for k, p, cov, _, truth in lm.pending:
-            self._emit(pg, k, lm.j, p, cov, truth)
+        for k, p, cov, _, truth, o, T in lm.pending:
+            s = self._predicted(o, T, lm.xyz)
+            if self._beyond_range(s):
+                self.rejections.add("beyond_max_range_predicted", o.origin)
+                continue
+            self._emit(pg, k, lm.j, p, self._factor_cov(o, s), truth)
         lm.pending = []
         self.stats["confirmed"] += 1
 
@@ -597,7 +636,7 @@ class LandmarkFrontend(Frontend):
             return
         w = self._world_xy(T, o.p)
         self._observe(lm, k, T, o)
-        lm.pending.append((k, o.p.copy(), o.cov.copy(), w, o.truth))
+        lm.pending.append((k, o.p.copy(), o.cov.copy(), w, o.truth, o, T))
         lm.xyz = np.mean([q[3] for q in lm.pending], axis=0)
         if len(lm.pending) >= self.cfg.association.confirm_after:
             self._confirm(pg, lm)

@@ -68,6 +68,13 @@ class DetectionConfig(_M):
     bearing_sigma_rad: float = Field(0.006, gt=0.0, description="per-point bearing noise (half an RPLidar column)")
     centroid_sigma_floor_m: float = Field(0.01, gt=0.0, description="model error of the surface-to-centre correction")
     z_sigma_m: float = Field(0.05, gt=0.0, description="height sigma of a cone's reference point")
+    range_gate_sigmas: float = Field(3.0, ge=0.0, description="detections are kept to max_range plus this many "
+                                     "per-point range sigmas; the landmark frontend then gates on the predicted range "
+                                     "(a hard gate on the measured range keeps the returns that came back short)")
+
+    def range_gate_m(self) -> float:
+        """The detection-stage range gate: ``max_range`` widened by the range noise there."""
+        return self.max_range + self.range_gate_sigmas * max(self.range_sigma_min, self.range_sigma_rel * self.max_range)
 
     @model_validator(mode="after")
     def _check(self) -> "DetectionConfig":

@@ -6,6 +6,11 @@ uniform in [-r, r]), so their mean depth lies r*pi/4 in front of the axis; the c
 behind along the line of sight, with r the body radius at the height the beam hit
 (:meth:`ConeGeometry.radius_at`). Without it every cone sits 4-7 cm short, more than the error budget.
 
+The range gate here is ``max_range`` widened by the range noise (``DetectionConfig.range_gate_m``):
+a hard gate on the measured range near the limit keeps exactly the returns that came back short,
+which biased cones at 8-10 m by -16 mm and beyond by -79 mm (RPLidar 2 % noise). The landmark
+frontend gates on the range its landmark estimate predicts instead.
+
 Each detection keeps the mean time of its returns: at 15 m/s a sweep spans a metre of travel, so
 the frontend places each detection at its own time between keyframes, not at the sweep stamp.
 """
@@ -24,7 +29,7 @@ from ..frontend.landmarks_config import ConeGeometry, DetectionConfig
 from ..io.errors import Rejections
 from ..types import LidarScan
 
-__all__ = ["Detection", "euclidean_clusters", "remove_ground", "detect_planar", "detect_3d", "detect", "is_planar"]
+__all__ = ["Detection", "centroid_covariance", "euclidean_clusters", "remove_ground", "detect_planar", "detect_3d", "detect", "is_planar"]
 
 _DEPTH_FACTOR = np.pi / 4  # mean depth of returns spread evenly across the visible half of a circle
 
@@ -69,7 +74,7 @@ def remove_ground(points: np.ndarray, cfg: DetectionConfig, seed: int = 0) -> tu
     import open3d as o3d
 
     r = np.hypot(points[:, 0], points[:, 1])
-    cand = (r < cfg.max_range + 2.0) & (points[:, 2] < 0.0)
+    cand = (r < cfg.range_gate_m() + 2.0) & (points[:, 2] < 0.0)
     if cand.sum() < 3:
         raise ValueError("fewer than 3 points below the sensor: no ground to fit")
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[cand]))
@@ -107,8 +112,15 @@ def _gates(xy: np.ndarray, labels: np.ndarray, cfg: DetectionConfig, rej: Reject
         yield idx, width
 
 
-def _covariance(centre_xy: np.ndarray, n: int, cfg: DetectionConfig) -> np.ndarray:
-    """Centroid covariance: radial (range noise) and tangential (bearing noise) per point over n, plus a floor."""
+def centroid_covariance(centre_xy: np.ndarray, n: int, cfg: DetectionConfig) -> np.ndarray:
+    """Centroid covariance: radial (range noise) and tangential (bearing noise) per point over n, plus a floor.
+
+    The sigmas grow with range, so the range they are evaluated at must not carry the measurement's
+    own noise once a better one is known: weights of 1/r_measured^2 favour the returns that came back
+    short, and with the RPLidar's 2 % noise that shrinks the whole map by 2 sigma^2 = 0.08 % (which a
+    calibrated wheel scale then follows). The landmark frontend re-evaluates this at the predicted
+    range when it makes the factor.
+    """
     rng = float(np.hypot(*centre_xy))
     u = centre_xy / max(rng, 1e-9)
     s_r = max(cfg.range_sigma_min, cfg.range_sigma_rel * rng)
@@ -136,7 +148,7 @@ def detect_planar(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, sca
     """Cones in a 2D scan (z = 0 plane of the sensor, ``scan_height`` above the ground)."""
     xy = scan.points[:, :2]
     r = np.hypot(xy[:, 0], xy[:, 1])
-    ok = np.isfinite(r) & (r <= cfg.max_range + cfg.isolation_m + cfg.max_width_m) & (r >= cfg.min_range)
+    ok = np.isfinite(r) & (r <= cfg.range_gate_m() + cfg.isolation_m + cfg.max_width_m) & (r >= cfg.min_range)
     xy, r = xy[ok], r[ok]
     times = _times(scan)[ok]
     inten = None if scan.intensity is None else np.asarray(scan.intensity, dtype=np.float64)[ok]
@@ -146,11 +158,11 @@ def detect_planar(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, sca
     for idx, width in _gates(xy, labels, cfg, rej, scan.origin):
         m = xy[idx].mean(axis=0)
         rm = float(np.hypot(*m))
-        if rm > cfg.max_range:
+        if rm > cfg.range_gate_m():
             rej.add("beyond_max_range", scan.origin)
             continue
         c = m + depth * m / rm
-        out.append(Detection(float(times[idx].mean()), np.array([c[0], c[1], 0.0]), _covariance(c, len(idx), cfg),
+        out.append(Detection(float(times[idx].mean()), np.array([c[0], c[1], 0.0]), centroid_covariance(c, len(idx), cfg),
                              len(idx), width, None if inten is None else inten[idx],
                              np.full(len(idx), scan_height), origin=scan.origin))
     return out
@@ -166,7 +178,7 @@ def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Re
         rej.add("no_ground", scan.origin)
         return []
     keep = (h > cfg.min_height_m) & (h < cfg.max_height_m + 0.3) & (r >= cfg.min_range) & (
-        r <= cfg.max_range + cfg.isolation_m + cfg.max_width_m)
+        r <= cfg.range_gate_m() + cfg.isolation_m + cfg.max_width_m)
     idx_keep = np.flatnonzero(keep)
     p, hk = pts[idx_keep], h[idx_keep]
     times = _times(scan)[idx_keep]
@@ -181,12 +193,12 @@ def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Re
         u = q / np.linalg.norm(q, axis=1, keepdims=True)
         c = (q + _DEPTH_FACTOR * cone.radius_at(hk[idx])[:, None] * u).mean(axis=0)
         rc = float(np.hypot(*c))
-        if rc > cfg.max_range:
+        if rc > cfg.range_gate_m():
             rej.add("beyond_max_range", scan.origin)
             continue
         a, b, cc, d = plane
         z0 = -(a * c[0] + b * c[1] + d) / cc  # ground under the cone: its reference point is the base
-        out.append(Detection(float(times[idx].mean()), np.array([c[0], c[1], z0]), _covariance(c, len(idx), cfg),
+        out.append(Detection(float(times[idx].mean()), np.array([c[0], c[1], z0]), centroid_covariance(c, len(idx), cfg),
                              len(idx), width, None if inten is None else inten[idx], hk[idx], origin=scan.origin))
     return out
 
