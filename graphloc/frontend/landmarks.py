@@ -113,7 +113,7 @@ class LandmarkFrontend(Frontend):
         p = gtsam.ISAM2Params()
         p.setRelinearizeThreshold(cfg.isam_relinearize_threshold)
         p.relinearizeSkip = cfg.isam_relinearize_skip
-        p.setFactorization("QR")  # Cholesky fails on near-degenerate steps (Victoria Park, x1561)
+        p.setFactorization(cfg.isam_factorization)
         self.isam = gtsam.ISAM2(p)
         self._in_isam: set[int] = set()
         self._synced = 0
