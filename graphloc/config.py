@@ -106,6 +106,14 @@ class WheelOdometryConfig(_Section):
     calibrated_sigma_min_rad: float = Field(2e-4, gt=0.0, description="floor of a calibrated step's yaw sigma")
     calibration_robust: RobustName = Field("huber", description="kernel of a calibrated step: wheel-spin events "
                                            "(15 % over-read for 0.5 s) are outliers of the slip model")
+    spin_detection: bool = Field(True, description="calibrated steps with an accelerometer: flag wheel-speed samples "
+                                 "the accelerometer contradicts (graphloc.frontend.wheel_spin) and loosen the step "
+                                 "by the distance they over- or under-read")
+    spin_accel_sigma: float = Field(1.0, gt=0.0, description="unmodelled forward acceleration between two wheel "
+                                    "samples, m/s^2: accelerometer noise and bias, grade")
+    spin_gate_sigmas: float = Field(6.0, gt=0.0, description="innovation gate of the speed check, sigmas")
+    spin_max_spell_s: float = Field(2.0, gt=0.0, description="a flagged spell longer than this is a real change: "
+                                    "the check restarts at the wheel speed")
 
 
 class ImuConfig(_Section):

@@ -22,6 +22,7 @@ from ..graph.pose_graph import PoseGraph, X
 from ..types import Stamped, WheelOdometry
 from .base import Frontend, FrontendContext
 from .wheel_calibration import S, calibrated_odometry_factor
+from .wheel_spin import SpinDetector
 
 __all__ = ["WheelOdometryFrontend", "integrate_twist"]
 
@@ -75,6 +76,10 @@ class WheelOdometryFrontend(Frontend):
         # mean forward acceleration over [t0, t1] from an accelerometer (the IMU frontend's forward_accel):
         # what makes the tyres slip; without it the step's acceleration comes from the speeds
         self.accel_hint: Optional[Callable[[float, float], Optional[float]]] = None
+        # wheel spin against the accelerometer (calibrated steps only: loose steps absorb a spin anyway)
+        self.spin = SpinDetector(cfg.speed_noise_sigma, cfg.spin_accel_sigma, cfg.spin_gate_sigmas,
+                                 cfg.spin_max_spell_s) if cfg.calibration and cfg.spin_detection else None
+        self.spin_steps = 0
 
     def push(self, msg: Stamped) -> None:
         if not isinstance(msg, WheelOdometry):
@@ -208,7 +213,7 @@ class WheelOdometryFrontend(Frontend):
         return float(sum((b - a) ** 2 for _, a, b in self._held(t0, t1)))
 
     def _calibrated_noise(self, delta: gtsam.Pose3, t0: float, t1: float, v0: float, v1: float, n_w: int,
-                          from_accel: bool):
+                          from_accel: bool, spin_m: float = 0.0):
         c = self.cfg
         dist = float(np.linalg.norm(delta.translation()))
         root = np.sqrt(self._sample_dt2(t0, t1))
@@ -216,11 +221,23 @@ class WheelOdometryFrontend(Frontend):
         # term k * d(v^2/2) from the averaged end speeds (k at its prior sigma)
         s_q = 0.0 if from_accel else (c.calibration_prior_sigma[1] * np.hypot(v0, v1) * c.speed_noise_sigma
                                       / np.sqrt(max(n_w, 1)))
-        s_fwd = max(c.calibrated_sigma_min_m, float(np.hypot(c.speed_noise_sigma * root, s_q)))
+        s_fwd = max(c.calibrated_sigma_min_m, float(np.hypot(c.speed_noise_sigma * root, s_q)), spin_m)
         s_lat = max(c.calibrated_sigma_min_m, c.calibrated_lateral_per_m * dist)
         s_yaw = max(c.calibrated_sigma_min_rad, c.yaw_rate_noise_sigma * root)
         base = noise.from_sigmas([c.sigma_roll_pitch, c.sigma_roll_pitch, s_yaw, s_fwd, s_lat, s_lat])
         return noise.robust(base, c.calibration_robust, c.robust_k)
+
+    def _spin_distance(self, t0: float, t1: float) -> float:
+        """Metres the wheels over- or under-read within [t0, t1] by the accelerometer (0: none flagged):
+        the step's forward sigma, so that the other sensors place the keyframe."""
+        if self.spin is None or self.accel_hint is None:
+            return 0.0
+        self.spin.feed(self.times, lambda k: self.twists[k][0], self.accel_hint, t1)
+        n, d = self.spin.excess_distance(t0, t1)
+        self.spin.forget_before(t0)
+        if n:
+            self.spin_steps += 1
+        return d
 
     def _calibrated_step(self, pg: PoseGraph, i: int, t0: float, t1: float, delta: gtsam.Pose3) -> None:
         c = self.cfg
@@ -241,5 +258,13 @@ class WheelOdometryFrontend(Frontend):
         v1, n1 = self._speed_at(t1)
         q, from_accel = self._slip_distance(t0, t1, v0, v1)
         accel = q / dist if dist > 1e-3 else 0.0
-        model = self._calibrated_noise(delta, t0, t1, v0, v1, min(n0, n1), from_accel)
+        spin_m = self._spin_distance(t0, t1) if from_accel else 0.0
+        model = self._calibrated_noise(delta, t0, t1, v0, v1, min(n0, n1), from_accel, spin_m)
         pg.add(calibrated_odometry_factor(i - 1, i, s, delta, accel, model), self.tag, t=t1)
+
+    def summary(self) -> dict:
+        out = super().summary()
+        if self.spin is not None:
+            out["wheel_spin"] = {"steps_loosened": self.spin_steps, "spells": self.spin.spells,
+                                 "restarts": self.spin.restarts}
+        return out
