@@ -7,7 +7,7 @@ closed. Which smoother then runs (batch LM, iSAM2, fixed-lag) is the driver's bu
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import gtsam
 import numpy as np
@@ -60,6 +60,8 @@ class GraphBuilder:
             self.frontends["gnss"].motion_hint = self._motion  # type: ignore[attr-defined]
         self.trigger = self._trigger_kind()
         self.pg = PoseGraph()
+        # called with a new keyframe's index once its pose is seeded, before any frontend's on_keyframe
+        self.on_seeded: Optional[Callable[[int], None]] = None
 
     def push(self, msg: Stamped) -> Optional[int]:
         """Hand one message to its frontends; the index of the keyframe it made, if it made one."""
@@ -145,6 +147,8 @@ class GraphBuilder:
             vel = (pose.translation() - prev.translation()) / (t - pg.times[-1])
         nav = self._nav_states()
         i = pg.add_keyframe(t, pose, vel if nav else None, gtsam.imuBias.ConstantBias() if nav else None)
+        if self.on_seeded is not None:  # the daemon answers with the seeded pose before the frontends' work
+            self.on_seeded(i)
         for fe in self.frontends.values():
             fe.on_keyframe(pg, i)
         return i

@@ -28,6 +28,11 @@ class OnlineConfig(BaseModel):
         "there), Cholesky otherwise (3x faster with a cone map's dense landmark marginals)")
     keep_map_variables: bool = Field(True, description="landmarks and map offsets never leave the window (a cone seen a "
                                      "lap later closes the loop); they are a map's worth of variables, not a trajectory's")
+    lidar_max_points_per_voxel: Optional[int] = Field(
+        5, ge=1, description="KISS-ICP's local-map density for the daemon (None: sensors.lidar's, 20 by default): its "
+        "nearest-neighbour search visits 27 voxels x this many points per source point, so the registration costs "
+        "~1.5x less at 5 (a 1 m voxel of a 16-beam sweep holds a few returns); 600 m Bavarian sim, batch fused ATE "
+        "6.58 -> 6.41 m, LiDAR + IMU SE3-aligned 2.83 -> 1.89 m")
     covariance_every: int = Field(1, ge=1, description="marginal covariance of the newest pose every N keyframes")
     align_timeout_s: float = Field(30.0, gt=0.0, description="start unrotated if no GNSS course by then")
     gate_probability: Optional[float] = Field(0.999, gt=0.5, lt=1.0, description="online chi-square gate on fixes; None: off")

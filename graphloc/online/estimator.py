@@ -117,6 +117,9 @@ class OnlineEstimator:
         sensors = list(sensors) if sensors is not None else list(CORE_SENSORS)  # GraphBuilder's default
         if mode == "localization" and saved_map.points is not None and "lidar" in sensors and "map" not in sensors:
             sensors.append("map")  # localizing in a saved map means registering each sweep against it
+        if self.online.lidar_max_points_per_voxel is not None:
+            cfg = (cfg or GraphlocConfig()).model_copy(deep=True)
+            cfg.sensors.lidar.max_points_per_voxel = self.online.lidar_max_points_per_voxel
         self.builder = GraphBuilder(cfg, sensors, datum)
         if prior is not None:
             self.builder.ctx.extras["prior"] = prior
@@ -156,17 +159,18 @@ class OnlineEstimator:
         """One time-ordered message in; the poses it produced out (keyframe and/or IMU prediction).
 
         ``early``: called with the new keyframe's registered pose (the last smoothed pose moved by
-        this scan's odometry) before the smoother update, so a caller can send it on while iSAM2
-        runs; the smoothed pose follows in the returned list.
+        this scan's odometry) as soon as it is seeded, before the other frontends and the smoother
+        run, so a caller can send it on meanwhile; the smoothed pose follows in the returned list.
         """
         self.messages += 1
         out: list[PoseOut] = []
         if self.mode == "localization" and not self.aligned and self._reloc is None and isinstance(msg, (GnssFix, LocalPositionFix)):
             self._relocalize_from_fix(msg)
+        self.builder.on_seeded = (lambda k: self._early(k, early)) if early is not None else None
         i = self.builder.push(msg)
         if i is not None:
             t0 = time.perf_counter()
-            p = self._on_keyframe(i, early)
+            p = self._on_keyframe(i)
             self.keyframe_s.append(time.perf_counter() - t0)
             if len(self.keyframe_s) > 5000:
                 del self.keyframe_s[:2500]
@@ -211,7 +215,16 @@ class OnlineEstimator:
     def _dead_reckoned(self, i: int) -> PoseOut:
         return PoseOut(self.pg.times[i], self.pg.pose(i).matrix(), None, source="dead_reckoning", frame="odom", keyframe=i)
 
-    def _on_keyframe(self, i: int, early: Optional[Callable[[PoseOut], None]] = None) -> Optional[PoseOut]:
+    def _early(self, i: int, early: Callable[[PoseOut], None]) -> None:
+        """The new keyframe's pose as the builder seeded it (the smoothed X(i-1) moved by this scan's
+        odometry): what a LiDAR-odometry node publishes, sent before the other frontends and iSAM2
+        run; the covariance is the last smoothed one's."""
+        if self.aligned and self._reloc is None and self.last is not None and self.last.source == "keyframe" \
+                and self.last.keyframe == i - 1:
+            early(PoseOut(self.pg.times[i], self.pg.pose(i).matrix(), None if self._cov is None else self._cov.copy(),
+                          self.last.velocity, self.last.bias, source="odometry", frame=self.frame, keyframe=i))
+
+    def _on_keyframe(self, i: int) -> Optional[PoseOut]:
         if not self.aligned and not self._try_align(i):
             p = self._dead_reckoned(i)
             self.last = p
@@ -221,11 +234,6 @@ class OnlineEstimator:
             self._reloc = None
             self.pg.add(gtsam.PriorFactorPose3(X(i), P, noise.from_sigmas(sig)), "relocalization")
             self.pg.values.update(X(i), P)
-        elif early is not None and self.last is not None and self.last.source == "keyframe" and self.last.keyframe == i - 1:
-            # the builder seeded X(i) as the smoothed X(i-1) moved by the odometry: the pose a
-            # LiDAR-odometry node would publish now; the covariance is the last smoothed one's
-            early(PoseOut(self.pg.times[i], self.pg.pose(i).matrix(), None if self._cov is None else self._cov.copy(),
-                          self.last.velocity, self.last.bias, source="odometry", frame=self.frame, keyframe=i))
         self._gate_new_fixes()
         try:
             self.smoother.sync(self.pg)
