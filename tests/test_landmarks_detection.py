@@ -140,3 +140,28 @@ def test_config_validation():
         LandmarkConfig(inputs=[])
     assert LandmarkConfig().association.method == "hybrid"
     assert CONE.radius_at(0.0) == pytest.approx(0.0958) and CONE.radius_at(1.0) == pytest.approx(0.0182)
+
+
+def test_factor_covariance_at_the_predicted_range():
+    """A sighting's factor weighs it by the range its landmark estimate predicts, not by the range it
+    measured (2 % long here), and the max-range gate is on the predicted range too."""
+    import gtsam
+
+    from graphloc.frontend.base import FrontendContext
+    from graphloc.frontend.landmarks import LandmarkFrontend, _Obs
+    from graphloc.frontend.landmarks_config import LandmarkConfig
+    from graphloc.landmarks.detection import centroid_covariance
+
+    cfg = LandmarkConfig()
+    fe = LandmarkFrontend(cfg, FrontendContext(datum=None))
+    M = cfg.mount.matrix()
+    R, t = M[:3, :3], M[:3, 3]
+    o = _Obs(0.0, R @ np.array([10.2, 0.0, 0.0]) + t, np.eye(3), None, None, "synthetic", 1, R.copy(), t.copy())
+    s = fe._predicted(o, gtsam.Pose3(), R @ np.array([10.0, 0.0, 0.0]) + t)
+    assert np.allclose(s, [10.0, 0.0, 0.0])
+    assert np.allclose(fe._factor_cov(o, s), R @ centroid_covariance(np.array([10.0, 0.0]), 1, cfg.detection) @ R.T)
+    assert not fe._beyond_range(s)
+    assert fe._beyond_range(fe._predicted(o, gtsam.Pose3(), R @ np.array([10.3, 0.0, 0.0]) + t))
+    given = _Obs(0.0, np.array([5.0, 0.0, 0.0]), np.eye(3) * 0.01, None, None, "msg")  # covariance given: kept
+    assert fe._predicted(given, gtsam.Pose3(), np.array([5.0, 0.0, 0.0])) is None
+    assert np.allclose(fe._factor_cov(given, None), np.eye(3) * 0.01)
