@@ -55,8 +55,8 @@ def test_true_calibration_gives_zero_error() -> None:
     accel = 5.0
     xi = gtsam.Pose3.Logmap(true)
     meas = np.array(xi)
-    meas[:3] /= 1 - c[2]
-    meas[3:] /= 1 - c[0] - c[1] * accel
+    meas[:3] *= 1 + c[2]  # the wheels read w (1 + c_w) and v (1 + c_v)(1 + k a)
+    meas[3:] *= (1 + c[0]) * (1 + c[1] * accel)
     f = calibrated_odometry_factor(0, 1, 0, gtsam.Pose3.Expmap(meas), accel, gtsam.noiseModel.Unit.Create(6))
     v = gtsam.Values()
     v.insert(X(0), gtsam.Pose3())
