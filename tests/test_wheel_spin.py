@@ -61,3 +61,18 @@ def test_without_the_spin_nothing_is_flagged():
     det.feed(list(t_w), lambda k: z[k], accel, 12.0)
     assert det.spells == 0 and not det.flag_t
     assert abs(float(det._x[1]) - 0.01) < 0.002  # the slip per acceleration, from the throttle flips
+
+
+def test_history_trim_keeps_the_check_in_step():
+    """The daemon trims old wheel samples; the detector's place in the list moves with them."""
+    t_w, z, v, spin, accel = _drive(seed=1)
+    whole = SpinDetector(0.02, 1.0, 6.0, 2.0)
+    whole.feed(list(t_w), lambda k: z[k], accel, 12.0)
+    times, speeds = list(t_w), list(z)
+    det = SpinDetector(0.02, 1.0, 6.0, 2.0)
+    det.feed(times, lambda k: speeds[k], accel, 4.0)
+    n = 150  # 3 s of samples dropped from the front
+    del times[:n], speeds[:n]
+    det.samples_dropped(n)
+    det.feed(times, lambda k: speeds[k], accel, 12.0)
+    assert det.flag_t == whole.flag_t and det.spells == whole.spells == 1

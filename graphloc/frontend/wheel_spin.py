@@ -120,6 +120,10 @@ class SpinDetector:
                 d += abs(self.flag_res[i]) * span
         return n, d
 
+    def samples_dropped(self, n: int) -> None:
+        """The caller cut its first ``n`` wheel samples (the daemon's history trim): indices move down."""
+        self._done = max(0, self._done - int(n))
+
     def forget_before(self, t: float) -> None:
         """Drop flags that end before ``t`` (no step will ask about them again)."""
         a = bisect.bisect_left(self.flag_end, t)

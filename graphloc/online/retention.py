@@ -55,6 +55,8 @@ def prune_history(builder: GraphBuilder, t_keep: float, i_from: int, i_keep: int
                 del fe.twists[:n]
             if fe.poses:
                 del fe.poses[:n]
+            if getattr(fe, "spin", None) is not None:
+                fe.spin.samples_dropped(n)
             out[name] = n
         elif kind == "GnssFrontend":
             pending = set(id(f) for f in fe._pending)
