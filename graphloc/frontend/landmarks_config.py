@@ -60,6 +60,8 @@ class DetectionConfig(_M):
     # 3D
     ground_distance_m: float = Field(0.05, gt=0.0, description="RANSAC inlier distance of the ground plane")
     ground_iterations: int = Field(100, ge=10)
+    ground_max_points: int = Field(2000, ge=10, description="ground plane fitted to at most this many of the candidate "
+                                   "points (a random draw): RANSAC's cost is points x iterations")
     min_height_m: float = Field(0.03, ge=0.0, description="points lower than this above the ground are ground")
     max_height_m: float = Field(0.70, gt=0.0, description="cluster tops above this are not cones")
     # noise of one detection

@@ -77,7 +77,10 @@ def remove_ground(points: np.ndarray, cfg: DetectionConfig, seed: int = 0) -> tu
     cand = (r < cfg.range_gate_m() + 2.0) & (points[:, 2] < 0.0)
     if cand.sum() < 3:
         raise ValueError("fewer than 3 points below the sensor: no ground to fit")
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[cand]))
+    pts = points[cand]
+    if len(pts) > cfg.ground_max_points:  # RANSAC's cost is points x iterations; a plane needs far fewer
+        pts = pts[np.random.default_rng(seed).choice(len(pts), cfg.ground_max_points, replace=False)]
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     o3d.utility.random.seed(seed)
     plane, _ = pcd.segment_plane(cfg.ground_distance_m, 3, cfg.ground_iterations)
     a, b, c, d = plane
