@@ -77,7 +77,7 @@ class _Lm:
     confirmed: bool = False
     from_map: bool = False
     truth: Counter = field(default_factory=Counter)
-    pending: list = field(default_factory=list)  # tentative: (k, p_k, cov_k, world xyz, true id, _Obs, pose)
+    pending: list = field(default_factory=list)  # tentative sightings: (keyframe, world xyz, _Obs, pose)
 
     @property
     def cov2(self) -> np.ndarray:
@@ -550,11 +550,16 @@ class LandmarkFrontend(Frontend):
         if o.truth is not None:
             lm.truth[o.truth] += 1
 
+    @staticmethod
+    def _in_sensor(o: _Obs, p_body: np.ndarray) -> np.ndarray:
+        """A point of the detection's body frame in its sensor's frame."""
+        return o.R_s.T @ (np.asarray(p_body, dtype=np.float64) - o.s0)
+
     def _predicted(self, o: _Obs, T: gtsam.Pose3, xyz: np.ndarray) -> Optional[np.ndarray]:
         """Where the landmark estimate puts a LiDAR detection in its sensor's frame (None: not a LiDAR one)."""
         if not o.n:
             return None
-        s = o.R_s.T @ (np.asarray(T.transformTo(np.asarray(xyz, dtype=np.float64))) - o.s0)
+        s = self._in_sensor(o, T.transformTo(np.asarray(xyz, dtype=np.float64)))
         return s if np.all(np.isfinite(s)) and np.hypot(s[0], s[1]) > 1e-3 else None
 
     def _factor_cov(self, o: _Obs, s: Optional[np.ndarray]) -> np.ndarray:
@@ -595,7 +600,7 @@ class LandmarkFrontend(Frontend):
                                             or float(o.probs @ lm.probs) >= ac.min_colour_agreement):
                 best, best_d = lm, m
         if best is None:
-            if o.n and np.hypot(*(o.R_s.T @ (o.p - o.s0))[:2]) > self.cfg.detection.max_range:
+            if o.n and self._beyond_range(self._in_sensor(o, o.p)):
                 self.rejections.add("beyond_max_range", o.origin)  # a new cone starts inside the range
                 return
             best = _Lm(self._next_j, w.copy(), np.zeros((2, 2)), np.zeros(len(CLASSES)))
@@ -603,8 +608,8 @@ class LandmarkFrontend(Frontend):
             self.tentative[best.j] = best
             self.stats["tentative_started"] += 1
         self._observe(best, k, T, o)
-        best.pending.append((k, o.p.copy(), o.cov.copy(), w, o.truth, o, T))
-        best.xyz = np.mean([q[3] for q in best.pending], axis=0)
+        best.pending.append((k, w, o, T))
+        best.xyz = np.mean([q[1] for q in best.pending], axis=0)
         if len(best.pending) >= ac.confirm_after:
             self._confirm(pg, best)
 
@@ -614,12 +619,12 @@ class LandmarkFrontend(Frontend):
         self.lms[lm.j] = lm
         pg.values.insert(L(lm.j), lm.xyz)
         self._new_v.insert(L(lm.j), lm.xyz)
-        for k, p, cov, _, truth, o, T in lm.pending:
+        for k, _, o, T in lm.pending:
             s = self._predicted(o, T, lm.xyz)
             if self._beyond_range(s):
                 self.rejections.add("beyond_max_range_predicted", o.origin)
                 continue
-            self._emit(pg, k, lm.j, p, self._factor_cov(o, s), truth)
+            self._emit(pg, k, lm.j, o.p, self._factor_cov(o, s), o.truth)
         lm.pending = []
         self.stats["confirmed"] += 1
 
@@ -636,8 +641,8 @@ class LandmarkFrontend(Frontend):
             return
         w = self._world_xy(T, o.p)
         self._observe(lm, k, T, o)
-        lm.pending.append((k, o.p.copy(), o.cov.copy(), w, o.truth, o, T))
-        lm.xyz = np.mean([q[3] for q in lm.pending], axis=0)
+        lm.pending.append((k, w, o, T))
+        lm.xyz = np.mean([q[1] for q in lm.pending], axis=0)
         if len(lm.pending) >= self.cfg.association.confirm_after:
             self._confirm(pg, lm)
 
