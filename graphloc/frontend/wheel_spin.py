@@ -65,13 +65,20 @@ class SpinDetector:
              upto: float) -> None:
         """Process the wheel samples (``speed(k)``, forward m/s, at ``times[k]``) up to ``upto``."""
         n = len(times)
+        memo: dict[int, Optional[float]] = {}  # interval j..j+1 -> mean acceleration; each is asked for thrice
+
+        def acc(j: int) -> Optional[float]:
+            if j not in memo:
+                memo[j] = accel(times[j], times[j + 1])
+            return memo[j]
+
         # a sample is checked once the next one is in: the acceleration after it is part of the check
         while self._done + 1 < n and times[self._done + 1] <= upto:
             k = self._done
             self._done += 1
             t, z = times[k], float(speed(k))
             dt = t - times[k - 1] if k else 0.0
-            a = accel(times[k - 1], t) if dt > 0 else None  # mean over the interval: the speed's change
+            a = acc(k - 1) if dt > 0 else None  # mean over the interval: the speed's change
             if a is None or self._x is None:  # nothing to check against (yet): start at this sample
                 a0 = a if a is not None else accel(t, t + 1e-3)  # the slip it reads needs its acceleration
                 self._restart(z, 0.0 if a0 is None else a0)
@@ -79,8 +86,7 @@ class SpinDetector:
             # the slip follows the acceleration at the sample's own instant, which the two sensors' clocks
             # place a sample apart at worst: the change of acceleration to the neighbouring intervals
             # bounds what that misplacement does to k a
-            near = [accel(times[k - 2], times[k - 1]) if k >= 2 else None,
-                    accel(t, times[k + 1])]
+            near = [acc(k - 2) if k >= 2 else None, acc(k)]
             da = max([abs(an - a) for an in near if an is not None], default=0.0)
             v, kk = self._x
             x = np.array([v + a * dt, kk])
