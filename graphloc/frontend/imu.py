@@ -121,15 +121,16 @@ class ImuFrontend(Frontend):
             return None
         r = np.asarray(self.body_T_imu.translation(), dtype=np.float64)
         # the mean of the rotated samples is the rotated mean; only the forward (x) component is needed
-        f = self.R_bi @ (sum(self.acc[a:min(b, len(self.acc))]) / max(1, min(b, len(self.acc)) - a))
-        w = self.R_bi @ (sum(self.gyro[a:min(b, len(self.gyro))]) / max(1, min(b, len(self.gyro)) - a))
+        e = min(b, len(self.acc))  # acc, gyro and times are parallel lists
+        f_x = float(self.R_bi[0] @ (sum(self.acc[a:e]) / max(1, e - a)))
+        w = self.R_bi @ (sum(self.gyro[a:e]) / max(1, e - a))
         lo, hi = a, min(b, len(self.gyro) - 1)
         span = self.times[hi] - self.times[lo]
         wdot = (self.R_bi @ (self.gyro[hi] - self.gyro[lo])) / span if span > 0 else np.zeros(3)
         # x components of w x (w x r) = w (w . r) - r |w|^2, and of wdot x r (np.cross is ~40 us a call)
         centripetal_x = w[0] * float(w @ r) - r[0] * float(w @ w)
         euler_x = wdot[1] * r[2] - wdot[2] * r[1]
-        return float(f[0] - centripetal_x - euler_x)
+        return f_x - centripetal_x - euler_x
 
     def gyro_rotation(self, t0: float, t1: float) -> Optional[gtsam.Rot3]:
         """body(t0)_R_body(t1) from the gyro alone, zero-order hold between samples (gyro factors, and
