@@ -139,6 +139,7 @@ def ouster(d: Path = OUSTER_DATA, sdk: Path = OUSTER_SDK, repeats: int = 5) -> N
     if len(poses) != len(scans):
         print(f"Ouster: {len(scans)} scans but {len(poses)} poses: pair check skipped")
         poses = None
+    pairs = [(i, j) for i, j in ((0, 1), (1, 2), (0, 2)) if j < len(scans)] if poses is not None else []
     t_mid = np.array([s["t_mid"] for s in scans])
     tw = _twists(poses, t_mid) if poses is not None else [None] * len(scans)
     print(f"Ouster OS1-128 ({d.name}): {len(scans)} scans, frame ids {[s['frame_id'] for s in scans]}, "
@@ -170,11 +171,7 @@ def ouster(d: Path = OUSTER_DATA, sdk: Path = OUSTER_SDK, repeats: int = 5) -> N
                       f"{best_vs * 1e3:.1f}, segments {best_seg * 1e3:.1f}")
                 print(f"      lengths {st['length_m']}, points {st['points']}, rms {st['rms_m']}; "
                       f"candidates {st['candidates']}")
-        if poses is None:
-            continue
-        for i, j in ((0, 1), (1, 2), (0, 2)):
-            if j >= len(scans):
-                continue
+        for i, j in pairs:
             T = np.linalg.inv(poses[i]) @ poses[j]
             for kind in ("raw", "deskewed"):
                 o = compare_pair(scans[i]["points" if kind == "raw" else "deskewed"],
@@ -183,17 +180,14 @@ def ouster(d: Path = OUSTER_DATA, sdk: Path = OUSTER_SDK, repeats: int = 5) -> N
                       f"{o['segments_b']} segments, {o['pairs']} pairs, median {o['median_distance_m']:.3f} m, "
                       f"max {o['max_distance_m']:.3f} m")
     # the poses' frame: scan j moved by inv(P_i) P_j onto scan i, nearest-neighbour distance of every 4th point
-    if poses is not None:
-        for i, j in ((0, 1), (1, 2), (0, 2)):
-            if j >= len(scans):
-                continue
-            T = np.linalg.inv(poses[i]) @ poses[j]
-            tree = cKDTree(scans[i]["deskewed"])
-            q = scans[j]["deskewed"][::4]
-            dp = tree.query(q @ T[:3, :3].T + T[:3, 3])[0]
-            di = tree.query(q)[0]
-            print(f"   points {scans[i]['frame_id']}-{scans[j]['frame_id']}: nearest-neighbour median "
-                  f"{np.median(dp) * 100:.1f} cm under the poses, {np.median(di) * 100:.1f} cm unmoved")
+    for i, j in pairs:
+        T = np.linalg.inv(poses[i]) @ poses[j]
+        tree = cKDTree(scans[i]["deskewed"])
+        q = scans[j]["deskewed"][::4]
+        dp = tree.query(q @ T[:3, :3].T + T[:3, 3])[0]
+        di = tree.query(q)[0]
+        print(f"   points {scans[i]['frame_id']}-{scans[j]['frame_id']}: nearest-neighbour median "
+              f"{np.median(dp) * 100:.1f} cm under the poses, {np.median(di) * 100:.1f} cm unmoved")
 
 
 def speed(sim: Path, n: int) -> None:
