@@ -151,7 +151,8 @@ def detect_planar(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, sca
     """Cones in a 2D scan (z = 0 plane of the sensor, ``scan_height`` above the ground)."""
     xy = scan.points[:, :2]
     r = np.hypot(xy[:, 0], xy[:, 1])
-    ok = np.isfinite(r) & (r <= cfg.range_gate_m() + cfg.isolation_m + cfg.max_width_m) & (r >= cfg.min_range)
+    gate = cfg.range_gate_m()
+    ok = np.isfinite(r) & (r <= gate + cfg.isolation_m + cfg.max_width_m) & (r >= cfg.min_range)
     xy, r = xy[ok], r[ok]
     times = _times(scan)[ok]
     inten = None if scan.intensity is None else np.asarray(scan.intensity, dtype=np.float64)[ok]
@@ -161,7 +162,7 @@ def detect_planar(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, sca
     for idx, width in _gates(xy, labels, cfg, rej, scan.origin):
         m = xy[idx].mean(axis=0)
         rm = float(np.hypot(*m))
-        if rm > cfg.range_gate_m():
+        if rm > gate:
             rej.add("beyond_max_range", scan.origin)
             continue
         c = m + depth * m / rm
@@ -180,8 +181,9 @@ def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Re
     except ValueError:
         rej.add("no_ground", scan.origin)
         return []
+    gate = cfg.range_gate_m()
     keep = (h > cfg.min_height_m) & (h < cfg.max_height_m + 0.3) & (r >= cfg.min_range) & (
-        r <= cfg.range_gate_m() + cfg.isolation_m + cfg.max_width_m)
+        r <= gate + cfg.isolation_m + cfg.max_width_m)
     idx_keep = np.flatnonzero(keep)
     p, hk = pts[idx_keep], h[idx_keep]
     times = _times(scan)[idx_keep]
@@ -196,7 +198,7 @@ def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Re
         u = q / np.linalg.norm(q, axis=1, keepdims=True)
         c = (q + _DEPTH_FACTOR * cone.radius_at(hk[idx])[:, None] * u).mean(axis=0)
         rc = float(np.hypot(*c))
-        if rc > cfg.range_gate_m():
+        if rc > gate:
             rej.add("beyond_max_range", scan.origin)
             continue
         a, b, cc, d = plane

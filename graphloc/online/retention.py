@@ -55,7 +55,7 @@ def prune_history(builder: GraphBuilder, t_keep: float, i_from: int, i_keep: int
                 del fe.twists[:n]
             if fe.poses:
                 del fe.poses[:n]
-            if getattr(fe, "spin", None) is not None:
+            if fe.spin is not None:
                 fe.spin.samples_dropped(n)
             out[name] = n
         elif kind == "GnssFrontend":
