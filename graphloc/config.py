@@ -176,6 +176,8 @@ class LidarConfig(_Section):
     deskew: bool = True
     fixed_threshold: Optional[float] = Field(None, gt=0.0, description="None: KISS-ICP's adaptive threshold")
     max_points_per_voxel: int = Field(20, ge=1)
+    max_iterations: int = Field(500, ge=1, description="KISS-ICP's ICP iteration cap (its default 500 means until "
+                                "converged); a real-time caller bounds it: the slow scans are the ones that iterate")
     motion_prior: Literal["auto", "constant_velocity", "odometry"] = Field(
         "auto", description="initial guess per scan: odometry when the driver has one (needed on 2D logs with "
         "irregular timing and turns on the spot), else KISS-ICP's constant velocity")

@@ -82,6 +82,7 @@ class LidarOdometryFrontend(Frontend):
         kc.data.deskew = cfg.deskew
         kc.mapping.voxel_size = cfg.voxel_size or cfg.max_range / 100.0
         kc.mapping.max_points_per_voxel = cfg.max_points_per_voxel
+        kc.registration.max_num_iterations = cfg.max_iterations
         if cfg.fixed_threshold is not None:
             kc.adaptive_threshold.fixed_threshold = cfg.fixed_threshold
         self.kiss_config = kc

@@ -33,6 +33,11 @@ class OnlineConfig(BaseModel):
         "nearest-neighbour search visits 27 voxels x this many points per source point, so the registration costs "
         "~1.5x less at 5 (a 1 m voxel of a 16-beam sweep holds a few returns); 600 m Bavarian sim, batch fused ATE "
         "6.58 -> 6.41 m, LiDAR + IMU SE3-aligned 2.83 -> 1.89 m")
+    lidar_max_iterations: Optional[int] = Field(
+        10, ge=1, description="KISS-ICP's ICP iteration cap for the daemon (None: sensors.lidar's, 500 by default): the "
+        "scans that iterate longest are the latency tail, and with the gyro and wheel motion prior most converge in fewer; "
+        "600 m Bavarian sim (estimator alone), odometry pose p99 38 -> 18 ms, causal ATE 7.44 -> 7.49 m (SE3 1.99 -> "
+        "1.83 m); LiDAR + GNSS only 9.84 -> 9.75 m")
     covariance_every: int = Field(1, ge=1, description="marginal covariance of the newest pose every N keyframes")
     align_timeout_s: float = Field(30.0, gt=0.0, description="start unrotated if no GNSS course by then")
     gate_probability: Optional[float] = Field(0.999, gt=0.5, lt=1.0, description="online chi-square gate on fixes; None: off")

@@ -117,9 +117,12 @@ class OnlineEstimator:
         sensors = list(sensors) if sensors is not None else list(CORE_SENSORS)  # GraphBuilder's default
         if mode == "localization" and saved_map.points is not None and "lidar" in sensors and "map" not in sensors:
             sensors.append("map")  # localizing in a saved map means registering each sweep against it
-        if self.online.lidar_max_points_per_voxel is not None:
+        if self.online.lidar_max_points_per_voxel is not None or self.online.lidar_max_iterations is not None:
             cfg = (cfg or GraphlocConfig()).model_copy(deep=True)
-            cfg.sensors.lidar.max_points_per_voxel = self.online.lidar_max_points_per_voxel
+            if self.online.lidar_max_points_per_voxel is not None:
+                cfg.sensors.lidar.max_points_per_voxel = self.online.lidar_max_points_per_voxel
+            if self.online.lidar_max_iterations is not None:
+                cfg.sensors.lidar.max_iterations = self.online.lidar_max_iterations
         self.builder = GraphBuilder(cfg, sensors, datum)
         if prior is not None:
             self.builder.ctx.extras["prior"] = prior
