@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from graphloc.online.journal import ACCEPTED, REJECTED, Journal
-from graphloc.online.metrics import LatencyStats, render_prometheus
+from graphloc.online.metrics import LATENCY_BUCKETS, LatencyStats, histogram_quantile, parse_histogram, render_prometheus
 from graphloc.online.protocol import PREFIX, FrameError, decode, encode
 from graphloc.types import GnssFix, GnssStatus, ImuSample, LidarScan, LocalPositionFix, WheelOdometry
 
@@ -108,3 +108,27 @@ def test_prometheus_text_has_quantiles_and_counters():
     txt = render_prometheus(lat, {}, {}, st)
     assert 'graphloc_stage_latency_seconds{kind="lidar",stage="queue_wait",quantile="0.5"} 0.0505' in txt
     assert 'graphloc_stage_latency_seconds{kind="lidar",stage="estimator",quantile="0.99"} 0.19802' in txt
+
+
+def test_latency_histogram_gives_the_quantile_of_an_interval():
+    """Two scrapes' difference is the interval's own distribution, whatever the sliding window holds."""
+    lat = LatencyStats(window=100)
+    rng = np.random.default_rng(3)
+    first = rng.uniform(0.001, 0.010, 5000)  # an early interval: 1..10 ms
+    for v in first:
+        lat.add("imu", float(v))
+    a = parse_histogram(render_prometheus(lat, {}, {}))
+    later = rng.uniform(0.020, 0.040, 3000)  # a later one: 20..40 ms
+    for v in later:
+        lat.add("imu", float(v))
+    lat.add("lidar", 0.5)
+    b = parse_histogram(render_prometheus(lat, {}, {}))
+    assert len(b["imu"]) == len(LATENCY_BUCKETS) + 1 and b["imu"].sum() == 8000 and b["all"].sum() == 8001
+    p99 = histogram_quantile(0.99, LATENCY_BUCKETS, b["imu"] - a["imu"])
+    assert abs(p99 - np.quantile(later, 0.99)) < 0.02 * p99  # within a bucket (5 %), here much closer
+    assert abs(histogram_quantile(0.5, LATENCY_BUCKETS, a["imu"]) - np.median(first)) < 0.03 * np.median(first)
+    # the sliding window (100 samples) only knows the newest values; the histogram keeps counting
+    assert lat.quantiles("imu")[0.5] > 0.02
+    assert np.isnan(histogram_quantile(0.99, LATENCY_BUCKETS, np.zeros(len(LATENCY_BUCKETS) + 1)))
+    # a value past the last bound lands in +Inf and answers the highest finite bound, as Prometheus does
+    assert histogram_quantile(0.99, LATENCY_BUCKETS, [0] * len(LATENCY_BUCKETS) + [5]) == LATENCY_BUCKETS[-1]
