@@ -125,6 +125,21 @@ def test_malformed_and_out_of_order_rejected_with_reasons(daemon, husky):
     assert 'graphloc_messages_accepted_total{kind="imu"} 2' in m
 
 
+async def _negotiated_extensions(url: str, compress: bool) -> list[str]:
+    c = DaemonClient(url, token=TOKEN, compress=compress)
+    await c.connect()
+    try:
+        return [type(e).__name__ for e in c._ws.protocol.extensions]
+    finally:
+        await c.close()
+
+
+def test_client_sends_uncompressed_unless_asked(daemon):
+    """permessage-deflate costs ~45 ms of sender CPU per VLP-16 sweep: off unless the link is slow."""
+    assert asyncio.run(_negotiated_extensions(daemon.url, False)) == []
+    assert asyncio.run(_negotiated_extensions(daemon.url, True)) == ["PerMessageDeflate"]
+
+
 def test_http_needs_the_token_and_off_loopback_needs_one(daemon):
     assert httpx.get(f"http://127.0.0.1:{daemon.port}/health").status_code == 401
     assert httpx.get(f"http://127.0.0.1:{daemon.port}/health?token=wrong-token-000000").status_code == 401

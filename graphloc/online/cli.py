@@ -84,7 +84,7 @@ def replay_cmd(
                   f"{sum(st.rejected.values())} rejected, {st.resent} resent after {st.reconnects} reconnects")
     for reason, n in sorted(st.rejected.items()):
         console.print(f"  rejected: {reason} x{n}")
-    kf = sum(1 for p in res.poses if p.source == "keyframe")
+    kf = res.poses.count("keyframe")
     console.print(f"{len(res.poses)} poses back ({kf} keyframe)")
     for kind, q in sorted(res.round_trip_ms().items()):
         console.print(f"  round trip {kind}: p50 {q['p50']:.2f} ms, p99 {q['p99']:.2f} ms (n={q['n']})")

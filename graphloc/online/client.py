@@ -18,7 +18,7 @@ from typing import Callable, Optional
 
 from ..types import Stamped
 from .protocol import encode
-from .state import PoseOut
+from .state import PoseOut, PoseStore
 
 __all__ = ["DaemonClient", "ClientStats"]
 
@@ -40,8 +40,11 @@ class DaemonClient:
 
     def __init__(self, url: str = "ws://127.0.0.1:8765/ws", token: Optional[str] = None, window: int = 256,
                  reconnect_timeout_s: float = 60.0, on_pose: Optional[Callable[[PoseOut], None]] = None,
-                 max_size: int = 64 * 1024 * 1024) -> None:
+                 max_size: int = 64 * 1024 * 1024, compress: bool = False) -> None:
         self.url = url
+        # permessage-deflate costs ~45 ms of client CPU per VLP-16 sweep (725 kB of float64, to 38 %) and the
+        # daemon ~2 ms to inflate it, and it would deflate every pose reply: worth it only on a slow link
+        self.compress = bool(compress)
         self.token = token
         self.window = int(window)
         self.reconnect_timeout_s = float(reconnect_timeout_s)
@@ -49,7 +52,7 @@ class DaemonClient:
         self.max_size = max_size
         self.unacked: "OrderedDict[int, tuple[bytes, str]]" = OrderedDict()
         self.acked_seqs: set[int] = set()
-        self.poses: list[PoseOut] = []
+        self.poses = PoseStore()
         self.stats = ClientStats()
         self.next_seq = 1
         self.last_seq_at_connect = 0
@@ -81,7 +84,7 @@ class DaemonClient:
         while True:
             try:
                 self._ws = await websockets.connect(self.url, max_size=self.max_size, additional_headers=headers,
-                                                    open_timeout=5)
+                                                    open_timeout=5, compression="deflate" if self.compress else None)
                 break
             except (OSError, asyncio.TimeoutError, websockets.exceptions.InvalidHandshake, websockets.exceptions.InvalidURI) as exc:
                 if isinstance(exc, websockets.exceptions.InvalidURI) or time.monotonic() > deadline:

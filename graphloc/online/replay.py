@@ -18,14 +18,14 @@ import numpy as np
 
 from ..types import Stamped, Trajectory
 from .client import ClientStats, DaemonClient
-from .state import PoseOut
+from .state import PoseOut, PoseStore
 
 __all__ = ["replay", "replay_messages", "ReplayResult", "poses_trajectory"]
 
 
 @dataclass
 class ReplayResult:
-    poses: list[PoseOut]
+    poses: PoseStore
     stats: ClientStats
     wall_s: float
     messages: int
@@ -39,7 +39,7 @@ class ReplayResult:
         return out
 
     def keyframe_trajectory(self, datum=None) -> Trajectory:
-        return poses_trajectory([p for p in self.poses if p.source == "keyframe"], datum)
+        return poses_trajectory(self.poses.of("keyframe"), datum)
 
 
 def poses_trajectory(poses: list[PoseOut], datum=None) -> Trajectory:
@@ -96,5 +96,5 @@ def replay(log: str | Path, url: str = "ws://127.0.0.1:8765/ws", rate: float = 1
     if out is not None:
         write_trajectory(res.keyframe_trajectory(), Path(out))
     if imu_out is not None:
-        write_trajectory(poses_trajectory([p for p in res.poses if p.source == "imu"]), Path(imu_out))
+        write_trajectory(poses_trajectory(res.poses.of("imu")), Path(imu_out))
     return res

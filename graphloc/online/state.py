@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from ..types import Trajectory
 
-__all__ = ["PoseOut", "TrajectoryLog"]
+__all__ = ["PoseOut", "PoseStore", "TrajectoryLog"]
 
 
 @dataclass
@@ -101,3 +101,81 @@ class TrajectoryLog:
         self._buf = []
         r = np.asarray(rows, float).reshape(-1, 8)
         self._t, self._pq = r[:, 0].copy(), r[:, 1:].astype(np.float32)
+
+
+_SOURCES = ("keyframe", "odometry", "imu", "dead_reckoning", "")
+
+
+class PoseStore:
+    """Every pose a client received, in columns: a sequence of PoseOut to read, numbers to hold.
+
+    A replay client gets an IMU-rate pose per IMU sample, hundreds of thousands an hour. As
+    PoseOut objects each was two GC-tracked objects and four arrays (~1 kB): the heap grew
+    without end and Python's full collections, which walk all of it, grew with it. One paused a
+    15-minute soak's client for tens of milliseconds; the burst of overdue messages it sent
+    afterwards queued at the daemon and showed up as the daemon's latency drifting. Here a pose
+    is one row of preallocated arrays (~160 bytes, covariance as float32), nothing tracked.
+    """
+
+    def __init__(self, capacity: int = 4096) -> None:
+        self._n = 0
+        self._t = np.zeros(capacity)
+        self._seq = np.full(capacity, -1, np.int64)
+        self._kf = np.zeros(capacity, np.int64)
+        self._code = np.zeros(capacity, np.int8)  # source index in _SOURCES, and 8 * (frame == "odom")
+        self._pose = np.zeros((capacity, 12))  # rotation rows then translation
+        self._vel = np.zeros((capacity, 3), np.float32)
+        self._cov = np.full((capacity, 36), np.nan, np.float32)
+
+    def _grow(self) -> None:
+        for name in ("_t", "_seq", "_kf", "_code", "_pose", "_vel", "_cov"):
+            a = getattr(self, name)
+            b = np.full((2 * len(a),) + a.shape[1:], np.nan if name == "_cov" else 0, a.dtype)
+            b[: len(a)] = a
+            setattr(self, name, b)
+
+    def append(self, p: PoseOut) -> None:
+        if self._n == len(self._t):
+            self._grow()
+        i = self._n
+        self._t[i] = p.t
+        self._seq[i] = -1 if p.seq is None else int(p.seq)
+        self._kf[i] = p.keyframe
+        src = _SOURCES.index(p.source) if p.source in _SOURCES else len(_SOURCES) - 1
+        self._code[i] = src + (8 if p.frame == "odom" else 0)
+        self._pose[i, :9] = p.pose[:3, :3].reshape(-1)
+        self._pose[i, 9:] = p.pose[:3, 3]
+        self._vel[i] = p.velocity
+        if p.cov is not None:
+            self._cov[i] = np.asarray(p.cov).reshape(-1)
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def _get(self, i: int) -> PoseOut:
+        T = np.eye(4)
+        T[:3, :3] = self._pose[i, :9].reshape(3, 3)
+        T[:3, 3] = self._pose[i, 9:]
+        cov = None if np.isnan(self._cov[i, 0]) else self._cov[i].astype(float).reshape(6, 6)
+        code = int(self._code[i])
+        return PoseOut(float(self._t[i]), T, cov, self._vel[i].astype(float), source=_SOURCES[code % 8],
+                       frame="odom" if code >= 8 else "world", keyframe=int(self._kf[i]),
+                       seq=None if self._seq[i] < 0 else int(self._seq[i]))
+
+    def __getitem__(self, i: int) -> PoseOut:
+        if i < 0:
+            i += self._n
+        if not 0 <= i < self._n:
+            raise IndexError(i)
+        return self._get(i)
+
+    def __iter__(self):
+        return (self._get(i) for i in range(self._n))
+
+    def count(self, source: str) -> int:
+        """How many poses came from ``source`` (keyframe, odometry, imu, dead_reckoning)."""
+        return int(np.count_nonzero(self._code[: self._n] % 8 == _SOURCES.index(source)))
+
+    def of(self, source: str) -> list[PoseOut]:
+        return [self._get(int(i)) for i in np.flatnonzero(self._code[: self._n] % 8 == _SOURCES.index(source))]
