@@ -3,9 +3,12 @@
     .venv/bin/python bench/bench_online_soak.py [--duration 3600] [--interval 60] [--rate 0]
 
 Bounded by --duration (wall seconds) and --max-loops; loopback only. Prints one row per interval:
-wall time, messages acknowledged, server and estimator resident memory, IMU and odometry
-receipt-to-pose p99 from /metrics (sliding window); at the end, the spread of each after the
-first interval (warm-up) as a percentage of its mean: the daemon is flat if both stay within 10 %.
+wall time, messages acknowledged, server and estimator resident memory, and the receipt-to-pose
+p99 of that interval alone by kind (``iv99_*``: the difference of two scrapes of the latency
+histogram, as Prometheus' ``histogram_quantile(0.99, rate(...[5m]))``), next to the sliding-window
+summary's p99 (``p99_*``: the newest 20 000 samples of each kind, which at the Husky's rates spans
+several intervals); at the end, the spread of each after the first interval (warm-up) as a
+percentage of its mean: the daemon is flat if memory and the interval p99 stay within 10 %.
 """
 
 from __future__ import annotations
@@ -14,33 +17,96 @@ import argparse
 import asyncio
 import dataclasses
 import json
+import math
 import shutil
 import sys
 import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
 from test_online_server import Daemon  # noqa: E402
 
+from graphloc.geo import Datum  # noqa: E402
 from graphloc.io.source import open_source  # noqa: E402
+from graphloc.online.metrics import LATENCY_BUCKETS, histogram_quantile, parse_histogram  # noqa: E402
 from graphloc.online.replay import replay_messages  # noqa: E402
+from graphloc.types import GnssFix, ImuSample  # noqa: E402
 
 
-def looped(msgs, loops: int, stop: threading.Event):
-    span = msgs[-1].t - msgs[0].t + 1.0
+def loop_transform(msgs) -> tuple[float, np.ndarray, Datum]:
+    """(yaw, xy shift, datum) that carries the drive's start pose onto its end pose, from the batch solution.
+
+    The Husky drive ends 13 m and some heading away from where it started. Replayed back to back
+    as it is, every loop would teleport the robot there: its fixes jump and the estimator's
+    gating and relinearisation spike at each seam, which is the bench, not the daemon. So each
+    loop is moved rigidly (about the vertical) to start where the previous one ended.
+    """
+    from graphloc.config import load_config
+    from graphloc.pipeline import OfflinePipeline
+
+    res = OfflinePipeline(load_config(REPO / "data" / "configs" / "husky.yaml"), ["odom", "imu", "gnss"]).run(msgs)
+    tr = res.trajectory
+    T0, T1 = tr.poses[0], tr.poses[-1]
+    yaw = lambda T: math.atan2(T[1, 0], T[0, 0])  # noqa: E731
+    dpsi = yaw(T1) - yaw(T0)
+    c, s = math.cos(dpsi), math.sin(dpsi)
+    R = np.array([[c, -s], [s, c]])
+    shift = T1[:2, 3] - R @ T0[:2, 3]  # p -> R p + shift maps the start onto the end
+    return dpsi, shift, tr.datum
+
+
+def looped(msgs, loops: int, stop: threading.Event, seam: tuple[float, np.ndarray, Datum]):
+    """The drive ``loops`` times, each loop time-shifted and moved to continue from the last one's end."""
+    from scipy.spatial.transform import Rotation
+
+    dpsi, shift, datum = seam
+    span = msgs[-1].t - msgs[0].t + float(np.median(np.diff([m.t for m in msgs if m.kind == "imu"])))
+    enu = {id(m): datum.to_enu(m.lat, m.lon, m.alt) for m in msgs if isinstance(m, GnssFix)}
     for k in range(loops):
+        c, s = math.cos(k * dpsi), math.sin(k * dpsi)
+        Rk = np.array([[c, -s], [s, c]])
+        # the k-fold seam: p -> Rk p + (I + R + ... + R^(k-1)) shift
+        sk = sum((np.array([[math.cos(j * dpsi), -math.sin(j * dpsi)], [math.sin(j * dpsi), math.cos(j * dpsi)]]) @ shift
+                  for j in range(k)), np.zeros(2))
+        qz = Rotation.from_euler("z", k * dpsi)
         for m in msgs:
             if stop.is_set():
                 return
-            yield dataclasses.replace(m, t=m.t + k * span, origin=f"loop{k}:{m.origin}")
+            extra = {}
+            if isinstance(m, GnssFix) and k:
+                e = enu[id(m)]
+                xy = Rk @ e[:2] + sk
+                lat, lon, _ = datum.to_geodetic(xy[0], xy[1], e[2])
+                cov = m.covariance_enu
+                if cov is not None:
+                    R3 = np.eye(3)
+                    R3[:2, :2] = Rk
+                    cov = R3 @ cov @ R3.T
+                extra = {"lat": float(lat), "lon": float(lon), "covariance_enu": cov,
+                         "course_rad": None if m.course_rad is None else float((m.course_rad - k * dpsi) % (2 * math.pi))}
+            elif isinstance(m, ImuSample) and k and m.orientation_xyzw is not None:
+                extra = {"orientation_xyzw": (qz * Rotation.from_quat(m.orientation_xyzw)).as_quat()}
+            yield dataclasses.replace(m, t=m.t + k * span, origin=f"loop{k}:{m.origin}", **extra)
 
 
-def scrape(d: Daemon) -> dict:
+def scrape(d: Daemon, prev_hist: dict) -> dict:
+    """One row: memory, sliding p99, and the p99 since the previous scrape (``prev_hist`` is updated)."""
     txt = d.get("/metrics").text
     row = {}
+    hist = parse_histogram(txt)
+    for kind, counts in hist.items():
+        before = prev_hist.get(kind)
+        delta = counts - before if before is not None else counts
+        if delta.sum() > 0:
+            row["iv99_" + kind + "_ms"] = histogram_quantile(0.99, LATENCY_BUCKETS, delta) * 1e3
+            row["n_" + kind] = int(delta.sum())
+    prev_hist.clear()
+    prev_hist.update(hist)
     for line in txt.splitlines():
         if line.startswith("graphloc_resident_memory_bytes{"):
             row["rss_" + line.split('process="')[1].split('"')[0] + "_mb"] = float(line.split()[-1]) / 2**20
@@ -62,22 +128,25 @@ def main() -> None:
     if a.out.exists():
         shutil.rmtree(a.out)
     msgs = open_source(REPO / "data" / "bags" / "husky_test1.bag").read_all()
+    seam = loop_transform(msgs)
+    print(json.dumps({"seam": {"yaw_deg": round(math.degrees(seam[0]), 2), "shift_m": np.round(seam[1], 2).tolist()}}), flush=True)
     d = Daemon(a.out / "state", "--config", str(REPO / "data" / "configs" / "husky.yaml"), "--sensors", "odom,imu,gnss").start()
     stop = threading.Event()
     res = {}
 
     def run():
-        res["r"] = asyncio.run(replay_messages(looped(msgs, a.max_loops, stop), d.url, rate=a.rate, window=512,
+        res["r"] = asyncio.run(replay_messages(looped(msgs, a.max_loops, stop, seam), d.url, rate=a.rate, window=512,
                                                drain_timeout_s=120))
 
     th = threading.Thread(target=run, daemon=True)
     rows = []
+    prev_hist: dict = {}
     t0 = time.monotonic()
     th.start()
     try:
         while time.monotonic() - t0 < a.duration and th.is_alive():
             time.sleep(min(a.interval, max(0.1, a.duration - (time.monotonic() - t0))))
-            row = {"wall_s": round(time.monotonic() - t0, 1), **scrape(d)}
+            row = {"wall_s": round(time.monotonic() - t0, 1), **scrape(d, prev_hist)}
             rows.append(row)
             print(json.dumps({k: (round(v, 2) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
         stop.set()
@@ -86,7 +155,7 @@ def main() -> None:
         d.stop()
     steady = rows[1:] if len(rows) > 2 else rows
     summary = {}
-    for key in sorted({k for r in steady for k in r if k.startswith(("rss_", "p99_"))}):
+    for key in sorted({k for r in steady for k in r if k.startswith(("rss_", "p99_", "iv99_"))}):
         vals = [r[key] for r in steady if key in r]
         mean = sum(vals) / len(vals)
         summary[key] = {"first": round(vals[0], 2), "last": round(vals[-1], 2), "mean": round(mean, 2),
