@@ -151,7 +151,10 @@ class Daemon:
         from .worker import worker_main
 
         ctx = mp.get_context("spawn")
-        self._in_q, self._out_q = ctx.Queue(), ctx.Queue()
+        # results go back through a SimpleQueue: its put pickles and writes in the calling thread. A Queue
+        # hands the write to a feeder thread, which needs the GIL, and the estimator holds it through the
+        # iSAM2 update that follows a keyframe's early pose: that pose then left only after the update
+        self._in_q, self._out_q = ctx.Queue(), ctx.SimpleQueue()
         self._proc = ctx.Process(target=worker_main, args=(self._in_q, self._out_q, self.settings.spec()),
                                  name="graphloc-estimator", daemon=True)
         self._proc.start()
