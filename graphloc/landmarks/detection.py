@@ -6,6 +6,20 @@ uniform in [-r, r]), so their mean depth lies r*pi/4 in front of the axis; the c
 behind along the line of sight, with r the body radius at the height the beam hit
 (:meth:`ConeGeometry.radius_at`). Without it every cone sits 4-7 cm short, more than the error budget.
 
+That pi/4 is the average over *returns*; a detection is one *cluster*, and which returns make a cluster
+depends on where the beams fall. A 2D scanner's beams are ``r * dtheta`` apart at the cone (RPLidar A2:
+533 columns, 5.9 cm at 5 m against a 11 cm wide cone): at 5-9 m a cone gives one or two returns, and a
+lone return is one that fell near the middle (its surface point far in front of the axis), a pair
+two that fell near the edges (close to it). Averaged per cluster the fixed pi/4 put cones 2.7-3.2 mm
+short at 6-9 m, a fit of -1.8e-4 x range on the FSDS track's small cones (noise-free re-cast of its
+sweeps): the map-wide scale error SLAM showed (0.99968). The planar detector therefore takes
+the depth expected *given its returns*: the axis lies anywhere (uniformly: the beam phase is uniform)
+where every return is within r of it and the beams one step beyond the outermost ones miss it, and
+the mean depth of the returns is integrated in closed form over that interval
+(:func:`expected_depth`). Far away (one return, step >= 2r) it is pi/4 r again; the error it leaves is
+zero on average over the phase, for every number of returns. (The 3D detector keeps the per-return
+pi/4: a VLP-16's columns are 3.5 mm/m apart, several returns per ring on a cone within 10 m.)
+
 The range gate here is ``max_range`` widened by the range noise (``DetectionConfig.range_gate_m``):
 a hard gate on the measured range near the limit keeps exactly the returns that came back short,
 which biased cones at 8-10 m by -16 mm and beyond by -79 mm (RPLidar 2 % noise). The landmark
@@ -29,9 +43,65 @@ from ..frontend.landmarks_config import ConeGeometry, DetectionConfig
 from ..io.errors import Rejections
 from ..types import LidarScan
 
-__all__ = ["Detection", "centroid_covariance", "euclidean_clusters", "remove_ground", "detect_planar", "detect_3d", "detect", "is_planar"]
+__all__ = ["Detection", "expected_depth", "centroid_covariance", "euclidean_clusters", "remove_ground", "detect_planar", "detect_3d", "detect", "is_planar"]
 
 _DEPTH_FACTOR = np.pi / 4  # mean depth of returns spread evenly across the visible half of a circle
+
+
+def _half_circle_area(u: np.ndarray) -> np.ndarray:
+    """Antiderivative of sqrt(1 - u^2): the area under the unit half circle from 0 to u."""
+    u = np.clip(u, -1.0, 1.0)
+    return 0.5 * (u * np.sqrt(1.0 - u * u) + np.arcsin(u))
+
+
+def expected_depth(lateral: np.ndarray, step: Optional[float], radius: float) -> float:
+    """Mean depth in front of a circle's axis of returns at ``lateral`` offsets (m, across the line of
+    sight), averaged over every axis position those returns allow.
+
+    The axis is within ``radius`` of every return, and the beams one ``step`` beyond the outermost
+    returns missed it: it lies uniformly in [max(y_max - r, y_min + r - step), min(y_min + r,
+    y_max - r + step)] (the beam phase is uniform), over which the depth sqrt(r^2 - (y - c)^2) of each
+    return integrates in closed form. ``step`` None (unknown beam spacing) or an empty interval (returns
+    wider than the circle: a bearing error) gives the per-return average pi/4 r.
+    """
+    r = float(radius)
+    y = np.asarray(lateral, dtype=np.float64)
+    if step is None or len(y) == 0:
+        return _DEPTH_FACTOR * r
+    lo = max(float(y.max()) - r, float(y.min()) + r - step)
+    hi = min(float(y.min()) + r, float(y.max()) - r + step)
+    if hi - lo > 1e-9 * r:
+        area = _half_circle_area((hi - y) / r) - _half_circle_area((lo - y) / r)
+        return float(r * r * area.mean() / (hi - lo))
+    if hi - lo > -1e-9 * r:  # one axis position only
+        c = 0.5 * (lo + hi)
+        return float(np.mean(np.sqrt(np.clip(r * r - (y - c) ** 2, 0.0, None))))
+    return _DEPTH_FACTOR * r
+
+
+def _angle_step(scan: LidarScan) -> Optional[float]:
+    """Angle between neighbouring beams of a planar scan (from its beam angles, or the points'
+    bearings): the smallest gap between kept beams. A scan in which no two kept beams are neighbours
+    gives a multiple of it (then every cluster is one return, mostly far away, where a larger step
+    changes little); one with a single return gives None."""
+    ang = scan.angles if scan.angles is not None else np.arctan2(scan.points[:, 1], scan.points[:, 0])
+    if len(ang) < 2:
+        return None
+    a = np.sort(np.mod(np.asarray(ang, dtype=np.float64), 2 * np.pi))
+    d = np.diff(np.append(a, a[0] + 2 * np.pi))  # the gap across +-pi too
+    d = d[d > 1e-6]
+    if not len(d):
+        return None
+    d0 = float(d.min())
+    return float(np.median(d[d < 1.5 * d0]))  # jittered angles: the typical gap near the smallest
+
+
+def _planar_depth(p: np.ndarray, m: np.ndarray, rm: float, step: Optional[float], radius: float) -> float:
+    """:func:`expected_depth` of one planar cluster: lateral offsets from the bearings of its returns
+    about the cluster's mean direction (bearings carry no range noise), beam spacing ``rm * step``."""
+    u = m / rm
+    delta = np.arctan2(u[0] * p[:, 1] - u[1] * p[:, 0], p @ u)
+    return expected_depth(rm * delta, None if step is None else rm * step, radius)
 
 
 @dataclass
@@ -158,14 +228,15 @@ def detect_planar(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, sca
     inten = None if scan.intensity is None else np.asarray(scan.intensity, dtype=np.float64)[ok]
     labels = euclidean_clusters(xy, cfg.cluster_tolerance_m)
     out = []
-    depth = _DEPTH_FACTOR * float(cone.radius_at(scan_height))
+    radius = float(cone.radius_at(scan_height))
+    step = _angle_step(scan) if len(xy) > 1 else None
     for idx, width in _gates(xy, labels, cfg, rej, scan.origin):
         m = xy[idx].mean(axis=0)
         rm = float(np.hypot(*m))
         if rm > gate:
             rej.add("beyond_max_range", scan.origin)
             continue
-        c = m + depth * m / rm
+        c = m + _planar_depth(xy[idx], m, rm, step, radius) * m / rm
         out.append(Detection(float(times[idx].mean()), np.array([c[0], c[1], 0.0]), centroid_covariance(c, len(idx), cfg),
                              len(idx), width, None if inten is None else inten[idx],
                              np.full(len(idx), scan_height), origin=scan.origin))
