@@ -38,6 +38,10 @@ from graphloc.online.replay import replay_messages  # noqa: E402
 from graphloc.types import GnssFix, ImuSample  # noqa: E402
 
 
+def _rot2(a: float) -> np.ndarray:
+    return np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+
+
 def loop_transform(msgs) -> tuple[float, np.ndarray, Datum]:
     """(yaw, xy shift, datum) that carries the drive's start pose onto its end pose, from the batch solution.
 
@@ -52,27 +56,27 @@ def loop_transform(msgs) -> tuple[float, np.ndarray, Datum]:
     res = OfflinePipeline(load_config(REPO / "data" / "configs" / "husky.yaml"), ["odom", "imu", "gnss"]).run(msgs)
     tr = res.trajectory
     T0, T1 = tr.poses[0], tr.poses[-1]
-    yaw = lambda T: math.atan2(T[1, 0], T[0, 0])  # noqa: E731
-    dpsi = yaw(T1) - yaw(T0)
-    c, s = math.cos(dpsi), math.sin(dpsi)
-    R = np.array([[c, -s], [s, c]])
-    shift = T1[:2, 3] - R @ T0[:2, 3]  # p -> R p + shift maps the start onto the end
+    dpsi = math.atan2(T1[1, 0], T1[0, 0]) - math.atan2(T0[1, 0], T0[0, 0])
+    shift = T1[:2, 3] - _rot2(dpsi) @ T0[:2, 3]  # p -> R p + shift maps the start onto the end
     return dpsi, shift, tr.datum
 
 
 def looped(msgs, loops: int, stop: threading.Event, seam: tuple[float, np.ndarray, Datum]):
-    """The drive ``loops`` times, each loop time-shifted and moved to continue from the last one's end."""
+    """The drive ``loops`` times, each loop time-shifted and moved to continue from the last one's end.
+
+    What carries an absolute position or heading moves: the fixes (and their covariance and course)
+    and the AHRS orientation. Body-frame rates, accelerations and wheel twists need nothing; the
+    wheel odometry's own pose is left in its odometry frame (the Husky config fuses the twist).
+    """
     from scipy.spatial.transform import Rotation
 
     dpsi, shift, datum = seam
     span = msgs[-1].t - msgs[0].t + float(np.median(np.diff([m.t for m in msgs if m.kind == "imu"])))
     enu = {id(m): datum.to_enu(m.lat, m.lon, m.alt) for m in msgs if isinstance(m, GnssFix)}
+    R3 = np.eye(3)
+    sk = np.zeros(2)  # loop k is p -> R^k p + sk, sk = R s(k-1) + shift
     for k in range(loops):
-        c, s = math.cos(k * dpsi), math.sin(k * dpsi)
-        Rk = np.array([[c, -s], [s, c]])
-        # the k-fold seam: p -> Rk p + (I + R + ... + R^(k-1)) shift
-        sk = sum((np.array([[math.cos(j * dpsi), -math.sin(j * dpsi)], [math.sin(j * dpsi), math.cos(j * dpsi)]]) @ shift
-                  for j in range(k)), np.zeros(2))
+        R3[:2, :2] = _rot2(k * dpsi)
         qz = Rotation.from_euler("z", k * dpsi)
         for m in msgs:
             if stop.is_set():
@@ -80,18 +84,15 @@ def looped(msgs, loops: int, stop: threading.Event, seam: tuple[float, np.ndarra
             extra = {}
             if isinstance(m, GnssFix) and k:
                 e = enu[id(m)]
-                xy = Rk @ e[:2] + sk
+                xy = R3[:2, :2] @ e[:2] + sk
                 lat, lon, _ = datum.to_geodetic(xy[0], xy[1], e[2])
-                cov = m.covariance_enu
-                if cov is not None:
-                    R3 = np.eye(3)
-                    R3[:2, :2] = Rk
-                    cov = R3 @ cov @ R3.T
+                cov = None if m.covariance_enu is None else R3 @ m.covariance_enu @ R3.T
                 extra = {"lat": float(lat), "lon": float(lon), "covariance_enu": cov,
                          "course_rad": None if m.course_rad is None else float((m.course_rad - k * dpsi) % (2 * math.pi))}
             elif isinstance(m, ImuSample) and k and m.orientation_xyzw is not None:
                 extra = {"orientation_xyzw": (qz * Rotation.from_quat(m.orientation_xyzw)).as_quat()}
             yield dataclasses.replace(m, t=m.t + k * span, origin=f"loop{k}:{m.origin}", **extra)
+        sk = _rot2(dpsi) @ sk + shift
 
 
 def scrape(d: Daemon, prev_hist: dict) -> dict:
