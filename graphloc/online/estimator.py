@@ -117,12 +117,13 @@ class OnlineEstimator:
         sensors = list(sensors) if sensors is not None else list(CORE_SENSORS)  # GraphBuilder's default
         if mode == "localization" and saved_map.points is not None and "lidar" in sensors and "map" not in sensors:
             sensors.append("map")  # localizing in a saved map means registering each sweep against it
-        if self.online.lidar_max_points_per_voxel is not None or self.online.lidar_max_iterations is not None:
+        # the daemon's KISS-ICP settings (None: the sensors section's own)
+        lidar = {k: v for k, v in (("max_points_per_voxel", self.online.lidar_max_points_per_voxel),
+                                   ("max_iterations", self.online.lidar_max_iterations)) if v is not None}
+        if lidar:
             cfg = (cfg or GraphlocConfig()).model_copy(deep=True)
-            if self.online.lidar_max_points_per_voxel is not None:
-                cfg.sensors.lidar.max_points_per_voxel = self.online.lidar_max_points_per_voxel
-            if self.online.lidar_max_iterations is not None:
-                cfg.sensors.lidar.max_iterations = self.online.lidar_max_iterations
+            for k, v in lidar.items():
+                setattr(cfg.sensors.lidar, k, v)
         self.builder = GraphBuilder(cfg, sensors, datum)
         if prior is not None:
             self.builder.ctx.extras["prior"] = prior
