@@ -29,8 +29,9 @@ LATENCY_BUCKETS: tuple[float, ...] = tuple(float(f"{1e-4 * 1.05 ** k:.6g}") for 
 class LatencyStats:
     """Receipt-to-pose seconds per message kind, last ``window`` samples each, plus running counts."""
 
-    def __init__(self, window: int = 20000) -> None:
+    def __init__(self, window: int = 20000, histogram: bool = True) -> None:
         self.window = int(window)
+        self.histogram = histogram  # the stage summaries are rendered without one: no bucket work for them
         self.samples: dict[str, deque] = {}
         self.count: dict[str, int] = {}
         self.total: dict[str, float] = {}
@@ -40,9 +41,11 @@ class LatencyStats:
         d = self.samples.get(kind)
         if d is None:
             d = self.samples[kind] = deque(maxlen=self.window)
-            self.hist[kind] = [0] * (len(LATENCY_BUCKETS) + 1)
+            if self.histogram:
+                self.hist[kind] = [0] * (len(LATENCY_BUCKETS) + 1)
         d.append(float(seconds))
-        self.hist[kind][bisect.bisect_left(LATENCY_BUCKETS, seconds)] += 1  # le: a value on a bound is in it
+        if self.histogram:
+            self.hist[kind][bisect.bisect_left(LATENCY_BUCKETS, seconds)] += 1  # le: a value on a bound is in it
         self.count[kind] = self.count.get(kind, 0) + 1
         self.total[kind] = self.total.get(kind, 0.0) + float(seconds)
 
@@ -107,7 +110,7 @@ def render_prometheus(latency: LatencyStats, gauges: dict[str, tuple[str, list[t
         s = sum(latency.total.values()) if kind == "all" else latency.total.get(kind, 0.0)
         out.append(f"graphloc_pose_latency_seconds_sum{_labels({'kind': kind})} {s:.6g}")
         out.append(f"graphloc_pose_latency_seconds_count{_labels({'kind': kind})} {n}")
-    if kinds:
+    if kinds and latency.histogram:
         out += ["# HELP graphloc_pose_latency_histogram_seconds Message receipt to pose out, cumulative since start.",
                 "# TYPE graphloc_pose_latency_histogram_seconds histogram"]
         les = [f"{b:.6g}" for b in LATENCY_BUCKETS] + ["+Inf"]

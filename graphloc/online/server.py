@@ -99,7 +99,7 @@ class Daemon:
         self.propagator = ImuPropagator(self.cfg.sensors.imu) if "imu" in settings.sensors else None
         self.latency = LatencyStats(self.online.latency_window)
         # where a message's latency goes: waiting for the estimator, in it, and its result's way back
-        self.stages = LatencyStats(self.online.latency_window)
+        self.stages = LatencyStats(self.online.latency_window, histogram=False)
         self.answered: set[int] = set()  # seqs whose early (pre-smoother) pose went out
         self.trajectory = TrajectoryLog(self.online.trajectory_keep)
         self.accepted: dict[str, int] = {}
