@@ -140,6 +140,7 @@ def ouster(d: Path = OUSTER_DATA, sdk: Path = OUSTER_SDK, repeats: int = 5) -> N
         print(f"Ouster: {len(scans)} scans but {len(poses)} poses: pair check skipped")
         poses = None
     pairs = [(i, j) for i, j in ((0, 1), (1, 2), (0, 2)) if j < len(scans)] if poses is not None else []
+    rel = {(i, j): np.linalg.inv(poses[i]) @ poses[j] for i, j in pairs}  # scan j in scan i's frame
     t_mid = np.array([s["t_mid"] for s in scans])
     tw = _twists(poses, t_mid) if poses is not None else [None] * len(scans)
     print(f"Ouster OS1-128 ({d.name}): {len(scans)} scans, frame ids {[s['frame_id'] for s in scans]}, "
@@ -172,7 +173,7 @@ def ouster(d: Path = OUSTER_DATA, sdk: Path = OUSTER_SDK, repeats: int = 5) -> N
                 print(f"      lengths {st['length_m']}, points {st['points']}, rms {st['rms_m']}; "
                       f"candidates {st['candidates']}")
         for i, j in pairs:
-            T = np.linalg.inv(poses[i]) @ poses[j]
+            T = rel[i, j]
             for kind in ("raw", "deskewed"):
                 o = compare_pair(scans[i]["points" if kind == "raw" else "deskewed"],
                                  scans[j]["points" if kind == "raw" else "deskewed"], T, cfg)
@@ -181,7 +182,7 @@ def ouster(d: Path = OUSTER_DATA, sdk: Path = OUSTER_SDK, repeats: int = 5) -> N
                       f"max {o['max_distance_m']:.3f} m")
     # the poses' frame: scan j moved by inv(P_i) P_j onto scan i, nearest-neighbour distance of every 4th point
     for i, j in pairs:
-        T = np.linalg.inv(poses[i]) @ poses[j]
+        T = rel[i, j]
         tree = cKDTree(scans[i]["deskewed"])
         q = scans[j]["deskewed"][::4]
         dp = tree.query(q @ T[:3, :3].T + T[:3, 3])[0]
