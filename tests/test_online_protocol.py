@@ -90,6 +90,28 @@ def test_journal_resumes_and_cuts_a_torn_tail(tmp_path):
     assert [r[0] for r in Journal(tmp_path).replay()][-1] == 7
 
 
+def test_journal_hands_its_fsync_out_once_per_batch(tmp_path):
+    """The server fsyncs off its event loop: take_sync gives the descriptor only when records are new
+    (fsync "batch"), and everything appended before it is already in the OS (a kill -9 loses nothing)."""
+    import os
+
+    j = Journal(tmp_path, fsync="batch")
+    assert j.take_sync() is None  # nothing written yet
+    j.append(1, ACCEPTED, _frame(seq=1))
+    fd = j.take_sync()
+    assert isinstance(fd, int) and fd >= 0
+    os.fsync(fd)
+    assert j.take_sync() is None  # nothing new since
+    j.append(2, ACCEPTED, _frame(seq=2))
+    assert [r[0] for r in Journal(tmp_path).replay()] == [1, 2]  # another reader sees both before any sync
+    assert j.take_sync() == fd
+    j.close()
+    assert j.take_sync() is None
+    none = Journal(tmp_path / "n", fsync="none")
+    none.append(1, ACCEPTED, _frame(seq=1))
+    assert none.take_sync() is None
+
+
 def test_prometheus_text_has_quantiles_and_counters():
     lat = LatencyStats(window=100)
     for v in range(1, 101):
@@ -132,3 +154,24 @@ def test_latency_histogram_gives_the_quantile_of_an_interval():
     assert np.isnan(histogram_quantile(0.99, LATENCY_BUCKETS, np.zeros(len(LATENCY_BUCKETS) + 1)))
     # a value past the last bound lands in +Inf and answers the highest finite bound, as Prometheus does
     assert histogram_quantile(0.99, LATENCY_BUCKETS, [0] * len(LATENCY_BUCKETS) + [5]) == LATENCY_BUCKETS[-1]
+
+
+def test_gc_pauses_are_counted_by_generation():
+    import gc
+
+    from graphloc.online.gcstats import GcPauses
+
+    g = GcPauses()
+    try:
+        junk = [[i] for i in range(20000)]  # something for a full collection to walk
+        before = g.snapshot()["count"][2]
+        gc.collect(2)
+        snap = g.snapshot()
+        assert snap["count"][2] == before + 1
+        assert snap["total_s"][2] > 0 and snap["longest_s"][2] <= snap["total_s"][2]
+        del junk
+    finally:
+        g.close()
+    n = g.snapshot()["count"][2]
+    gc.collect(2)
+    assert g.snapshot()["count"][2] == n  # closed: no longer listening

@@ -18,7 +18,7 @@ import os
 import struct
 import zlib
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Optional
 
 __all__ = ["Journal", "ACCEPTED", "REJECTED"]
 
@@ -98,6 +98,21 @@ class Journal:
             if self._dirty and self.fsync == "batch":
                 os.fsync(self._f.fileno())
             self._dirty = False
+
+    def take_sync(self) -> Optional[int]:
+        """Flush to the OS and hand back the descriptor to fsync, or None when nothing new needs it.
+
+        The server fsyncs in a worker thread: fsync takes 0.7 ms here typically and far longer when
+        the disk is busy (other writers, the filesystem's own commits), and on the event loop every
+        message arriving meanwhile would wait for it. Appends may go on while it runs: what they add
+        is marked dirty again and synced next time."""
+        if self._f.closed:
+            return None
+        self._f.flush()
+        if not (self._dirty and self.fsync == "batch"):
+            return None
+        self._dirty = False
+        return self._f.fileno()
 
     def size_bytes(self) -> int:
         return self.path.stat().st_size if self.path.exists() else 0

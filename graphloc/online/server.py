@@ -22,6 +22,7 @@ import ipaddress
 import json
 import multiprocessing as mp
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -35,6 +36,7 @@ from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
 from ..io.errors import Rejections
 from ..io.source import TimeOrderGuard
 from .config import load_daemon_config
+from .gcstats import GcPauses
 from .journal import ACCEPTED, REJECTED, Journal
 from .metrics import LatencyStats, render_prometheus
 from .propagator import ImuPropagator
@@ -100,6 +102,8 @@ class Daemon:
         self.latency = LatencyStats(self.online.latency_window)
         # where a message's latency goes: waiting for the estimator, in it, and its result's way back
         self.stages = LatencyStats(self.online.latency_window, histogram=False)
+        self.gc = GcPauses()
+        self.worker_gc: dict[str, list] = {}
         self.answered: set[int] = set()  # seqs whose early (pre-smoother) pose went out
         self.trajectory = TrajectoryLog(self.online.trajectory_keep)
         self.accepted: dict[str, int] = {}
@@ -199,11 +203,23 @@ class Daemon:
             if self._proc.is_alive():
                 self._proc.terminate()
         self.journal.close()
+        self.gc.close()
 
     async def _fsync_loop(self) -> None:
+        """Batch durability every 0.2 s, the fsync itself in a thread (it releases the GIL) so a slow disk
+        holds up no socket; its duration is the stage ``journal:fsync`` in ``/metrics``."""
+        loop = asyncio.get_running_loop()
         while True:
             await asyncio.sleep(0.2)
-            self.journal.flush()
+            fd = self.journal.take_sync()
+            if fd is None:
+                continue
+            t0 = time.perf_counter()
+            try:
+                await loop.run_in_executor(None, os.fsync, fd)
+            except OSError:  # closed under it at shutdown: close() flushes and syncs itself
+                continue
+            self.stages.add("journal:fsync", time.perf_counter() - t0)
 
     async def _watch_worker(self) -> None:
         """A dead estimator process (a crash in compiled code) is restarted from the journal."""
@@ -280,7 +296,7 @@ class Daemon:
                 self.state = "ok"
             self.ready.set()
         elif op == "stats":
-            self.worker_status, self.worker_rejected = item[1], item[2]
+            self.worker_status, self.worker_rejected, self.worker_gc = item[1], item[2], item[3]
         elif op == "error":
             self.worker_errors = (self.worker_errors + [item[1]])[-20:]
 
@@ -396,8 +412,18 @@ class Daemon:
                                                  [({"kind": k}, float(n)) for k, n in sorted(self.accepted.items())]),
             "graphloc_rejections_total": ("Rejected messages and measurements, by source and reason.", rej_rows),
             "graphloc_journal_records_total": ("Records in the write-ahead journal.", [({}, float(self.journal.records))]),
+            **self._gc_counters(),
         }
         return render_prometheus(self.latency, gauges, counters, self.stages)
+
+    def _gc_counters(self) -> dict[str, tuple[str, list[tuple[dict, float]]]]:
+        procs = {"server": self.gc.snapshot(), "estimator": self.worker_gc}
+        rows = {"count": [], "total_s": []}
+        for proc, snap in procs.items():
+            for key in rows:
+                rows[key] += [({"process": proc, "generation": str(g)}, float(v)) for g, v in enumerate(snap.get(key, ()))]
+        return {"graphloc_gc_collections_total": ("Python garbage collections, by process and generation.", rows["count"]),
+                "graphloc_gc_pause_seconds_total": ("Time the interpreter stood still in them.", rows["total_s"])}
 
     def map_json(self, step: int = 1) -> dict[str, Any]:
         a = self.trajectory.array()[:: max(1, step)]
@@ -599,6 +625,7 @@ def run_server(settings: DaemonSettings, log_level: str = "warning") -> None:
     import uvicorn
 
     app = create_app(settings)
+    sys.setswitchinterval(app.state.daemon.online.gil_switch_interval_s)
     hard = 2 * app.state.daemon.online.max_message_bytes
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=log_level, ws_max_size=hard,
                 ws="websockets-sansio", lifespan="on")
