@@ -9,7 +9,7 @@ queue, FIFO so the estimator sees messages in journal order):
     ("stop",)
 
 Output items: ("ready", status), ("early", seq, pose dict, replay) (a keyframe's odometry pose before its
-smoother update), ("done", seq, [pose dicts], replay, (t_start, t_end)), ("stats", status, rejected),
+smoother update), ("done", seq, [pose dicts], replay, (t_start, t_end)), ("stats", status, rejected, gc pauses),
 ("error", text). Nothing a message does can end the loop: an exception is counted and reported.
 """
 
@@ -47,6 +47,7 @@ def build_estimator(spec: dict[str, Any], predict: bool = False, record_trajecto
 def worker_main(in_q, out_q, spec: dict[str, Any]) -> None:
     import numpy as np
 
+    from .gcstats import GcPauses
     from .protocol import FrameError, decode
 
     try:
@@ -55,6 +56,7 @@ def worker_main(in_q, out_q, spec: dict[str, Any]) -> None:
         out_q.put(("error", f"estimator could not start: {type(exc).__name__}: {exc}"))
         return
     errors: dict[str, int] = {}
+    gc_pauses = GcPauses()
     out_q.put(("ready", est.status()))
     last_stats = 0.0
     max_points = est.online.max_points
@@ -105,9 +107,9 @@ def worker_main(in_q, out_q, spec: dict[str, Any]) -> None:
             rej = est.rejected()
             if errors:
                 rej["worker"] = dict(errors)
-            out_q.put(("stats", est.status(), rej))
+            out_q.put(("stats", est.status(), rej, gc_pauses.snapshot()))
             last_stats = now
     rej = est.rejected()
     if errors:
         rej["worker"] = dict(errors)
-    out_q.put(("stats", est.status(), rej))
+    out_q.put(("stats", est.status(), rej, gc_pauses.snapshot()))
