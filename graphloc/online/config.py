@@ -50,10 +50,6 @@ class OnlineConfig(BaseModel):
     fsync: Literal["none", "batch", "every"] = Field(
         "batch", description="journal durability: every record reaches the OS before its ack (survives kill -9); "
         "fsync to disk before each ack (every), every 0.2 s in the background (batch), or never (none)")
-    gil_switch_interval_s: float = Field(
-        5e-4, gt=0.0, le=0.1, description="the server's sys.setswitchinterval (Python's default: 5 ms): the thread "
-        "that hands a pose from the estimator to the event loop, and the one that feeds messages to the estimator, "
-        "wait up to this long for the GIL while the event loop runs")
     latency_window: int = Field(20000, ge=100, description="latency samples kept for the quantiles")
     trajectory_keep: int = Field(200_000, ge=100, description="published keyframe poses kept for /map and the page")
 

@@ -22,7 +22,6 @@ import ipaddress
 import json
 import multiprocessing as mp
 import os
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -625,7 +624,6 @@ def run_server(settings: DaemonSettings, log_level: str = "warning") -> None:
     import uvicorn
 
     app = create_app(settings)
-    sys.setswitchinterval(app.state.daemon.online.gil_switch_interval_s)
     hard = 2 * app.state.daemon.online.max_message_bytes
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=log_level, ws_max_size=hard,
                 ws="websockets-sansio", lifespan="on")
