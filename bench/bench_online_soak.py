@@ -33,6 +33,7 @@ from test_online_server import Daemon  # noqa: E402
 
 from graphloc.geo import Datum  # noqa: E402
 from graphloc.io.source import open_source  # noqa: E402
+from graphloc.online.gcstats import GcPauses  # noqa: E402
 from graphloc.online.metrics import LATENCY_BUCKETS, histogram_quantile, parse_histogram  # noqa: E402
 from graphloc.online.replay import replay_messages  # noqa: E402
 from graphloc.types import GnssFix, ImuSample  # noqa: E402
@@ -61,7 +62,7 @@ def loop_transform(msgs) -> tuple[float, np.ndarray, Datum]:
     return dpsi, shift, tr.datum
 
 
-def looped(msgs, loops: int, stop: threading.Event, seam: tuple[float, np.ndarray, Datum]):
+def looped(msgs, loops: int, stop: threading.Event, seam: tuple[float, np.ndarray, Datum], loop_s: float | None = None):
     """The drive ``loops`` times, each loop time-shifted and moved to continue from the last one's end.
 
     What carries an absolute position or heading moves: the fixes (and their covariance and course)
@@ -72,6 +73,7 @@ def looped(msgs, loops: int, stop: threading.Event, seam: tuple[float, np.ndarra
 
     dpsi, shift, datum = seam
     span = msgs[-1].t - msgs[0].t + float(np.median(np.diff([m.t for m in msgs if m.kind == "imu"])))
+    span = loop_s or span
     enu = {id(m): datum.to_enu(m.lat, m.lon, m.alt) for m in msgs if isinstance(m, GnssFix)}
     R3 = np.eye(3)
     sk = np.zeros(2)  # loop k is p -> R^k p + sk, sk = R s(k-1) + shift
@@ -106,15 +108,25 @@ def scrape(d: Daemon, prev_hist: dict) -> dict:
         if delta.sum() > 0:
             row["iv99_" + kind + "_ms"] = histogram_quantile(0.99, LATENCY_BUCKETS, delta) * 1e3
             row["n_" + kind] = int(delta.sum())
-    prev_hist.clear()
-    prev_hist.update(hist)
+    new_gc: dict = {}
     for line in txt.splitlines():
         if line.startswith("graphloc_resident_memory_bytes{"):
             row["rss_" + line.split('process="')[1].split('"')[0] + "_mb"] = float(line.split()[-1]) / 2**20
         elif line.startswith("graphloc_pose_latency_seconds{") and 'quantile="0.99"' in line:
             row["p99_" + line.split('kind="')[1].split('"')[0] + "_ms"] = float(line.split()[-1]) * 1e3
+        elif line.startswith(("graphloc_gc_pause_seconds_total{", "graphloc_gc_collections_total{")):
+            lab = line.split("{")[1].split("}")[0]
+            proc, gen = lab.split('process="')[1].split('"')[0], lab.split('generation="')[1].split('"')[0]
+            unit, scale = ("ms", 1e3) if "pause" in line else ("n", 1.0)
+            key = f"gc{gen}_{proc}_{unit}"
+            v = float(line.split()[-1]) * scale
+            row[key] = v - prev_hist.get(key, 0.0)
+            new_gc[key] = v
         elif line.startswith("graphloc_journal_records_total"):
             row["acked"] = int(float(line.split()[-1]))
+    prev_hist.clear()
+    prev_hist.update(hist)
+    prev_hist.update(new_gc)
     return row
 
 
@@ -124,11 +136,17 @@ def main() -> None:
     ap.add_argument("--interval", type=float, default=60.0)
     ap.add_argument("--rate", type=float, default=0.0, help="x real time; 0 = as fast as acknowledged")
     ap.add_argument("--max-loops", type=int, default=200)
+    ap.add_argument("--loop-s", type=float, default=None,
+                    help="loop only the first this many seconds of the bag; interval x rate makes every interval "
+                         "hold the same drive once (the whole bag is 395 s, and its parts cost the estimator "
+                         "differently: with 300 s windows over 395 s loops the interval p99 follows the phase)")
     ap.add_argument("--out", type=Path, default=REPO / "out" / "bench_online" / "soak")
     a = ap.parse_args()
     if a.out.exists():
         shutil.rmtree(a.out)
     msgs = open_source(REPO / "data" / "bags" / "husky_test1.bag").read_all()
+    if a.loop_s:
+        msgs = [m for m in msgs if m.t < msgs[0].t + a.loop_s]
     seam = loop_transform(msgs)
     print(json.dumps({"seam": {"yaw_deg": round(math.degrees(seam[0]), 2), "shift_m": np.round(seam[1], 2).tolist()}}), flush=True)
     d = Daemon(a.out / "state", "--config", str(REPO / "data" / "configs" / "husky.yaml"), "--sensors", "odom,imu,gnss").start()
@@ -136,18 +154,26 @@ def main() -> None:
     res = {}
 
     def run():
-        res["r"] = asyncio.run(replay_messages(looped(msgs, a.max_loops, stop, seam), d.url, rate=a.rate, window=512,
+        res["r"] = asyncio.run(replay_messages(looped(msgs, a.max_loops, stop, seam, a.loop_s), d.url, rate=a.rate, window=512,
                                                drain_timeout_s=120))
 
     th = threading.Thread(target=run, daemon=True)
     rows = []
     prev_hist: dict = {}
+    client_gc = GcPauses()  # the replay client runs in this process: its pauses delay sends, then burst them
+    prev_client = client_gc.snapshot()
     t0 = time.monotonic()
     th.start()
     try:
         while time.monotonic() - t0 < a.duration and th.is_alive():
             time.sleep(min(a.interval, max(0.1, a.duration - (time.monotonic() - t0))))
             row = {"wall_s": round(time.monotonic() - t0, 1), **scrape(d, prev_hist)}
+            snap = client_gc.snapshot()
+            for g in range(3):
+                row[f"gc{g}_client_n"] = snap["count"][g] - prev_client["count"][g]
+                row[f"gc{g}_client_ms"] = (snap["total_s"][g] - prev_client["total_s"][g]) * 1e3
+            row["gc2_client_longest_ms"] = snap["longest_s"][2] * 1e3
+            prev_client = snap
             rows.append(row)
             print(json.dumps({k: (round(v, 2) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
         stop.set()
