@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 from ..config import ImuConfig
 from ..graph import noise
 from ..graph.pose_graph import B, PoseGraph, V, X
+from ..rotations import exp_so3, matrix_from_xyzw
 from ..types import ImuSample, Stamped
 from .base import Frontend, FrontendContext
 
@@ -69,7 +70,7 @@ class ImuFrontend(Frontend):
             if not np.isfinite(n) or n < 0.5:
                 self.rejections.add("bad_orientation", msg.origin)
             else:
-                R_wb = Rotation.from_quat(q / n).as_matrix() @ self.R_bi.T  # world_R_imu * imu_R_body
+                R_wb = matrix_from_xyzw(q) @ self.R_bi.T  # world_R_imu * imu_R_body
                 sig = self._orientation_sigma(msg)
         self.times.append(msg.t)
         self.acc.append(acc)
@@ -103,7 +104,7 @@ class ImuFrontend(Frontend):
         R = self.orient[best]
         dt = t - self.times[best]
         w_body = self.R_bi @ self.gyro[best]
-        R = R @ Rotation.from_rotvec(w_body * dt).as_matrix()
+        R = R @ exp_so3(w_body * dt)
         return R, self.orient_sigma[best]
 
     def forward_accel(self, t0: float, t1: float) -> Optional[float]:

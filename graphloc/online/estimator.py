@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Callable, Optional, Sequence
 
 import gtsam
@@ -39,6 +40,12 @@ from .config import OnlineConfig
 from .propagator import ImuPropagator
 from .retention import prune_history
 from .state import PoseOut, TrajectoryLog
+
+
+@lru_cache(maxsize=16)
+def _chi2_gate(probability: float, dof: int) -> float:
+    """The gate's threshold, computed once: scipy's ppf costs 80-500 us, and the gate runs every keyframe."""
+    return float(chi2.ppf(probability, dof))
 
 __all__ = ["OnlineEstimator", "SavedMap", "load_saved_map"]
 
@@ -364,7 +371,7 @@ class OnlineEstimator:
             return
         start = self.smoother.next_factor
         dof = 3 if gnss.cfg.vertical == "full" else 2
-        thr = float(chi2.ppf(self.online.gate_probability, dof))
+        thr = _chi2_gate(self.online.gate_probability, dof)
         for fx in reversed(gnss.fixes):
             if fx.factor is None:
                 continue  # not attached (pending, too far from a keyframe) or already gated

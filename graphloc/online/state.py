@@ -12,6 +12,7 @@ from typing import Any, Optional
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..rotations import matrix_from_xyzw, quat_xyzw
 from ..types import Trajectory
 
 __all__ = ["PoseOut", "PoseStore", "TrajectoryLog"]
@@ -32,7 +33,7 @@ class PoseOut:
     seq: Optional[int] = None  # the message this answers (set by the server)
 
     def to_json(self) -> dict[str, Any]:
-        q = Rotation.from_matrix(self.pose[:3, :3]).as_quat()
+        q = quat_xyzw(self.pose[:3, :3])
         return {
             "type": "pose", "t": float(self.t), "seq": self.seq, "source": self.source, "frame": self.frame,
             "keyframe": int(self.keyframe), "xyz": [float(v) for v in self.pose[:3, 3]],
@@ -43,7 +44,7 @@ class PoseOut:
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> "PoseOut":
         T = np.eye(4)
-        T[:3, :3] = Rotation.from_quat(d["q_xyzw"]).as_matrix()
+        T[:3, :3] = matrix_from_xyzw(d["q_xyzw"])
         T[:3, 3] = d["xyz"]
         cov = None if d.get("cov") is None else np.asarray(d["cov"], float).reshape(6, 6)
         return cls(float(d["t"]), T, cov, np.asarray(d.get("velocity", [0, 0, 0]), float), source=d.get("source", ""),
@@ -66,7 +67,7 @@ class TrajectoryLog:
         self.frames: list[str] = []
 
     def add(self, p: PoseOut) -> None:
-        q = Rotation.from_matrix(p.pose[:3, :3]).as_quat()
+        q = quat_xyzw(p.pose[:3, :3])
         self._buf.append(np.concatenate([[p.t], p.pose[:3, 3], q]))
         if len(self._buf) >= 256:
             self._flush()
