@@ -28,7 +28,21 @@ RUNS = {
     "odometry_only": (["lidar", "imu", "odom"], "se3"),
     "gnss_only": (["gnss", "imu"], "none"),
     "fused": (["lidar", "imu", "odom", "gnss"], "none"),
+    # the floor of any fusion with this receiver: odometry without error (the ground truth's own motion at
+    # 10 Hz, fused as wheel-odometry poses with 0.1 mm / 0.01 mrad steps) and the same fixes through the same
+    # GNSS frontend; what it leaves is the part of the fixes' error that relative motion cannot tell apart
+    "oracle_odometry": (["odom", "gnss"], "none"),
 }
+
+
+def oracle_messages(msgs: list, gt) -> list:
+    """The log's GNSS fixes plus wheel-odometry poses taken from the ground truth at 10 Hz."""
+    from graphloc.types import GnssFix, WheelOdometry
+
+    t = np.arange(gt.timestamps[0], gt.timestamps[-1], 0.1)
+    poses = gt.interpolate(t).poses
+    odo = [WheelOdometry(float(ti), origin=f"ground_truth#{k}", pose=P) for k, (ti, P) in enumerate(zip(t, poses))]
+    return sorted([m for m in msgs if isinstance(m, GnssFix)] + odo, key=lambda m: m.t)
 
 
 def simulate(out: Path, length: float, outage: float) -> Path:
@@ -49,6 +63,15 @@ def evaluate_run(sim: Path, name: str) -> dict:
     if name == "gnss_only":
         cfg.keyframes.trigger = "gnss"
         cfg.sensors.imu.preintegration = True
+    if name == "oracle_odometry":
+        msgs = oracle_messages(msgs, read_trajectory(sim / "ground_truth.tum"))
+        cfg.keyframes.trigger = "odom"
+        o = cfg.sensors.odom
+        o.use = "pose"
+        o.sigma_translation_per_m = o.sigma_lateral_per_m = 1e-5
+        o.sigma_translation_min = 1e-4
+        o.sigma_rotation_per_rad = 1e-5
+        o.sigma_rotation_min = o.sigma_roll_pitch = 1e-5
     t0 = time.perf_counter()
     res = OfflinePipeline(cfg, sensors, datum=Datum.from_dict(man["datum"])).run(msgs)
     dt = time.perf_counter() - t0
