@@ -165,3 +165,38 @@ def test_factor_covariance_at_the_predicted_range():
     given = _Obs(0.0, np.array([5.0, 0.0, 0.0]), np.eye(3) * 0.01, None, None, "msg")  # covariance given: kept
     assert fe._predicted(given, gtsam.Pose3(), np.array([5.0, 0.0, 0.0])) is None
     assert np.allclose(fe._factor_cov(given, None), np.eye(3) * 0.01)
+
+
+def test_factor_bearing_sigma_from_the_predicted_point():
+    """Two sightings of one landmark at 8 m, measured 2 % long and 2 % short, get the same bearing/range
+    noise: the detection covariance is carried into bearing/range space by the Jacobian at the predicted
+    point. At the measured point the long one's bearing weighed 8 % more than the short one's (the
+    bearing sigma is the tangential sigma over the measured range): weights correlated with the range
+    noise, which expanded the simulated FSDS map by 2.2e-4 with exact, noise-only detections."""
+    from graphloc.frontend.base import FrontendContext
+    from graphloc.frontend.landmarks import LandmarkFrontend, _Obs
+    from graphloc.frontend.landmarks_config import LandmarkConfig
+
+    cfg = LandmarkConfig()
+    fe = LandmarkFrontend(cfg, FrontendContext(datum=None))
+    M = cfg.mount.matrix()
+    R, t = M[:3, :3], M[:3, 3]
+    lm = R @ np.array([8.0, 1.0, 0.0]) + t
+    models = {}
+    for f in (1.02, 0.98):
+        o = _Obs(0.0, R @ (f * np.array([8.0, 1.0, 0.0])) + t, np.eye(3), None, None, "synthetic", 1, R.copy(), t.copy())
+        s = fe._predicted(o, gtsam_pose(), lm)
+        cov = fe._factor_cov(o, s)
+        at = fe._factor(0, 0, o.p, cov, fe._predicted_body(o, s)).noiseModel().noise().R()
+        legacy = fe._factor(0, 0, o.p, cov).noiseModel().noise().R()
+        models[f] = (at, legacy)
+    assert np.allclose(models[1.02][0], models[0.98][0], rtol=1e-3, atol=1e-3)  # (the measured directions differ a little)
+    # at the measured point: the whitening of the bearing rows differs by the ratio of the measured ranges
+    ratio = np.abs(np.diag(models[1.02][1]))[:2] / np.abs(np.diag(models[0.98][1]))[:2]
+    assert np.all(ratio > 1.02)
+
+
+def gtsam_pose():
+    import gtsam
+
+    return gtsam.Pose3()
