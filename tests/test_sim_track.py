@@ -140,3 +140,36 @@ def test_cli_track(tmp_path):
     bad.write_text("laps: -3\n")
     r = CliRunner().invoke(app, ["track", "--layout", str(LAYOUT), "-o", str(tmp_path / "u"), "--config", str(bad)])
     assert r.exit_code == 2 and "bad.yaml" in r.output
+
+
+@pytest.mark.parametrize("sides,round_to_mm", [(None, 0.1), (16, None)])
+def test_cone_mesh_is_round(sides, round_to_mm):
+    """Horizontal beams at the 2D scanner's height (0.18 m) across a small cone hit it where a round
+    cone's surface is: mean depth error under 0.1 mm with the simulator's facets; the old 16 facets put
+    the surface 0.5-1 mm inside (what made every detected cone 0.9 mm too far and the map 3e-4 too big)."""
+    from graphloc.sim.cones import ConeLayout, cone_meshes
+    from graphloc.sim.world import World
+
+    lay = ConeLayout(np.array(["blue"]), np.array([[0.0, 0.0]]), None, "synthetic")
+    kw = {} if sides is None else {"sides": sides}
+    world = World(cone_meshes(lay, lambda xy: np.zeros(len(xy)), **kw)[1])  # the body (the plate is below 0.18 m)
+    m = CONE_MODELS["blue"]
+    h = 0.18
+    plate = 0.02
+    r = 0.42 * m.base + (0.08 * m.base - 0.42 * m.base) * (h - plate) / (m.height - plate)
+    rng = np.random.default_rng(0)
+    err = []
+    for az in rng.uniform(0, 2 * np.pi, 40):  # beams from every side, offsets across the cone
+        d = np.array([np.cos(az), np.sin(az), 0.0])
+        lat = np.array([-np.sin(az), np.cos(az), 0.0])
+        y = np.linspace(-0.95 * r, 0.95 * r, 25)
+        org = -5.0 * d + y[:, None] * lat + np.array([0.0, 0.0, h])
+        hit = world.cast(org, np.tile(d, (len(y), 1)))
+        exact = 5.0 - np.sqrt(r * r - y * y)
+        err.append(hit.t - exact)
+    err = np.concatenate(err)
+    assert np.all(np.isfinite(err))
+    if round_to_mm is not None:
+        assert abs(err.mean()) < round_to_mm * 1e-3, err.mean()
+    else:
+        assert err.mean() > 0.4e-3, err.mean()  # the faces lie inside the round cone: hits come late

@@ -103,8 +103,20 @@ def read_layout(path: Path | str) -> ConeLayout:
     return ConeLayout(np.asarray(tags), np.asarray(xy, dtype=np.float64), start, str(path), rej)
 
 
-def cone_meshes(layout: ConeLayout, height_fn, first_obj: int = 1) -> list[Mesh]:
-    """One banded frustum on a square base plate per cone, standing on the ground."""
+CONE_SIDES = 64  # facets of a cone body: round to 0.06 mm at the 2D scan height (16 facets: 1.0 mm)
+
+
+def cone_meshes(layout: ConeLayout, height_fn, first_obj: int = 1, sides: int = CONE_SIDES) -> list[Mesh]:
+    """One banded frustum on a square base plate per cone, standing on the ground.
+
+    Why 64 facets: an FSG cone is round, and a polygon with its vertices on the body radius has its
+    faces inside it: beams spread evenly across a small cone at the RPLidar's height (r = 55 mm) hit
+    it 1.0 mm late with 16 facets, 0.06 mm with 64 (tests/test_sim_track.py).
+    Every detector takes the cone as round, so with 16 facets every cone came out 0.9 mm beyond its
+    true centre (noise-free re-cast of the FSDS_Training 2D sweeps, flat over 2-9 m), and that constant
+    radial offset expanded the SLAM map by 3e-4 (FSDS_Training, 2D, 3 laps: 3.4e-4 -> 0.4e-4 with the
+    0.9 mm taken out of the same detections).
+    """
     out = []
     z = height_fn(layout.xy)
     for i, (tag, (x, y), zi) in enumerate(zip(layout.tags, layout.xy, z)):
@@ -115,7 +127,7 @@ def cone_meshes(layout: ConeLayout, height_fn, first_obj: int = 1) -> list[Mesh]
         out.append(box(c, (m.base, m.base, plate), 0.0, material(m.body), oid))
         bands = [(a, b, material(s)) for a, b, s in m.stripes]
         out.append(banded_frustum(c + [0, 0, plate], 0.42 * m.base, 0.08 * m.base, m.height - plate, bands,
-                                  material(m.body), oid))
+                                  material(m.body), oid, sides=sides))
     return out
 
 
