@@ -97,6 +97,32 @@ def looped(msgs, loops: int, stop: threading.Event, seam: tuple[float, np.ndarra
         sk = _rot2(dpsi) @ sk + shift
 
 
+def pin_processes(server_pid: int) -> dict[str, list[int]]:
+    """Estimator (the server's child) on the last CPU; server and this process (the client) on the rest."""
+    import os
+
+    import psutil
+
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        return {}
+    server = psutil.Process(server_pid)
+    kids = [c for c in server.children(recursive=True) if "spawn_main" in " ".join(c.cmdline())]
+    rest = cpus[:-1]
+
+    def pin(pid: int, to: list[int]) -> None:  # every thread: affinity is per thread, and threads keep theirs
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            os.sched_setaffinity(int(tid), to)
+
+    for proc in kids:
+        pin(proc.pid, [cpus[-1]])
+    pin(server_pid, rest)
+    pin(os.getpid(), rest)
+    out = {"estimator": [cpus[-1]], "server_and_client": rest}
+    print(json.dumps({"pinned": out, "estimator_pids": [k.pid for k in kids]}), flush=True)
+    return out
+
+
 def scrape(d: Daemon, prev_hist: dict) -> dict:
     """One row: memory, sliding p99, and the p99 since the previous scrape (``prev_hist`` is updated)."""
     txt = d.get("/metrics").text
@@ -136,6 +162,9 @@ def main() -> None:
     ap.add_argument("--interval", type=float, default=60.0)
     ap.add_argument("--rate", type=float, default=0.0, help="x real time; 0 = as fast as acknowledged")
     ap.add_argument("--max-loops", type=int, default=200)
+    ap.add_argument("--pin", action="store_true",
+                    help="the estimator process alone on the last CPU, the server and this replay client on the others "
+                         "(on 2 cores the three otherwise take turns on both, and each turn is a latency sample)")
     ap.add_argument("--loop-s", type=float, default=None,
                     help="loop only the first this many seconds of the bag; interval x rate makes every interval "
                          "hold the same drive once (the whole bag is 395 s, and its parts cost the estimator "
@@ -150,6 +179,8 @@ def main() -> None:
     seam = loop_transform(msgs)
     print(json.dumps({"seam": {"yaw_deg": round(math.degrees(seam[0]), 2), "shift_m": np.round(seam[1], 2).tolist()}}), flush=True)
     d = Daemon(a.out / "state", "--config", str(REPO / "data" / "configs" / "husky.yaml"), "--sensors", "odom,imu,gnss").start()
+    if a.pin:
+        pin_processes(d.proc.pid)
     stop = threading.Event()
     res = {}
 
