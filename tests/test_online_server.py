@@ -123,6 +123,15 @@ def test_malformed_and_out_of_order_rejected_with_reasons(daemon, husky):
     for reason, n in (("truncated_frame", 1), ("seq_gap", 1), ("time_backwards", 1), ("bad_control_message", 1)):
         assert f'graphloc_rejections_total{{source="server",reason="{reason}"}} {n}' in m
     assert 'graphloc_messages_accepted_total{kind="imu"} 2' in m
+    # collector pauses of both processes (the estimator's arrive with its next counters, within a second)
+    deadline = time.monotonic() + 10
+    while 'graphloc_gc_pause_seconds_total{process="estimator",generation="2"}' not in m and time.monotonic() < deadline:
+        time.sleep(0.2)
+        m = daemon.get("/metrics").text
+    for proc in ("server", "estimator"):
+        for g in range(3):
+            assert f'graphloc_gc_collections_total{{process="{proc}",generation="{g}"}} ' in m
+            assert f'graphloc_gc_pause_seconds_total{{process="{proc}",generation="{g}"}} ' in m
 
 
 async def _negotiated_extensions(url: str, compress: bool) -> list[str]:

@@ -41,13 +41,13 @@ from .propagator import ImuPropagator
 from .retention import prune_history
 from .state import PoseOut, TrajectoryLog
 
+__all__ = ["OnlineEstimator", "SavedMap", "load_saved_map"]
+
 
 @lru_cache(maxsize=16)
 def _chi2_gate(probability: float, dof: int) -> float:
     """The gate's threshold, computed once: scipy's ppf costs 80-500 us, and the gate runs every keyframe."""
     return float(chi2.ppf(probability, dof))
-
-__all__ = ["OnlineEstimator", "SavedMap", "load_saved_map"]
 
 
 @dataclass
