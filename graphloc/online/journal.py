@@ -92,12 +92,10 @@ class Journal:
         self.records += 1
 
     def flush(self) -> None:
-        """Batch durability point (called once per received batch of frames)."""
-        if not self._f.closed:
-            self._f.flush()
-            if self._dirty and self.fsync == "batch":
-                os.fsync(self._f.fileno())
-            self._dirty = False
+        """Batch durability point, in the calling thread (replay, close); the server uses ``take_sync``."""
+        fd = self.take_sync()
+        if fd is not None:
+            os.fsync(fd)
 
     def take_sync(self) -> Optional[int]:
         """Flush to the OS and hand back the descriptor to fsync, or None when nothing new needs it.
