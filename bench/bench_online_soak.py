@@ -72,8 +72,7 @@ def looped(msgs, loops: int, stop: threading.Event, seam: tuple[float, np.ndarra
     from scipy.spatial.transform import Rotation
 
     dpsi, shift, datum = seam
-    span = msgs[-1].t - msgs[0].t + float(np.median(np.diff([m.t for m in msgs if m.kind == "imu"])))
-    span = loop_s or span
+    span = loop_s or msgs[-1].t - msgs[0].t + float(np.median(np.diff([m.t for m in msgs if m.kind == "imu"])))
     enu = {id(m): datum.to_enu(m.lat, m.lon, m.alt) for m in msgs if isinstance(m, GnssFix)}
     R3 = np.eye(3)
     sk = np.zeros(2)  # loop k is p -> R^k p + sk, sk = R s(k-1) + shift
@@ -166,9 +165,8 @@ def main() -> None:
                     help="the estimator process alone on the last CPU, the server and this replay client on the others "
                          "(on 2 cores the three otherwise take turns on both, and each turn is a latency sample)")
     ap.add_argument("--loop-s", type=float, default=None,
-                    help="loop only the first this many seconds of the bag; interval x rate makes every interval "
-                         "hold the same drive once (the whole bag is 395 s, and its parts cost the estimator "
-                         "differently: with 300 s windows over 395 s loops the interval p99 follows the phase)")
+                    help="loop only the first this many seconds of the bag (it is 395 s); interval x rate makes every "
+                         "interval hold the same drive once, so intervals differ only by what the daemon does")
     ap.add_argument("--out", type=Path, default=REPO / "out" / "bench_online" / "soak")
     a = ap.parse_args()
     if a.out.exists():

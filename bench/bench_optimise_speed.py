@@ -1,7 +1,8 @@
 """Speed of `graphloc optimise` against KISS-ICP alone on the same scans, in one run; peak memory.
 
 Run: .venv/bin/python bench/bench_optimise_speed.py SIM_DIR [sensors] [rounds]
-SIM_DIR is the output of `graphloc simulate urban` (bag/, manifest.json). Goal: ratio 0.9 or more.
+SIM_DIR is the output of `graphloc simulate urban` (bag/, manifest.json); a missing one is simulated first
+(1 km Helsinki, bench_urban_fusion's drive, as the README figure). Goal: ratio 0.9 or more.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
 from graphloc.config import load_config  # noqa: E402
 from graphloc.geo import Datum  # noqa: E402
 from graphloc.io.source import open_source  # noqa: E402
@@ -46,6 +48,10 @@ def main(sim_dir: Path, sensors: list[str], rounds: int = 2) -> dict:
     Alternating and taking each side's best keeps a burst of load from another process (or the
     first run's cold caches) from landing on one side only.
     """
+    if not (sim_dir / "manifest.json").exists():
+        from bench_urban_fusion import simulate
+
+        simulate(sim_dir, 1000.0, 0.0)
     man = json.loads((sim_dir / "manifest.json").read_text())
     msgs = open_source(sim_dir / "bag").read_all()
     cfg = load_config(REPO / "data" / "configs" / "sim_urban.yaml")

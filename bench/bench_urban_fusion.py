@@ -59,12 +59,13 @@ def evaluate_run(sim: Path, name: str) -> dict:
     sensors, align = RUNS[name]
     man = json.loads((sim / "manifest.json").read_text())
     msgs = open_source(sim / "bag").read_all()
+    gt = read_trajectory(sim / "ground_truth.tum")
     cfg = load_config(REPO / "data" / "configs" / "sim_urban.yaml")
     if name == "gnss_only":
         cfg.keyframes.trigger = "gnss"
         cfg.sensors.imu.preintegration = True
     if name == "oracle_odometry":
-        msgs = oracle_messages(msgs, read_trajectory(sim / "ground_truth.tum"))
+        msgs = oracle_messages(msgs, gt)
         cfg.keyframes.trigger = "odom"
         o = cfg.sensors.odom
         o.use = "pose"
@@ -75,7 +76,6 @@ def evaluate_run(sim: Path, name: str) -> dict:
     t0 = time.perf_counter()
     res = OfflinePipeline(cfg, sensors, datum=Datum.from_dict(man["datum"])).run(msgs)
     dt = time.perf_counter() - t0
-    gt = read_trajectory(sim / "ground_truth.tum")
     est = res.trajectory
     a = M.ate(est, gt, align=align, max_dt=0.003)
     e, g = M.associate(est, gt, 0.003)

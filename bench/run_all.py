@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-URBAN_1000 = "/tmp/graphloc_bench_urban_1000"
+URBAN_1000 = "/tmp/graphloc_bench_urban_1000"  # bench_optimise_speed simulates it when missing
 
 # (name, script and arguments); order: quick real-data benches first, the soak last
 BENCHES: list[tuple[str, list[str]]] = [
@@ -29,7 +29,6 @@ BENCHES: list[tuple[str, list[str]]] = [
     ("landmarks_sim", ["bench_landmarks_sim.py", "--laps", "10", "--layouts", "small_track,FSDS_Training"]),
     ("sim", ["bench_sim.py"]),
     ("urban_fusion", ["bench_urban_fusion.py", "--length", "3000"]),
-    ("optimise_speed_sim", ["bench_urban_fusion.py", "--length", "1000", "--runs", "odometry_only"]),
     ("optimise_speed", ["bench_optimise_speed.py", URBAN_1000, "lidar,imu,odom,gnss", "2"]),
     ("lines_urban", ["bench_lines_urban.py", "--sim", "/tmp/lines_sim", "--make-sim", "--rounds", "4"]),
     ("online_latency", ["bench_online_latency.py", "--skip-husky"]),
