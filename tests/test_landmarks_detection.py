@@ -200,3 +200,44 @@ def gtsam_pose():
     import gtsam
 
     return gtsam.Pose3()
+
+
+def test_big_cone_told_by_its_width_and_placed_as_one():
+    """RPLidar-like scan (533 beams) of small and big orange cones at 1.5-8 m: placed as small cones the
+    big ones come out ~25 mm short (their body is 88 mm in radius at 0.18 m, not 55); every big cone
+    within 2 m is told big by its returns' extent and every small one small, none of either the wrong
+    way, and the big placement of a big cone is within 3 mm on average."""
+    # within 2 m every cone's extent decides its size (the bearing tolerance blurs them beyond)
+    h = 0.18
+    big = LandmarkConfig().big_cone
+    r_small, r_big = float(CONE.radius_at(h)), float(big.radius_at(h))
+    rng = np.random.default_rng(3)
+    verdicts = {"small": [], "big": []}
+    short, placed = [], []
+    for kind, rad in (("small", r_small), ("big", r_big)):
+        for _ in range(150):
+            dist, a = rng.uniform(1.5, 8.0), rng.uniform(-np.pi, np.pi)
+            c = np.array([dist * np.cos(a), dist * np.sin(a)])
+            # a ring of far posts so the beam spacing is known from neighbouring returns
+            posts = [(11.0 * np.cos(b), 11.0 * np.sin(b)) for b in np.linspace(0, 2 * np.pi, 24, endpoint=False)]
+            sc = _planar_scan([tuple(c)], rad, n=533)
+            far = _planar_scan(posts, 0.3, n=533)
+            scan = LidarScan(t=sc.t, points=np.vstack([sc.points, far.points]),
+                             point_times=np.concatenate([sc.point_times, far.point_times]),
+                             ranges=np.concatenate([sc.ranges, far.ranges]), angles=np.concatenate([sc.angles, far.angles]),
+                             origin="synthetic")
+            dets = [d for d in detect_planar(scan, DetectionConfig(max_range=10.0), CONE, h, Rejections(), big)
+                    if np.linalg.norm(d.position[:2] - c) < 0.2]
+            assert len(dets) == 1
+            d = dets[0]
+            verdicts[kind].append((dist, d.size))
+            if kind == "big":
+                u = c / dist
+                short.append(float((d.position[:2] - c) @ u))
+                placed.append(float((d.position_big[:2] - c) @ u))
+    near = lambda kind: [s for dd, s in verdicts[kind] if dd < 2.0]  # noqa: E731
+    assert near("small") and set(near("small")) == {"small"}
+    assert near("big") and set(near("big")) == {"big"}
+    assert not any(s == "big" for _, s in verdicts["small"]) and not any(s == "small" for _, s in verdicts["big"])
+    assert np.mean(short) < -0.02  # the small-cone placement of a big cone: short by the radius difference
+    assert abs(np.mean(placed)) < 0.003

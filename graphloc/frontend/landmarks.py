@@ -64,6 +64,9 @@ class _Obs:
     n: int = 0
     R_s: Optional[np.ndarray] = None
     s0: Optional[np.ndarray] = None
+    # the same detection placed as the big cone (body frame), and its own size verdict (detection.Detection)
+    p_big: Optional[np.ndarray] = None
+    size: Optional[str] = None
 
 
 @dataclass
@@ -78,6 +81,7 @@ class _Lm:
     from_map: bool = False
     truth: Counter = field(default_factory=Counter)
     pending: list = field(default_factory=list)  # tentative sightings: (keyframe, world xyz, _Obs, pose)
+    sizes: Counter = field(default_factory=Counter)  # sightings whose returns said "small" / "big"
 
     @property
     def cov2(self) -> np.ndarray:
@@ -140,13 +144,15 @@ class LandmarkFrontend(Frontend):
     def push(self, msg: Stamped) -> None:
         if isinstance(msg, LidarScan) and "lidar" in self.kinds:
             t0 = time.perf_counter()
-            dets = detect(msg, self.cfg.detection, self.cfg.cone, self.scan_height, self.rejections)
+            dets = detect(msg, self.cfg.detection, self.cfg.cone, self.scan_height, self.rejections, self.cfg.big_cone)
+            R_m, t_m = self.M[:3, :3], self.M[:3, 3]
             for d in dets:
                 probs = self._colour(d, is_planar(msg))
-                p = self.M[:3, :3] @ d.position + self.M[:3, 3]
-                cov = self.M[:3, :3] @ d.covariance @ self.M[:3, :3].T
-                self.pending.append(_Obs(d.t, p, cov, probs, None, d.origin, d.n_points, self.M[:3, :3].copy(),
-                                         self.M[:3, 3].copy()))
+                p = R_m @ d.position + t_m
+                cov = R_m @ d.covariance @ R_m.T
+                p_big = None if d.position_big is None else R_m @ d.position_big + t_m
+                self.pending.append(_Obs(d.t, p, cov, probs, None, d.origin, d.n_points, R_m.copy(), t_m.copy(),
+                                         p_big, d.size))
             dt = (time.perf_counter() - t0) * 1e3
             self.det_ms.append(dt)
             self._det_acc += dt
@@ -360,7 +366,7 @@ class LandmarkFrontend(Frontend):
 
     def _load_map(self, pg: PoseGraph) -> None:
         floor = self.cfg.map_sigma_floor_m
-        for lid, xyz, cov, pr in zip(self.map.ids, self.map.xyz, self.map.cov, self.map.probs):
+        for a, (lid, xyz, cov, pr) in enumerate(zip(self.map.ids, self.map.xyz, self.map.cov, self.map.probs)):
             j = int(lid)
             c = cov + np.eye(3) * floor ** 2
             pg.values.insert(L(j), np.asarray(xyz, dtype=np.float64))
@@ -371,6 +377,9 @@ class LandmarkFrontend(Frontend):
             lp = np.log(np.clip(pr, 1e-3, 1.0)) * 5 if np.sum(pr) > 0 else np.zeros(len(CLASSES))
             self.lms[j] = _Lm(j, np.asarray(xyz, dtype=np.float64), np.linalg.inv(c[:2, :2]), lp, confirmed=True,
                               from_map=True)
+            size = self.map.size_of(a)
+            if size:  # the mapping run's verdict, as one sighting's worth (this run's own sightings add to it)
+                self.lms[j].sizes[size] += 1
         self._synced = pg.graph.size()
         self._map_loaded = True
 
@@ -396,6 +405,8 @@ class LandmarkFrontend(Frontend):
             D = gtsam.Pose3.Expmap(xi * (dt / span)) if span > 0 else gtsam.Pose3()
             Rd = D.rotation().matrix()
             o.p = D.transformFrom(o.p)
+            if o.p_big is not None:
+                o.p_big = D.transformFrom(o.p_big)
             o.cov = Rd @ o.cov @ Rd.T
             if o.n:
                 o.R_s, o.s0 = Rd @ o.R_s, D.transformFrom(o.s0)
@@ -565,6 +576,21 @@ class LandmarkFrontend(Frontend):
             lm.logp = lm.logp + np.log(np.clip(o.probs, 1e-3, 1.0))
         if o.truth is not None:
             lm.truth[o.truth] += 1
+        if o.size is not None:
+            lm.sizes[o.size] += 1
+
+    def _is_big(self, lm: _Lm) -> bool:
+        """Whether a landmark is the big cone: by the size its sightings' returns showed where they
+        decided it (most of them), else by its colour (big_orange from the camera or the 3D profile)."""
+        if self.cfg.big_cone is None:
+            return False
+        if lm.sizes["big"] != lm.sizes["small"]:
+            return lm.sizes["big"] > lm.sizes["small"]
+        return bool(lm.n or lm.from_map) and float(lm.probs[CLASSES.index("big_orange")]) >= 0.5
+
+    def _placed(self, lm: _Lm, o: _Obs) -> np.ndarray:
+        """The detection's point as the landmark's kind of cone."""
+        return o.p_big if o.p_big is not None and self._is_big(lm) else o.p
 
     @staticmethod
     def _in_sensor(o: _Obs, p_body: np.ndarray) -> np.ndarray:
@@ -601,7 +627,7 @@ class LandmarkFrontend(Frontend):
             self.rejections.add("beyond_max_range_predicted", o.origin)
             return
         self._observe(lm, k, T, o)
-        self._emit(pg, k, lm.j, o.p, self._factor_cov(o, s), o.truth, self._predicted_body(o, s))
+        self._emit(pg, k, lm.j, self._placed(lm, o), self._factor_cov(o, s), o.truth, self._predicted_body(o, s))
         self.stats["matched"] += 1
 
     def _tentative(self, pg: PoseGraph, k: int, T: gtsam.Pose3, o: _Obs) -> None:
@@ -638,6 +664,9 @@ class LandmarkFrontend(Frontend):
         del self.tentative[lm.j]
         lm.confirmed = True
         self.lms[lm.j] = lm
+        if self._is_big(lm):  # its tentative position is the mean of small-cone placements
+            lm.xyz = np.mean([self._world_xy(T, self._placed(lm, o)) for _, _, o, T in lm.pending], axis=0)
+            self.stats["big_cones"] += 1
         pg.values.insert(L(lm.j), lm.xyz)
         self._new_v.insert(L(lm.j), lm.xyz)
         for k, _, o, T in lm.pending:
@@ -645,7 +674,7 @@ class LandmarkFrontend(Frontend):
             if self._beyond_range(s):
                 self.rejections.add("beyond_max_range_predicted", o.origin)
                 continue
-            self._emit(pg, k, lm.j, o.p, self._factor_cov(o, s), o.truth, self._predicted_body(o, s))
+            self._emit(pg, k, lm.j, self._placed(lm, o), self._factor_cov(o, s), o.truth, self._predicted_body(o, s))
         lm.pending = []
         self.stats["confirmed"] += 1
 
@@ -694,7 +723,7 @@ class LandmarkFrontend(Frontend):
     def cone_map(self, values: Optional[gtsam.Values] = None) -> ConeMap:
         """The landmarks as a ConeMap: positions from ``values`` (the optimised graph) when given."""
         values = values if values is not None else self._values
-        ids, xyz, cov, probs, nobs = [], [], [], [], []
+        ids, xyz, cov, probs, nobs, sizes = [], [], [], [], [], []
         for j, lm in sorted(self.lms.items()):
             p = values.atPoint3(L(j)) if values is not None and values.exists(L(j)) else lm.xyz
             c = self._map_cov.get(j)
@@ -706,13 +735,16 @@ class LandmarkFrontend(Frontend):
             cov.append(c)
             probs.append(lm.probs if lm.n else np.zeros(len(CLASSES)))
             nobs.append(lm.n)
+            sizes.append("" if self.cfg.big_cone is None or lm.sizes["big"] == lm.sizes["small"]
+                         else ("big" if self._is_big(lm) else "small"))
         datum = self.context.datum
         if datum is None and self.cfg.datum is not None:
             from ..geo import Datum
 
             datum = Datum(*self.cfg.datum)
         return ConeMap(np.array(ids, dtype=int), np.array(xyz).reshape(-1, 3), np.array(cov).reshape(-1, 3, 3),
-                       np.array(probs).reshape(-1, len(CLASSES)), np.array(nobs, dtype=int), datum)
+                       np.array(probs).reshape(-1, len(CLASSES)), np.array(nobs, dtype=int), datum,
+                       sizes=np.array(sizes, dtype=object))
 
     def write_map(self, path: str) -> list[str]:
         from pathlib import Path

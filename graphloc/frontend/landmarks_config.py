@@ -141,6 +141,11 @@ class LandmarkConfig(_M):
     observation_mount: SensorMount = Field(default_factory=SensorMount,
                                            description="body_T_sensor of LandmarkObservation positions (identity: body frame)")
     cone: ConeGeometry = Field(default_factory=ConeGeometry)
+    big_cone: Optional[ConeGeometry] = Field(
+        default_factory=lambda: ConeGeometry(bottom_radius=0.1197, top_radius=0.0228, height=0.505, plate=0.02),
+        description="the loop-closure class's larger cone (FSG big orange: 285 mm base, 505 mm high); each detection "
+        "is also placed as this cone, and a landmark that its returns' width or height (or its colour) shows is one "
+        "uses that placement; None: every cone is ``cone``")
     detection: DetectionConfig = Field(default_factory=DetectionConfig)
     association: AssociationConfig = Field(default_factory=AssociationConfig)
     colour: ColourConfig = Field(default_factory=ColourConfig)

@@ -1,6 +1,7 @@
 """The cone map a SLAM lap writes and later laps localize against: CSV and GeoJSON.
 
-CSV (local world frame, metres): ``id,x,y,z,cxx,cxy,cyy,czz,colour,p_blue,p_yellow,p_orange,p_big_orange,n_obs``;
+CSV (local world frame, metres): ``id,x,y,z,cxx,cxy,cyy,czz,colour,p_blue,p_yellow,p_orange,p_big_orange,n_obs,size``
+(size: small / big where the sightings' returns showed it, empty where not; a file without it reads as unknown);
 the covariance is the landmark's marginal from the optimised graph. GeoJSON is WGS84 lon/lat
 (DESIGN.md) with the local x, y, z and the covariance in each feature's properties and the datum at
 the top (``graphloc_datum``, as the simulator's cones.geojson), so reading it back is exact.
@@ -22,7 +23,8 @@ from . import CLASSES
 
 __all__ = ["ConeMap", "read_cone_map"]
 
-_COLS = ["id", "x", "y", "z", "cxx", "cxy", "cyy", "czz", "colour", *[f"p_{c}" for c in CLASSES], "n_obs"]
+_COLS = ["id", "x", "y", "z", "cxx", "cxy", "cyy", "czz", "colour", *[f"p_{c}" for c in CLASSES], "n_obs", "size"]
+SIZES = ("small", "big")
 
 
 @dataclass
@@ -36,6 +38,10 @@ class ConeMap:
     n_obs: np.ndarray
     datum: Optional[object] = None
     notes: list[str] = field(default_factory=list)
+    sizes: Optional[np.ndarray] = None  # (n,) "small" / "big" / "" (unknown); None: all unknown
+
+    def size_of(self, i: int) -> str:
+        return "" if self.sizes is None else str(self.sizes[i])
 
     def __len__(self) -> int:
         return int(len(self.ids))
@@ -47,8 +53,10 @@ class ConeMap:
     def to_records(self) -> list[dict]:
         return [{"id": int(i), "x": float(p[0]), "y": float(p[1]), "z": float(p[2]),
                  "cxx": float(c[0, 0]), "cxy": float(c[0, 1]), "cyy": float(c[1, 1]), "czz": float(c[2, 2]),
-                 "colour": col, **{f"p_{k}": float(v) for k, v in zip(CLASSES, pr)}, "n_obs": int(n)}
-                for i, p, c, col, pr, n in zip(self.ids, self.xyz, self.cov, self.colours, self.probs, self.n_obs)]
+                 "colour": col, **{f"p_{k}": float(v) for k, v in zip(CLASSES, pr)}, "n_obs": int(n),
+                 "size": self.size_of(a)}
+                for a, (i, p, c, col, pr, n) in enumerate(zip(self.ids, self.xyz, self.cov, self.colours, self.probs,
+                                                               self.n_obs))]
 
     def write_csv(self, path: Path | str) -> Path:
         path = Path(path)
@@ -91,7 +99,7 @@ def _num(path: Path, rec: str, row: dict, key: str) -> float:
 
 
 def _build(path: Path, rows: list[tuple[str, dict]], datum=None) -> ConeMap:
-    ids, xyz, cov, probs, nobs = [], [], [], [], []
+    ids, xyz, cov, probs, nobs, sizes = [], [], [], [], [], []
     for rec, row in rows:
         ids.append(int(_num(path, rec, row, "id")))
         xyz.append([_num(path, rec, row, k) for k in ("x", "y", "z")])
@@ -102,10 +110,15 @@ def _build(path: Path, rows: list[tuple[str, dict]], datum=None) -> ConeMap:
         cov.append(c)
         probs.append([_num(path, rec, row, f"p_{k}") if f"p_{k}" in row else 0.0 for k in CLASSES])
         nobs.append(int(_num(path, rec, row, "n_obs")) if "n_obs" in row else 0)
+        size = str(row.get("size") or "").strip()
+        if size and size not in SIZES:
+            raise LogReadError(path, f"size {size!r} is none of {SIZES} (or empty)", record=rec, field="size")
+        sizes.append(size)
     if len(set(ids)) != len(ids):
         raise LogReadError(path, "duplicate landmark ids", field="id")
     return ConeMap(np.array(ids, dtype=int), np.array(xyz).reshape(-1, 3), np.array(cov).reshape(-1, 3, 3),
-                   np.array(probs).reshape(-1, len(CLASSES)), np.array(nobs, dtype=int), datum)
+                   np.array(probs).reshape(-1, len(CLASSES)), np.array(nobs, dtype=int), datum,
+                   sizes=np.array(sizes, dtype=object))
 
 
 def read_cone_map(path: Path | str) -> ConeMap:

@@ -25,6 +25,15 @@ a hard gate on the measured range near the limit keeps exactly the returns that 
 which biased cones at 8-10 m by -16 mm and beyond by -79 mm (RPLidar 2 % noise). The landmark
 frontend gates on the range its landmark estimate predicts instead.
 
+Big cones: a big orange cone's body is 60 % wider than a small cone's at the RPLidar's height (88 against
+55 mm), so placed as a small one its centre came out 25 mm short (noise-free re-cast of small_track, where
+its four start cones make 11 % of the detections: the SLAM map shrank by 6.8e-4). Each detection is
+therefore placed under both hypotheses (``position_big``) with a verdict from its own returns where they
+decide it (``size``): a planar cluster's lateral extent must lie within [2r - 2 step, 2r] for a circle of
+radius r (the beams one step beyond it missed), which at 2 m admits 63-110 mm for a small cone and
+129-176 mm for a big one; a 3D cluster with returns above a small cone's top is big. The landmark
+frontend picks the placement per landmark from the verdicts of all its sightings.
+
 Each detection keeps the mean time of its returns: at 15 m/s a sweep spans a metre of travel, so
 the frontend places each detection at its own time between keyframes, not at the sweep stamp.
 """
@@ -43,7 +52,8 @@ from ..frontend.landmarks_config import ConeGeometry, DetectionConfig
 from ..io.errors import Rejections
 from ..types import LidarScan
 
-__all__ = ["Detection", "expected_depth", "centroid_covariance", "euclidean_clusters", "remove_ground", "detect_planar", "detect_3d", "detect", "is_planar"]
+__all__ = ["Detection", "expected_depth", "centroid_covariance", "euclidean_clusters", "remove_ground", "detect_planar", "detect_3d", "detect", "is_planar",
+           "fits_circle", "planar_size"]
 
 _DEPTH_FACTOR = np.pi / 4  # mean depth of returns spread evenly across the visible half of a circle
 
@@ -96,12 +106,34 @@ def _angle_step(scan: LidarScan) -> Optional[float]:
     return float(np.median(d[d < 1.5 * d0]))  # jittered angles: the typical gap near the smallest
 
 
-def _planar_depth(p: np.ndarray, m: np.ndarray, rm: float, step: Optional[float], radius: float) -> float:
-    """:func:`expected_depth` of one planar cluster: lateral offsets from the bearings of its returns
-    about the cluster's mean direction (bearings carry no range noise), beam spacing ``rm * step``."""
+def _lateral(p: np.ndarray, m: np.ndarray, rm: float) -> np.ndarray:
+    """Lateral offsets of a planar cluster's returns about its mean direction, from their bearings
+    (bearings carry no range noise)."""
     u = m / rm
-    delta = np.arctan2(u[0] * p[:, 1] - u[1] * p[:, 0], p @ u)
-    return expected_depth(rm * delta, None if step is None else rm * step, radius)
+    return rm * np.arctan2(u[0] * p[:, 1] - u[1] * p[:, 0], p @ u)
+
+
+def _planar_depth(p: np.ndarray, m: np.ndarray, rm: float, step: Optional[float], radius: float) -> float:
+    """:func:`expected_depth` of one planar cluster, beam spacing ``rm * step``."""
+    return expected_depth(_lateral(p, m, rm), None if step is None else rm * step, radius)
+
+
+def fits_circle(extent: float, spacing: Optional[float], radius: float, tol: float) -> Optional[bool]:
+    """Whether returns ``extent`` wide (outermost lateral offsets), ``spacing`` apart, can come from a
+    circle of ``radius``: no wider than it, and not so narrow that the beams one spacing beyond the
+    outermost returns would have hit it too. ``tol`` widens both ends (bearing jitter). None: spacing unknown."""
+    if spacing is None:
+        return None
+    return 2.0 * radius - 2.0 * spacing - tol <= extent <= 2.0 * radius + tol
+
+
+def planar_size(lateral: np.ndarray, spacing: Optional[float], small: float, big: float, tol: float) -> Optional[str]:
+    """"small" or "big" where exactly one of the two circles fits the returns' extent, else None."""
+    extent = float(np.ptp(lateral)) if len(lateral) else 0.0
+    fs, fb = fits_circle(extent, spacing, small, tol), fits_circle(extent, spacing, big, tol)
+    if fs is None or fs == fb:
+        return None
+    return "small" if fs else "big"
 
 
 @dataclass
@@ -118,6 +150,8 @@ class Detection:
     probs: Optional[np.ndarray] = None  # class probabilities over graphloc.landmarks.CLASSES, None: unknown
     origin: str = ""
     extra: dict = field(default_factory=dict)
+    position_big: Optional[np.ndarray] = None  # the centre if this is the big cone (None: no big-cone geometry)
+    size: Optional[str] = None  # "small" / "big" where the returns decide it, None where both fit
 
 
 def euclidean_clusters(points: np.ndarray, tolerance: float) -> np.ndarray:
@@ -217,8 +251,9 @@ def _times(scan: LidarScan) -> np.ndarray:
 
 
 def detect_planar(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, scan_height: float,
-                  rej: Rejections) -> list[Detection]:
-    """Cones in a 2D scan (z = 0 plane of the sensor, ``scan_height`` above the ground)."""
+                  rej: Rejections, big: Optional[ConeGeometry] = None) -> list[Detection]:
+    """Cones in a 2D scan (z = 0 plane of the sensor, ``scan_height`` above the ground); with ``big``,
+    each also placed as the big cone, and its size told where its width decides it."""
     xy = scan.points[:, :2]
     r = np.hypot(xy[:, 0], xy[:, 1])
     gate = cfg.range_gate_m()
@@ -229,6 +264,7 @@ def detect_planar(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, sca
     labels = euclidean_clusters(xy, cfg.cluster_tolerance_m)
     out = []
     radius = float(cone.radius_at(scan_height))
+    r_big = None if big is None else float(big.radius_at(scan_height))
     step = _angle_step(scan) if len(xy) > 1 else None
     for idx, width in _gates(xy, labels, cfg, rej, scan.origin):
         m = xy[idx].mean(axis=0)
@@ -236,15 +272,24 @@ def detect_planar(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, sca
         if rm > gate:
             rej.add("beyond_max_range", scan.origin)
             continue
-        c = m + _planar_depth(xy[idx], m, rm, step, radius) * m / rm
-        out.append(Detection(float(times[idx].mean()), np.array([c[0], c[1], 0.0]), centroid_covariance(c, len(idx), cfg),
-                             len(idx), width, None if inten is None else inten[idx],
-                             np.full(len(idx), scan_height), origin=scan.origin))
+        lat = _lateral(xy[idx], m, rm)
+        spacing = None if step is None else rm * step
+        c = m + expected_depth(lat, spacing, radius) * m / rm
+        d = Detection(float(times[idx].mean()), np.array([c[0], c[1], 0.0]), centroid_covariance(c, len(idx), cfg),
+                      len(idx), width, None if inten is None else inten[idx],
+                      np.full(len(idx), scan_height), origin=scan.origin)
+        if r_big is not None:
+            cb = m + expected_depth(lat, spacing, r_big) * m / rm
+            d.position_big = np.array([cb[0], cb[1], 0.0])
+            d.size = planar_size(lat, spacing, radius, r_big, rm * cfg.bearing_sigma_rad)
+        out.append(d)
     return out
 
 
-def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Rejections) -> list[Detection]:
-    """Cones in a 3D sweep: RANSAC ground, points between min and max height, clusters, gates."""
+def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Rejections,
+              big: Optional[ConeGeometry] = None) -> list[Detection]:
+    """Cones in a 3D sweep: RANSAC ground, points between min and max height, clusters, gates; with
+    ``big``, each also placed as the big cone, and told big when it has returns above ``cone``'s top."""
     pts = scan.points
     r = np.hypot(pts[:, 0], pts[:, 1])
     try:
@@ -274,18 +319,25 @@ def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Re
             continue
         a, b, cc, d = plane
         z0 = -(a * c[0] + b * c[1] + d) / cc  # ground under the cone: its reference point is the base
-        out.append(Detection(float(times[idx].mean()), np.array([c[0], c[1], z0]), centroid_covariance(c, len(idx), cfg),
-                             len(idx), width, None if inten is None else inten[idx], hk[idx], origin=scan.origin))
+        det = Detection(float(times[idx].mean()), np.array([c[0], c[1], z0]), centroid_covariance(c, len(idx), cfg),
+                        len(idx), width, None if inten is None else inten[idx], hk[idx], origin=scan.origin)
+        if big is not None:
+            cb = (q + _DEPTH_FACTOR * big.radius_at(hk[idx])[:, None] * u).mean(axis=0)
+            det.position_big = np.array([cb[0], cb[1], -(a * cb[0] + b * cb[1] + d) / cc])
+            # returns above the small cone's top (plus the ground fit's inlier band) are a big cone's; none
+            # there decides nothing (the rings may pass above or below it)
+            det.size = "big" if float(hk[idx].max()) > cone.height + cfg.ground_distance_m else None
+        out.append(det)
     return out
 
 
 def detect(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, scan_height: float,
-           rej: Rejections) -> list[Detection]:
+           rej: Rejections, big: Optional[ConeGeometry] = None) -> list[Detection]:
     """Planar or 3D detection by ``cfg.mode`` (auto: planar when the scan is a 2D range scan)."""
     if scan.n_points == 0:
         rej.add("empty_scan", scan.origin)
         return []
     planar = cfg.mode == "planar" or (cfg.mode == "auto" and is_planar(scan))
     if planar:
-        return detect_planar(scan, cfg, cone, scan_height, rej)
-    return detect_3d(scan, cfg, cone, rej)
+        return detect_planar(scan, cfg, cone, scan_height, rej, big)
+    return detect_3d(scan, cfg, cone, rej, big)
