@@ -82,11 +82,17 @@ def test_slam_lap_then_localize(lap, tmp_path):
     tags = read_layout(LAYOUT).tags[j]
     yellow_est = np.array([c == "yellow" for c in cm.colours])
     assert np.mean(yellow_est == (tags == "yellow")) > 0.95
+    # size from the returns' width: the four big orange start cones are mapped big, no small cone is
+    sizes = np.asarray(cm.sizes)
+    assert set(sizes[tags == "big_orange"]) == {"big"} and (tags == "big_orange").sum() == 4
+    assert "big" not in set(sizes[tags != "big_orange"])
+    assert fe.stats["big_cones"] == 4
     # the map files
     from graphloc.landmarks.cone_map import read_cone_map
 
     back = read_cone_map(tmp_path / "cones.csv")
     assert len(back) == 77 and np.allclose(back.xyz, cm.xyz, atol=1e-9)
+    assert list(back.sizes) == list(cm.sizes)
     gj = read_cone_map(tmp_path / "cones.geojson")
     assert np.allclose(gj.xyz, cm.xyz, atol=1e-9) and gj.datum is not None
     doc = json.loads((tmp_path / "cones.geojson").read_text())

@@ -125,6 +125,7 @@ class LandmarkFrontend(Frontend):
         self._est_pose: dict[int, gtsam.Pose3] = {}
         self._est_hist: dict[int, gtsam.Pose3] = {}
         self._odom_rel: dict[int, gtsam.Pose3] = {}
+        self._step: dict[int, gtsam.Pose3] = {}  # k -> X(k)^-1 X(k+1) as iSAM2 predicts it before k+1's detections
         self._new_f = gtsam.NonlinearFactorGraph()
         self._new_v = gtsam.Values()
         self.stats: Counter = Counter()
@@ -315,9 +316,12 @@ class LandmarkFrontend(Frontend):
                 self.rejections.add("before_first_keyframe", o.origin)
                 continue
             groups.setdefault(k, []).append(o)
+        if groups and self.cfg.predict_step and i > 0 and X(i - 1) in self._in_isam and X(i) in covered:
+            self._predict_step(i)
         for k in sorted(groups):
             self._process(pg, k, groups[k])
         self._update()
+        self._step.pop(i - 2, None)
         if X(i) in self._in_isam:
             est = self.isam.calculateEstimatePose3(X(i))
             self._est_pose = {i: est}
@@ -432,14 +436,36 @@ class LandmarkFrontend(Frontend):
                 self._tentative(pg, k, T, o)
         self._expire(k)
 
+    def _predict_step(self, i: int) -> None:
+        """Update iSAM2 with keyframe i's own factors (its odometry, the wheel calibration) before its
+        detections are placed, and keep the step X(i-1) -> X(i) it then predicts.
+
+        Why: a detection made between two keyframes is carried to the first by the motion in between
+        (up to a metre at racing speed). Every other estimate of that motion is worse: the raw
+        odometry step is off by the slip (6 % at 6 m/s^2), and the previous estimated step, rescaled,
+        carries the noise of two pose estimates (noise-free FSDS_Training, VLP-16: 13 mm sd at half a
+        sweep, 25 mm at a whole one, against 4-6 mm of the detector itself). The graph's step is the
+        odometry with its calibrated speed scale, slip and yaw-rate scale. It costs one more
+        incremental update, with a handful of factors, per keyframe.
+        """
+        self._update()
+        a, b = self.isam.calculateEstimatePose3(X(i - 1)), self.isam.calculateEstimatePose3(X(i))
+        self._est_pose = {i - 1: a, i: b}
+        self._step[i - 1] = a.between(b)
+        self.stats["predicted_steps"] += 1
+
     def _motion_after(self, pg: PoseGraph, k: int) -> gtsam.Pose3:
-        """Body motion from keyframe k to k+1 for placing detections made in between.
+        """Body motion from keyframe k to k+1 for placing detections made in between: the graph's
+        prediction (:meth:`_predict_step`) where there is one, else the blend below.
 
         The odometry's own step is wrong by its slip (6 % at 6 m/s^2 in the simulator: 5 cm over a
         sweep); the previous step of the estimate is right but one step old. Their blend: the
         estimated step, scaled by how much longer the odometry says this step is than the last one
         (slip is nearly the same in consecutive steps, so it cancels), with the odometry's rotation.
         """
+        step = self._step.get(k)
+        if step is not None:
+            return step
         odo = self._odom_rel.get(k + 1)
         if odo is None:
             return pg.pose(k).between(pg.pose(k + 1))
