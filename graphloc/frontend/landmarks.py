@@ -82,6 +82,8 @@ class _Lm:
     truth: Counter = field(default_factory=Counter)
     pending: list = field(default_factory=list)  # tentative sightings: (keyframe, world xyz, _Obs, pose)
     sizes: Counter = field(default_factory=Counter)  # sightings whose returns said "small" / "big"
+    _probs: Optional[np.ndarray] = field(default=None, repr=False)
+    _probs_of: Optional[np.ndarray] = field(default=None, repr=False)
 
     @property
     def cov2(self) -> np.ndarray:
@@ -89,7 +91,11 @@ class _Lm:
 
     @property
     def probs(self) -> np.ndarray:
-        return combine(self.logp)
+        """Class probabilities, recomputed only when ``logp`` was replaced (association asks for them for
+        every detection against every candidate: 200 000 times on ten small_track laps)."""
+        if self._probs_of is not self.logp:
+            self._probs, self._probs_of = combine(self.logp), self.logp
+        return self._probs
 
 
 def _yaw(R: np.ndarray) -> float:
@@ -125,7 +131,10 @@ class LandmarkFrontend(Frontend):
         self._est_pose: dict[int, gtsam.Pose3] = {}
         self._est_hist: dict[int, gtsam.Pose3] = {}
         self._odom_rel: dict[int, gtsam.Pose3] = {}
-        self._step: dict[int, gtsam.Pose3] = {}  # k -> X(k)^-1 X(k+1) as iSAM2 predicts it before k+1's detections
+        self._step: dict[int, gtsam.Pose3] = {}  # k -> X(k)^-1 X(k+1) as the odometry factor predicts it
+        self._odo_f: dict[int, gtsam.NonlinearFactor] = {}  # i -> the odometry factor X(i-1) -> X(i)
+        self._cal: dict[int, np.ndarray] = {}  # its other variables (wheel calibration) at the latest estimate
+        self._cal_keys: list[int] = []  # those of the last factor used
         self._new_f = gtsam.NonlinearFactorGraph()
         self._new_v = gtsam.Values()
         self.stats: Counter = Counter()
@@ -250,6 +259,8 @@ class LandmarkFrontend(Frontend):
                 self._weak_nav_prior(key, v)
             covered.update(keys)
             self._new_f.add(f)
+            if self.cfg.predict_step and pg.tags[idx] == self.cfg.step_from_tag:
+                self._keep_odometry(f, keys)
         self._synced = n
         return covered
 
@@ -316,8 +327,8 @@ class LandmarkFrontend(Frontend):
                 self.rejections.add("before_first_keyframe", o.origin)
                 continue
             groups.setdefault(k, []).append(o)
-        if groups and self.cfg.predict_step and i > 0 and X(i - 1) in self._in_isam and X(i) in covered:
-            self._predict_step(i)
+        if self.cfg.predict_step and i > 0:
+            self._predict_step(pg, i)
         for k in sorted(groups):
             self._process(pg, k, groups[k])
         self._update()
@@ -329,6 +340,9 @@ class LandmarkFrontend(Frontend):
             self._est_hist.pop(i - 3, None)
             self._odom_rel.pop(i - 3, None)
             pg.values.update(X(i), est)
+            # cheap now: the update's delta is fresh
+            self._cal = {key: np.asarray(self.isam.calculateEstimateVector(key), dtype=np.float64)
+                         for key in self._cal_keys if key in self._in_isam}
         if i % 50 == 0:
             self._refresh_all()
         self.update_ms.append((time.perf_counter() - t0) * 1e3 + self._det_acc)
@@ -436,22 +450,48 @@ class LandmarkFrontend(Frontend):
                 self._tentative(pg, k, T, o)
         self._expire(k)
 
-    def _predict_step(self, i: int) -> None:
-        """Update iSAM2 with keyframe i's own factors (its odometry, the wheel calibration) before its
-        detections are placed, and keep the step X(i-1) -> X(i) it then predicts.
+    def _keep_odometry(self, f: gtsam.NonlinearFactor, keys: list[int]) -> None:
+        """Remember an odometry factor between consecutive keyframes (and, at most, vector states such
+        as the wheel calibration: what it can be evaluated at without poses)."""
+        poses = sorted(gtsam.Symbol(k).index() for k in keys if chr(gtsam.Symbol(k).chr()) == "x")
+        others = [k for k in keys if chr(gtsam.Symbol(k).chr()) != "x"]
+        if len(poses) == 2 and poses[1] == poses[0] + 1 and all(chr(gtsam.Symbol(k).chr()) in "sw" for k in others):
+            self._odo_f[poses[1]] = f
+
+    def _predict_step(self, pg: PoseGraph, i: int) -> None:
+        """The step X(i-1) -> X(i) that keyframe i's odometry factor predicts at the latest estimate of
+        its calibration, for placing the detections made in between.
 
         Why: a detection made between two keyframes is carried to the first by the motion in between
         (up to a metre at racing speed). Every other estimate of that motion is worse: the raw
         odometry step is off by the slip (6 % at 6 m/s^2), and the previous estimated step, rescaled,
         carries the noise of two pose estimates (noise-free FSDS_Training, VLP-16: 13 mm sd at half a
-        sweep, 25 mm at a whole one, against 4-6 mm of the detector itself). The graph's step is the
-        odometry with its calibrated speed scale, slip and yaw-rate scale. It costs one more
-        incremental update, with a handful of factors, per keyframe.
+        sweep, 25 mm at a whole one, against 4-6 mm of the detector itself). The factor's own
+        prediction is the odometry with its calibrated speed scale, slip and yaw-rate scale. A
+        between-type error at identity poses is Logmap(Z^-1), so Z = Expmap(-error): no solve.
         """
-        self._update()
-        a, b = self.isam.calculateEstimatePose3(X(i - 1)), self.isam.calculateEstimatePose3(X(i))
-        self._est_pose = {i - 1: a, i: b}
-        self._step[i - 1] = a.between(b)
+        f = self._odo_f.pop(i, None)
+        if f is None:
+            return
+        v = gtsam.Values()
+        v.insert(X(i - 1), gtsam.Pose3())
+        v.insert(X(i), gtsam.Pose3())
+        for key in f.keys():
+            if key in (X(i - 1), X(i)):
+                continue
+            sym = gtsam.Symbol(key)
+            # a new calibration segment starts where the last one's estimate is (a random walk between them)
+            c = self._cal.get(key, self._cal.get(gtsam.Symbol(chr(sym.chr()), max(sym.index(), 1) - 1).key()))
+            if c is None:
+                if not pg.values.exists(key):
+                    return
+                c = np.asarray(pg.values.atVector(key), dtype=np.float64)
+            v.insert(key, c)
+        e = np.asarray(f.unwhitenedError(v), dtype=np.float64)
+        if e.shape != (6,) or not np.all(np.isfinite(e)):
+            return
+        self._step[i - 1] = gtsam.Pose3.Expmap(-e)
+        self._cal_keys = [k for k in f.keys() if k not in (X(i - 1), X(i))]
         self.stats["predicted_steps"] += 1
 
     def _motion_after(self, pg: PoseGraph, k: int) -> gtsam.Pose3:

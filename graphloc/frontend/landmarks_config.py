@@ -150,9 +150,10 @@ class LandmarkConfig(_M):
     association: AssociationConfig = Field(default_factory=AssociationConfig)
     colour: ColourConfig = Field(default_factory=ColourConfig)
     max_keyframe_dt_s: float = Field(0.2, gt=0.0, description="a detection must lie within this of a keyframe")
-    predict_step: bool = Field(True, description="place detections between keyframes by the step iSAM2 predicts from "
-                               "the new keyframe's odometry (one more incremental update a keyframe); off: by the "
-                               "previous estimated step rescaled by the odometry")
+    predict_step: bool = Field(True, description="place detections between keyframes by the step the new keyframe's "
+                               "odometry factor predicts at the latest calibration estimate; off (or no such factor): "
+                               "by the previous estimated step rescaled by the odometry")
+    step_from_tag: str = Field("odom", description="tag of the odometry factors whose prediction places detections")
     bearing_sigma_floor_rad: float = Field(0.002, gt=0.0)
     range_sigma_floor_m: float = Field(0.01, gt=0.0)
     robust: Literal["none", "huber", "cauchy", "tukey"] = "huber"

@@ -17,11 +17,18 @@ individual compatibility, and it is evaluated with the Woodbury identity, so a J
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.stats import chi2
 
 __all__ = ["AssociationProblem", "icnn", "jcbb", "hybrid", "associate"]
+
+
+@lru_cache(maxsize=256)
+def _gate(probability: float, dof: int) -> float:
+    """Chi-square gate: scipy's ppf costs 0.1-0.3 ms a call, and every keyframe asks for the same few."""
+    return float(chi2.ppf(probability, dof))
 
 
 @dataclass
@@ -64,7 +71,7 @@ class AssociationProblem:
         self.B = np.einsum("mia,kmij,mjb->kmab", J, Dinv, J)
         M = self._Pinv[None, None] + self.B
         self.d2 = self.a - np.einsum("kmi,kmi->km", self.b, np.linalg.solve(M, self.b[..., None])[..., 0])
-        self.gate1 = chi2.ppf(self.gate_probability, 2)
+        self.gate1 = _gate(self.gate_probability, 2)
         self.compatible = (self.d2 < self.gate1) & self.allowed
 
     @property
@@ -119,7 +126,7 @@ def jcbb(pb: AssociationProblem, max_nodes: int = 5000) -> tuple[np.ndarray, int
         return out, 0
     cands = [list(np.flatnonzero(pb.compatible[i])[np.argsort(pb.d2[i, pb.compatible[i]])]) for i in range(k)]
     order = [i for i in np.argsort([len(c) for c in cands], kind="stable") if cands[i]]
-    gates = chi2.ppf(pb.gate_probability, 2 * np.arange(1, len(order) + 1))
+    gates = np.array([_gate(pb.gate_probability, 2 * n) for n in range(1, len(order) + 1)])
     best: dict = {"pairs": [], "nis": np.inf}
     nodes = 0
 

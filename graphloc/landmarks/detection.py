@@ -279,9 +279,10 @@ def detect_planar(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, sca
                       len(idx), width, None if inten is None else inten[idx],
                       np.full(len(idx), scan_height), origin=scan.origin)
         if r_big is not None:
-            cb = m + expected_depth(lat, spacing, r_big) * m / rm
-            d.position_big = np.array([cb[0], cb[1], 0.0])
             d.size = planar_size(lat, spacing, radius, r_big, rm * cfg.bearing_sigma_rad)
+            if d.size != "small":  # a detection told small is never placed as a big cone
+                cb = m + expected_depth(lat, spacing, r_big) * m / rm
+                d.position_big = np.array([cb[0], cb[1], 0.0])
         out.append(d)
     return out
 
