@@ -241,3 +241,46 @@ def test_big_cone_told_by_its_width_and_placed_as_one():
     assert not any(s == "big" for _, s in verdicts["small"]) and not any(s == "small" for _, s in verdicts["big"])
     assert np.mean(short) < -0.02  # the small-cone placement of a big cone: short by the radius difference
     assert abs(np.mean(placed)) < 0.003
+
+
+def test_detection_placed_inside_a_step_by_the_odometry_shape():
+    """Braking at 8 m/s^2 from 12 m/s while turning in at 5 rad/s^2 over a 0.1 s step: the step
+    interpolated at the time fraction puts the car 8-10 mm and 6 mrad off at mid-step; the odometry's
+    own motion up to that time, rescaled to the step the graph predicts (2 % slip here), is exact."""
+    import gtsam
+
+    from graphloc.frontend.base import FrontendContext
+    from graphloc.frontend.landmarks import LandmarkFrontend
+    from graphloc.graph.pose_graph import PoseGraph
+
+    v0, a, w_dot = 12.0, -8.0, 5.0
+
+    def truth(t0: float, t1: float) -> gtsam.Pose3:  # planar motion integrated finely
+        T = gtsam.Pose3()
+        ts = np.linspace(t0, t1, 400)
+        for ta, tb in zip(ts[:-1], ts[1:]):
+            tm, dt = 0.5 * (ta + tb), tb - ta
+            T = T.compose(gtsam.Pose3.Expmap(np.array([0, 0, w_dot * tm * dt, (v0 + a * tm) * dt, 0, 0])))
+        return T
+
+    def odometry(t0: float, t1: float) -> gtsam.Pose3:  # the wheels over-read by 2 % (slip)
+        d = truth(t0, t1)
+        return gtsam.Pose3(d.rotation(), d.translation() * 1.02)
+
+    pg = PoseGraph()
+    pg.add_keyframe(0.0, gtsam.Pose3())
+    pg.add_keyframe(0.1, truth(0.0, 0.1))
+    fe = LandmarkFrontend(LandmarkConfig(), FrontendContext(datum=None))
+    step = truth(0.0, 0.1)  # what the calibrated odometry factor predicts
+    assert fe._within_step(pg, 0, step) is None  # no odometry wired: the caller interpolates in time
+    fe.motion_hint = odometry
+    at = fe._within_step(pg, 0, step)
+    for t in (0.02, 0.05, 0.08):
+        exact = truth(0.0, t)
+        D = at(t)
+        assert np.linalg.norm(D.translation() - exact.translation()) < 2e-4
+        assert abs(D.rotation().yaw() - exact.rotation().yaw()) < 2e-5
+    lin = gtsam.Pose3.Expmap(gtsam.Pose3.Logmap(step) * 0.5)
+    mid = truth(0.0, 0.05)
+    assert np.linalg.norm(lin.translation() - mid.translation()) > 0.006
+    assert abs(lin.rotation().yaw() - mid.rotation().yaw()) > 0.005

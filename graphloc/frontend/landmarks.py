@@ -28,7 +28,7 @@ import bisect
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import gtsam
 import numpy as np
@@ -135,6 +135,9 @@ class LandmarkFrontend(Frontend):
         self._odo_f: dict[int, gtsam.NonlinearFactor] = {}  # i -> the odometry factor X(i-1) -> X(i)
         self._cal: dict[int, np.ndarray] = {}  # its other variables (wheel calibration) at the latest estimate
         self._cal_keys: list[int] = []  # those of the last factor used
+        # body(t0)_T_body(t1) from the raw odometry between any two times (the wheel frontend's predict,
+        # wired by the estimator): where inside a keyframe step the car was at a detection's time
+        self.motion_hint: Optional[Callable[[float, float], Optional[gtsam.Pose3]]] = None
         self._new_f = gtsam.NonlinearFactorGraph()
         self._new_v = gtsam.Values()
         self.stats: Counter = Counter()
@@ -415,12 +418,15 @@ class LandmarkFrontend(Frontend):
         xi = gtsam.Pose3.Logmap(rel)
         z, Rz = [], []
         keep = []
+        along = self._within_step(pg, k, rel) if k + 1 < len(pg) else None
         for o in obs:
             dt = o.t - pg.times[k]
             if min(abs(dt), abs(pg.times[min(k + 1, len(pg) - 1)] - o.t)) > self.cfg.max_keyframe_dt_s:
                 self.rejections.add("far_from_keyframe", o.origin)
                 continue
-            D = gtsam.Pose3.Expmap(xi * (dt / span)) if span > 0 else gtsam.Pose3()
+            D = along(o.t) if along is not None else None
+            if D is None:
+                D = gtsam.Pose3.Expmap(xi * (dt / span)) if span > 0 else gtsam.Pose3()
             Rd = D.rotation().matrix()
             o.p = D.transformFrom(o.p)
             if o.p_big is not None:
@@ -449,6 +455,39 @@ class LandmarkFrontend(Frontend):
             else:
                 self._tentative(pg, k, T, o)
         self._expire(k)
+
+    def _within_step(self, pg: PoseGraph, k: int, step: gtsam.Pose3) -> Optional[Callable[[float], Optional[gtsam.Pose3]]]:
+        """body(t_k)_T_body(t) for t inside the step k -> k+1: the odometry's own motion up to t, its
+        distance and turn rescaled to match ``step`` (None: no odometry).
+
+        Why not ``step`` at the time fraction: at 6-8 m/s^2 of braking or acceleration the car is not
+        halfway along a 0.1 s step at its midpoint but dt^2 a / 8 = 7.5-10 mm off, and entering a turn
+        its heading is not half-turned either; both repeat at every braking point of every lap. Slip
+        scales the odometry's distance and the track width its turn, not their shape within one step.
+        """
+        hint = self.motion_hint
+        if hint is None:
+            return None
+        t0, t1 = pg.times[k], pg.times[k + 1]
+        full = hint(t0, t1)
+        if full is None:
+            return None
+        d_full = float(np.linalg.norm(full.translation()))
+        a_full = float(np.linalg.norm(gtsam.Rot3.Logmap(full.rotation())))
+        if d_full < 1e-3:
+            return None
+        s_t = float(np.linalg.norm(step.translation())) / d_full
+        s_r = float(np.linalg.norm(gtsam.Rot3.Logmap(step.rotation()))) / a_full if a_full > 1e-6 else 1.0
+
+        def at(t: float) -> Optional[gtsam.Pose3]:
+            if t <= t0:
+                return None
+            part = hint(t0, t)
+            if part is None:
+                return None
+            return gtsam.Pose3(gtsam.Rot3.Expmap(gtsam.Rot3.Logmap(part.rotation()) * s_r), part.translation() * s_t)
+
+        return at
 
     def _keep_odometry(self, f: gtsam.NonlinearFactor, keys: list[int]) -> None:
         """Remember an odometry factor between consecutive keyframes (and, at most, vector states such

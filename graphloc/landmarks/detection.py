@@ -17,8 +17,11 @@ the depth expected *given its returns*: the axis lies anywhere (uniformly: the b
 where every return is within r of it and the beams one step beyond the outermost ones miss it, and
 the mean depth of the returns is integrated in closed form over that interval
 (:func:`expected_depth`). Far away (one return, step >= 2r) it is pi/4 r again; the error it leaves is
-zero on average over the phase, for every number of returns. (The 3D detector keeps the per-return
-pi/4: a VLP-16's columns are 3.5 mm/m apart, several returns per ring on a cone within 10 m.)
+zero on average over the phase, for every number of returns. The 3D detector does the same ring by ring
+(each ring is a planar scan at its own height and radius) and averages the rings' centres by their
+returns: a VLP-16's columns are 3.5 mm/m apart, 3-5 returns a ring at 7 m, where the per-return pi/4
+is off by up to 5 mm with the beam phase, an error that persists over consecutive sweeps as the phase
+drifts slowly, so the map does not average it away (scans without ring numbers keep the per-return pi/4).
 
 The range gate here is ``max_range`` widened by the range noise (``DetectionConfig.range_gate_m``):
 a hard gate on the measured range near the limit keeps exactly the returns that came back short,
@@ -287,6 +290,34 @@ def detect_planar(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, sca
     return out
 
 
+def _ring_step(points: np.ndarray, ring: np.ndarray, near: np.ndarray) -> Optional[float]:
+    """Azimuth step between neighbouring columns of a multi-beam sweep, from the ring with the most
+    returns within the detection range (``near``): within one ring, neighbouring returns are one
+    column apart (rings fire at slightly different azimuths, so all rings together are not)."""
+    rk = ring[near]
+    if len(rk) < 2:
+        return None
+    r0 = np.bincount(rk.astype(np.int64) - int(rk.min())).argmax() + int(rk.min())
+    sel = points[near][rk == r0]
+    if len(sel) < 2:
+        return None
+    return _angle_step(LidarScan(t=0.0, points=sel))
+
+
+def _ring_centre(q: np.ndarray, heights: np.ndarray, ring: np.ndarray, step: float, cone: ConeGeometry) -> np.ndarray:
+    """A 3D cluster's centre: each ring's returns placed as a planar cluster at the body radius of
+    their height (:func:`expected_depth`), the rings' centres averaged by their returns."""
+    total = np.zeros(2)
+    for rg in np.unique(ring):
+        sel = ring == rg
+        qr = q[sel]
+        m = qr.mean(axis=0)
+        rm = float(np.hypot(*m))
+        depth = expected_depth(_lateral(qr, m, rm), rm * step, float(cone.radius_at(float(heights[sel].mean()))))
+        total += sel.sum() * (m + depth * m / rm)
+    return total / len(q)
+
+
 def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Rejections,
               big: Optional[ConeGeometry] = None) -> list[Detection]:
     """Cones in a 3D sweep: RANSAC ground, points between min and max height, clusters, gates; with
@@ -306,6 +337,9 @@ def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Re
     times = _times(scan)[idx_keep]
     inten = None if scan.intensity is None else np.asarray(scan.intensity, dtype=np.float64)[idx_keep]
     labels = euclidean_clusters(p, cfg.cluster_tolerance_m)
+    ring = None if scan.ring is None or len(scan.ring) != scan.n_points else np.asarray(scan.ring)
+    ring_k = None if ring is None else ring[idx_keep]
+    step = None if ring is None else _ring_step(pts, ring, r <= gate)
     out = []
     for idx, width in _gates(p[:, :2], labels, cfg, rej, scan.origin):
         if hk[idx].max() > cfg.max_height_m:
@@ -313,7 +347,10 @@ def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Re
             continue
         q = p[idx, :2]
         u = q / np.linalg.norm(q, axis=1, keepdims=True)
-        c = (q + _DEPTH_FACTOR * cone.radius_at(hk[idx])[:, None] * u).mean(axis=0)
+        if step is not None:
+            c = _ring_centre(q, hk[idx], ring_k[idx], step, cone)
+        else:
+            c = (q + _DEPTH_FACTOR * cone.radius_at(hk[idx])[:, None] * u).mean(axis=0)
         rc = float(np.hypot(*c))
         if rc > gate:
             rej.add("beyond_max_range", scan.origin)
@@ -323,7 +360,10 @@ def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Re
         det = Detection(float(times[idx].mean()), np.array([c[0], c[1], z0]), centroid_covariance(c, len(idx), cfg),
                         len(idx), width, None if inten is None else inten[idx], hk[idx], origin=scan.origin)
         if big is not None:
-            cb = (q + _DEPTH_FACTOR * big.radius_at(hk[idx])[:, None] * u).mean(axis=0)
+            if step is not None:
+                cb = _ring_centre(q, hk[idx], ring_k[idx], step, big)
+            else:
+                cb = (q + _DEPTH_FACTOR * big.radius_at(hk[idx])[:, None] * u).mean(axis=0)
             det.position_big = np.array([cb[0], cb[1], -(a * cb[0] + b * cb[1] + d) / cc])
             # returns above the small cone's top (plus the ground fit's inlier band) are a big cone's; none
             # there decides nothing (the rings may pass above or below it)
