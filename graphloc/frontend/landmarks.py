@@ -159,8 +159,7 @@ class LandmarkFrontend(Frontend):
             t0 = time.perf_counter()
             dets = detect(msg, self.cfg.detection, self.cfg.cone, self.scan_height, self.rejections, self.cfg.big_cone)
             R_m, t_m = self.M[:3, :3], self.M[:3, 3]
-            for d in dets:
-                probs = self._colour(d, is_planar(msg))
+            for d, probs in zip(dets, self._colours(dets, is_planar(msg))):
                 p = R_m @ d.position + t_m
                 cov = R_m @ d.covariance @ R_m.T
                 p_big = None if d.position_big is None else R_m @ d.position_big + t_m
@@ -200,12 +199,26 @@ class LandmarkFrontend(Frontend):
             self.pending.append(_Obs(msg.t, R @ pos + tr, R @ cov @ R.T, probs, msg.landmark_id, msg.origin))
             self.accepted += 1
 
-    def _colour(self, d, planar: bool) -> Optional[np.ndarray]:
+    def _colours(self, dets: list, planar: bool) -> list[Optional[np.ndarray]]:
+        """Class probabilities of a sweep's detections; the 3D profile classifier runs once a sweep on
+        all of them (one torch call costs ~0.1 ms whatever its batch)."""
         cc = self.cfg.colour
-        if not cc.lidar_intensity or d.intensity is None:
-            return None
+        out: list[Optional[np.ndarray]] = [None] * len(dets)
+        if not cc.lidar_intensity:
+            return out
         if planar:
-            return planar_probs(d.intensity, cc.planar_dark_threshold, cc.planar_bright_threshold)
+            return [None if d.intensity is None else planar_probs(d.intensity, cc.planar_dark_threshold,
+                                                                  cc.planar_bright_threshold) for d in dets]
+        todo = [a for a, d in enumerate(dets) if d.intensity is not None]
+        if not todo or self._load_classifier() is None:
+            return out
+        probs = self._classifier.predict(np.array([profile_features(dets[a].heights, dets[a].intensity) for a in todo]))
+        for a, p in zip(todo, probs):
+            out[a] = p if p.max() >= cc.min_confidence else None
+        return out
+
+    def _load_classifier(self):
+        cc = self.cfg.colour
         if self._classifier is None:
             path = cc.intensity_weights or str(DEFAULT_INTENSITY_WEIGHTS)
             try:
@@ -213,10 +226,7 @@ class LandmarkFrontend(Frontend):
             except FileNotFoundError:
                 self._classifier = False
                 self.stats["no_intensity_classifier"] += 1
-        if self._classifier is False:
-            return None
-        p = self._classifier.predict(profile_features(d.heights, d.intensity))[0]
-        return p if p.max() >= cc.min_confidence else None
+        return None if self._classifier is False else self._classifier
 
     # -- the frontend's own incremental estimate -----------------------------------------------------
     def _value_of(self, pg: PoseGraph, key: int):

@@ -46,8 +46,11 @@ def profile_features(heights: np.ndarray, intensity: np.ndarray) -> np.ndarray:
     """Normalised 8x8 (height above ground, intensity) histogram, the top height and log point count."""
     hgt = np.asarray(heights, dtype=np.float64)
     inten = np.asarray(intensity, dtype=np.float64)
-    hist, _, _ = np.histogram2d(np.clip(hgt, 0, H_EDGES[-1] - 1e-6), np.clip(inten, 0, 255.9), bins=(H_EDGES, I_EDGES))
-    hist = hist.ravel() / max(1, len(hgt))
+    # np.histogram2d's bins by searchsorted, without its per-call overhead (0.2 ms a cluster)
+    nh, ni = len(H_EDGES) - 1, len(I_EDGES) - 1
+    ih = np.searchsorted(H_EDGES, np.clip(hgt, 0, H_EDGES[-1] - 1e-6), side="right") - 1
+    ii = np.searchsorted(I_EDGES, np.clip(inten, 0, 255.9), side="right") - 1
+    hist = np.bincount(ih * ni + ii, minlength=nh * ni).astype(np.float64) / max(1, len(hgt))
     return np.concatenate([hist, [float(hgt.max()) if len(hgt) else 0.0, np.log1p(len(hgt))]]).astype(np.float32)
 
 

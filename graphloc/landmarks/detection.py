@@ -359,11 +359,8 @@ def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Re
         z0 = -(a * c[0] + b * c[1] + d) / cc  # ground under the cone: its reference point is the base
         det = Detection(float(times[idx].mean()), np.array([c[0], c[1], z0]), centroid_covariance(c, len(idx), cfg),
                         len(idx), width, None if inten is None else inten[idx], hk[idx], origin=scan.origin)
-        if big is not None:
-            if step is not None:
-                cb = _ring_centre(q, hk[idx], ring_k[idx], step, big)
-            else:
-                cb = (q + _DEPTH_FACTOR * big.radius_at(hk[idx])[:, None] * u).mean(axis=0)
+        if big is not None:  # per return: few cones are big, and this is half the cost of ring by ring
+            cb = (q + _DEPTH_FACTOR * big.radius_at(hk[idx])[:, None] * u).mean(axis=0)
             det.position_big = np.array([cb[0], cb[1], -(a * cb[0] + b * cb[1] + d) / cc])
             # returns above the small cone's top (plus the ground fit's inlier band) are a big cone's; none
             # there decides nothing (the rings may pass above or below it)
