@@ -87,7 +87,7 @@ class _Lm:
 
     @property
     def cov2(self) -> np.ndarray:
-        return np.linalg.inv(self.info + np.eye(2) * 1e-9)
+        return _inv2(self.info + np.eye(2) * 1e-9)
 
     @property
     def probs(self) -> np.ndarray:
@@ -96,6 +96,14 @@ class _Lm:
         if self._probs_of is not self.logp:
             self._probs, self._probs_of = combine(self.logp), self.logp
         return self._probs
+
+
+def _inv2(A: np.ndarray) -> np.ndarray:
+    """Inverse of a 2x2 matrix in closed form (np.linalg.inv costs 25 us of call overhead, and the
+    frontend inverts a few per detection)."""
+    a, b, c, d = float(A[0, 0]), float(A[0, 1]), float(A[1, 0]), float(A[1, 1])
+    det = a * d - b * c
+    return np.array([[d, -b], [-c, a]]) / det
 
 
 def _yaw(R: np.ndarray) -> float:
@@ -647,7 +655,7 @@ class LandmarkFrontend(Frontend):
 
     def _info_world(self, T: gtsam.Pose3, cov: np.ndarray) -> np.ndarray:
         R2 = T.rotation().matrix()[:2, :2]
-        return np.linalg.inv(R2 @ cov[:2, :2] @ R2.T)
+        return _inv2(R2 @ cov[:2, :2] @ R2.T)
 
     def _factor(self, k: int, j: int, p: np.ndarray, cov: np.ndarray,
                 at: Optional[np.ndarray] = None) -> gtsam.NonlinearFactor:
@@ -671,7 +679,9 @@ class LandmarkFrontend(Frontend):
         n = q / rq
         J = np.vstack([B.T @ (np.eye(3) - np.outer(n, n)) / rq, n[None, :]])
         S = J @ cov @ J.T + np.diag([self.cfg.bearing_sigma_floor_rad ** 2] * 2 + [self.cfg.range_sigma_floor_m ** 2])
-        base = noise.from_covariance(S)
+        # S is positive definite by construction (a covariance carried by J plus diagonal floors): GTSAM's
+        # own Cholesky, without from_covariance's eigenvalue check (a third of this function's time)
+        base = gtsam.noiseModel.Gaussian.Covariance(0.5 * (S + S.T))
         model = noise.robust(base, self.cfg.robust, self.cfg.robust_k)
         return gtsam.BearingRangeFactor3D(X(k), L(j), u, r, model)
 

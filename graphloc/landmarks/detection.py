@@ -231,16 +231,16 @@ def centroid_covariance(centre_xy: np.ndarray, n: int, cfg: DetectionConfig) -> 
     calibrated wheel scale then follows). The landmark frontend re-evaluates this at the predicted
     range when it makes the factor.
     """
-    rng = float(np.hypot(*centre_xy))
-    u = centre_xy / max(rng, 1e-9)
+    x, y = float(centre_xy[0]), float(centre_xy[1])
+    rng = float(np.hypot(x, y))
+    ux, uy = (x / rng, y / rng) if rng > 1e-9 else (1.0, 0.0)
     s_r = max(cfg.range_sigma_min, cfg.range_sigma_rel * rng)
     s_t = rng * cfg.bearing_sigma_rad
-    R = np.array([[u[0], -u[1]], [u[1], u[0]]])
-    c2 = R @ np.diag([s_r ** 2 / n + cfg.centroid_sigma_floor_m ** 2, s_t ** 2 / n + cfg.centroid_sigma_floor_m ** 2]) @ R.T
-    cov = np.zeros((3, 3))
-    cov[:2, :2] = c2
-    cov[2, 2] = cfg.z_sigma_m ** 2
-    return cov
+    fl = cfg.centroid_sigma_floor_m ** 2
+    vr, vt = s_r ** 2 / n + fl, s_t ** 2 / n + fl  # radial, tangential: R diag(vr, vt) R^T in closed form
+    cxy = (vr - vt) * ux * uy
+    return np.array([[vr * ux * ux + vt * uy * uy, cxy, 0.0], [cxy, vr * uy * uy + vt * ux * ux, 0.0],
+                     [0.0, 0.0, cfg.z_sigma_m ** 2]])
 
 
 def is_planar(scan: LidarScan) -> bool:
