@@ -4,8 +4,11 @@ What it does per keyframe, and why:
 
 1. Detections (from LiDAR scans via ``graphloc.landmarks.detection``, or LandmarkObservation
    messages from an upstream detector) wait until the keyframe after their own time exists, then
-   are moved into the frame of the keyframe before it by interpolating the odometry between the
-   two (a sweep spans a metre at racing speed: the sweep stamp is not the detection's time).
+   are moved into the frame of the keyframe before it (a sweep spans a metre at racing speed: the
+   sweep stamp is not the detection's time): by the step the new keyframe's odometry factor predicts
+   at the latest calibration estimate, followed inside the step as the raw odometry moved (braking
+   and turning in are not linear in time). A cone is placed as a small or a big one by what its
+   landmark's sightings showed (``detection``'s size verdicts).
 2. Association needs the current estimate, not the dead-reckoned guess (after a lap the odometry is
    metres off), so the frontend keeps its own iSAM2 over every factor in the PoseGraph plus its own;
    each keyframe costs one incremental update. Detections are associated (ICNN, JCBB or the hybrid,
@@ -552,8 +555,8 @@ class LandmarkFrontend(Frontend):
         self.stats["predicted_steps"] += 1
 
     def _motion_after(self, pg: PoseGraph, k: int) -> gtsam.Pose3:
-        """Body motion from keyframe k to k+1 for placing detections made in between: the graph's
-        prediction (:meth:`_predict_step`) where there is one, else the blend below.
+        """Body motion from keyframe k to k+1 for placing detections made in between: the odometry
+        factor's prediction (:meth:`_predict_step`) where there is one, else the blend below.
 
         The odometry's own step is wrong by its slip (6 % at 6 m/s^2 in the simulator: 5 cm over a
         sweep); the previous step of the estimate is right but one step old. Their blend: the
