@@ -42,6 +42,10 @@ class OnlineConfig(BaseModel):
     align_timeout_s: float = Field(30.0, gt=0.0, description="start unrotated if no GNSS course by then")
     gate_probability: Optional[float] = Field(0.999, gt=0.5, lt=1.0, description="online chi-square gate on fixes; None: off")
     prune_every: int = Field(50, ge=1, description="drop frontend history older than the window every N keyframes")
+    estimator_nice: int = Field(
+        5, ge=0, le=19, description="the estimator process runs this much nicer than the server: the server's "
+        "receive, journal and IMU-rate answers then preempt its keyframe work when the two share a core "
+        "(0: same priority)")
     max_message_bytes: int = Field(16 * 1024 * 1024, ge=1024, description="bigger frames are rejected unread")
     max_points: int = Field(400_000, ge=10)
     queue_max: int = Field(2000, ge=10, description="messages in flight to the estimator before the server stops reading")

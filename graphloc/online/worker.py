@@ -44,6 +44,23 @@ def build_estimator(spec: dict[str, Any], predict: bool = False, record_trajecto
                            prior=prior, record_trajectory=record_trajectory)
 
 
+def _lower_priority(nice: int) -> None:
+    """Make this process nicer than the server: an unprivileged process may lower its own priority.
+
+    Why: on a small machine the server (receive, journal, IMU-rate pose) and this process (keyframes:
+    KISS-ICP, iSAM2) share cores, and the scheduler would give each its turn; the server's work is a
+    fraction of a millisecond a message and waits on nothing, so it should run the moment a frame
+    arrives rather than after the estimator's time slice.
+    """
+    import os
+
+    if nice > 0:
+        try:
+            os.nice(nice)
+        except OSError:  # a platform without it: the same priority, nothing lost
+            pass
+
+
 def worker_main(in_q, out_q, spec: dict[str, Any]) -> None:
     import numpy as np
 
@@ -57,6 +74,7 @@ def worker_main(in_q, out_q, spec: dict[str, Any]) -> None:
         return
     errors: dict[str, int] = {}
     gc_pauses = GcPauses()
+    _lower_priority(est.online.estimator_nice)
     out_q.put(("ready", est.status()))
     last_stats = 0.0
     max_points = est.online.max_points
