@@ -53,7 +53,7 @@ class GraphBuilder:
             self.frontends["lidar"].motion_hint = self.frontends["odom"].predict  # type: ignore[attr-defined]
         if "landmarks" in self.frontends and "odom" in self.frontends:
             # where inside a keyframe step each detection was made (braking and accelerating)
-            self.frontends["landmarks"].motion_hint = self.frontends["odom"].predict  # type: ignore[attr-defined]
+            self.frontends["landmarks"].motion_hint = self.frontends["odom"].predict_many  # type: ignore[attr-defined]
         if "lidar" in self.frontends and "imu" in self.frontends:
             self.frontends["lidar"].rotation_hint = self.frontends["imu"].gyro_rotation  # type: ignore[attr-defined]
         if "odom" in self.frontends and "imu" in self.frontends:

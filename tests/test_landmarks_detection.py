@@ -263,21 +263,19 @@ def test_detection_placed_inside_a_step_by_the_odometry_shape():
             T = T.compose(gtsam.Pose3.Expmap(np.array([0, 0, w_dot * tm * dt, (v0 + a * tm) * dt, 0, 0])))
         return T
 
-    def odometry(t0: float, t1: float) -> gtsam.Pose3:  # the wheels over-read by 2 % (slip)
-        d = truth(t0, t1)
-        return gtsam.Pose3(d.rotation(), d.translation() * 1.02)
+    def odometry(t0: float, ends: list[float]) -> list[gtsam.Pose3]:  # the wheels over-read by 2 % (slip)
+        return [gtsam.Pose3(d.rotation(), d.translation() * 1.02) for d in (truth(t0, t1) for t1 in ends)]
 
     pg = PoseGraph()
     pg.add_keyframe(0.0, gtsam.Pose3())
     pg.add_keyframe(0.1, truth(0.0, 0.1))
     fe = LandmarkFrontend(LandmarkConfig(), FrontendContext(datum=None))
     step = truth(0.0, 0.1)  # what the calibrated odometry factor predicts
-    assert fe._within_step(pg, 0, step) is None  # no odometry wired: the caller interpolates in time
+    ts = [0.05, 0.02, 0.08]
+    assert fe._within_step(pg, 0, step, ts) == [None] * 3  # no odometry wired: the caller interpolates in time
     fe.motion_hint = odometry
-    at = fe._within_step(pg, 0, step)
-    for t in (0.02, 0.05, 0.08):
+    for t, D in zip(ts, fe._within_step(pg, 0, step, ts)):
         exact = truth(0.0, t)
-        D = at(t)
         assert np.linalg.norm(D.translation() - exact.translation()) < 2e-4
         assert abs(D.rotation().yaw() - exact.rotation().yaw()) < 2e-5
     lin = gtsam.Pose3.Expmap(gtsam.Pose3.Logmap(step) * 0.5)

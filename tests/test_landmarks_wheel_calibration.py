@@ -123,3 +123,23 @@ def test_calibration_states_recover_simulated_errors() -> None:
     assert c[1] == pytest.approx(0.01, abs=0.002)
     err = [abs(res.atPose3(X(i)).x() - np.interp(tk, t, x_true)) for i, tk in enumerate(kt)]
     assert np.mean(err) < 0.01
+
+
+def test_twist_integration_to_many_ends_matches_one_at_a_time() -> None:
+    """One pass to every detection time of a sweep gives what each integration from t0 alone gives:
+    the same pieces, so the same poses to the last bit (ends before t0, past the last stamp and
+    exactly on a stamp included)."""
+    from graphloc.frontend.wheel_odometry import integrate_twist_to
+
+    rng = np.random.default_rng(3)
+    t = list(np.cumsum(rng.uniform(0.005, 0.03, 40)))
+    tw = [rng.normal(size=6) for _ in t]
+    for linear in (False, True):
+        t0 = float(t[5] + 0.004)
+        ends = sorted([t0 - 0.01, t0 + 0.001, float(t[9]), float(t[12]) + 0.002, float(t[-1]) + 0.05])
+        many = integrate_twist_to(t, tw, t0, ends, linear)
+        assert len(many) == len(ends)
+        for e, m in zip(ends, many):
+            assert np.array_equal(m.matrix(), integrate_twist(t, tw, t0, e, linear).matrix())
+        assert np.array_equal(many[0].matrix(), np.eye(4))  # an end before t0: no motion
+        assert not np.allclose(many[-1].matrix(), many[-2].matrix())

@@ -28,6 +28,7 @@ associations that slip through.
 from __future__ import annotations
 
 import bisect
+import math
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -35,7 +36,7 @@ from typing import Any, Callable, Optional
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import L
+from gtsam.symbol_shorthand import L, R
 
 from ..graph import noise
 from ..graph.pose_graph import PoseGraph, X
@@ -85,8 +86,14 @@ class _Lm:
     truth: Counter = field(default_factory=Counter)
     pending: list = field(default_factory=list)  # tentative sightings: (keyframe, world xyz, _Obs, pose)
     sizes: Counter = field(default_factory=Counter)  # sightings whose returns said "small" / "big"
+    # the variable standing for it in the frontend's own iSAM2 (None: L(j)); a revisit starts a new one
+    key: Optional[int] = None
     _probs: Optional[np.ndarray] = field(default=None, repr=False)
     _probs_of: Optional[np.ndarray] = field(default=None, repr=False)
+
+    @property
+    def isam_key(self) -> int:
+        return L(self.j) if self.key is None else self.key
 
     @property
     def cov2(self) -> np.ndarray:
@@ -107,6 +114,14 @@ def _inv2(A: np.ndarray) -> np.ndarray:
     a, b, c, d = float(A[0, 0]), float(A[0, 1]), float(A[1, 0]), float(A[1, 1])
     det = a * d - b * c
     return np.array([[d, -b], [-c, a]]) / det
+
+
+def _inv2_all(A: np.ndarray) -> np.ndarray:
+    """:func:`_inv2` of a stack (m, 2, 2)."""
+    out = np.empty_like(A)
+    out[:, 0, 0], out[:, 1, 1] = A[:, 1, 1], A[:, 0, 0]
+    out[:, 0, 1], out[:, 1, 0] = -A[:, 0, 1], -A[:, 1, 0]
+    return out / (A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0])[:, None, None]
 
 
 def _yaw(R: np.ndarray) -> float:
@@ -130,6 +145,7 @@ class LandmarkFrontend(Frontend):
         self.lms: dict[int, _Lm] = {}
         self.tentative: dict[int, _Lm] = {}
         self._next_j = 0
+        self._revisits = 0  # iSAM2 variables R(n) started by revisits (_revisit_key)
         self._truth_to_j: dict[int, int] = {}
         p = gtsam.ISAM2Params()
         p.setRelinearizeThreshold(cfg.isam_relinearize_threshold)
@@ -148,7 +164,7 @@ class LandmarkFrontend(Frontend):
         self._cal_keys: list[int] = []  # those of the last factor used
         # body(t0)_T_body(t1) from the raw odometry between any two times (the wheel frontend's predict,
         # wired by the estimator): where inside a keyframe step the car was at a detection's time
-        self.motion_hint: Optional[Callable[[float, float], Optional[gtsam.Pose3]]] = None
+        self.motion_hint: Optional[Callable[[float, list[float]], list[Optional[gtsam.Pose3]]]] = None
         self._new_f = gtsam.NonlinearFactorGraph()
         self._new_v = gtsam.Values()
         self.stats: Counter = Counter()
@@ -358,19 +374,37 @@ class LandmarkFrontend(Frontend):
         self._update()
         self._step.pop(i - 2, None)
         if X(i) in self._in_isam:
-            est = self.isam.calculateEstimatePose3(X(i))
+            est = self._latest_pose(i)
             self._est_pose = {i: est}
             self._est_hist[i] = est
             self._est_hist.pop(i - 3, None)
             self._odom_rel.pop(i - 3, None)
             pg.values.update(X(i), est)
-            # cheap now: the update's delta is fresh
-            self._cal = {key: np.asarray(self.isam.calculateEstimateVector(key), dtype=np.float64)
-                         for key in self._cal_keys if key in self._in_isam}
         if i % 50 == 0:
             self._refresh_all()
         self.update_ms.append((time.perf_counter() - t0) * 1e3 + self._det_acc)
         self._det_acc = 0.0
+
+    def _latest_pose(self, i: int) -> gtsam.Pose3:
+        """X(i) after this keyframe's update: solved every ``estimate_every`` keyframes, in between the
+        last one carried by the step the odometry factor predicts.
+
+        Why not solve every time: iSAM2 back-substitutes lazily, and with relinearization every
+        ``isam_relinearize_skip`` updates a keyframe that asks for no estimate costs no back-substitution
+        (on ten small_track laps that was 2.7 ms of a 16 ms update). The pose is only where detections
+        are associated from and the linearization point of their factors' weights; the predicted step
+        is the calibrated odometry, millimetres off over a few keyframes.
+        """
+        prev = self._est_pose.get(i - 1)
+        step = self._step.get(i - 1)
+        if prev is not None and step is not None and i % self.cfg.estimate_every:
+            self.stats["predicted_poses"] += 1
+            return prev.compose(step)
+        est = self.isam.calculateEstimatePose3(X(i))
+        # cheap now: the update's delta is fresh
+        self._cal = {key: np.asarray(self.isam.calculateEstimateVector(key), dtype=np.float64)
+                     for key in self._cal_keys if key in self._in_isam}
+        return est
 
     def finalize(self, pg: PoseGraph) -> None:
         covered = self._sync(pg)
@@ -400,11 +434,15 @@ class LandmarkFrontend(Frontend):
                 elif c == "l" and pg.values.exists(key):
                     pg.values.update(key, est.atPoint3(key))
             self._refresh_all(est)
+            for lm in self.lms.values():
+                if lm.key is not None and pg.values.exists(L(lm.j)):
+                    pg.values.update(L(lm.j), np.asarray(lm.xyz, dtype=np.float64))
 
     def _refresh_all(self, est: Optional[gtsam.Values] = None) -> None:
-        keys = [j for j in self.lms if L(j) in self._in_isam]
-        for j in keys:
-            self.lms[j].xyz = (est.atPoint3(L(j)) if est is not None else self.isam.calculateEstimatePoint3(L(j)))
+        for lm in self.lms.values():
+            key = lm.isam_key
+            if key in self._in_isam:
+                lm.xyz = est.atPoint3(key) if est is not None else self.isam.calculateEstimatePoint3(key)
 
     def _load_map(self, pg: PoseGraph) -> None:
         floor = self.cfg.map_sigma_floor_m
@@ -439,13 +477,12 @@ class LandmarkFrontend(Frontend):
         xi = gtsam.Pose3.Logmap(rel)
         z, Rz = [], []
         keep = []
-        along = self._within_step(pg, k, rel) if k + 1 < len(pg) else None
-        for o in obs:
+        along = self._within_step(pg, k, rel, [o.t for o in obs]) if k + 1 < len(pg) else [None] * len(obs)
+        for o, D in zip(obs, along):
             dt = o.t - pg.times[k]
             if min(abs(dt), abs(pg.times[min(k + 1, len(pg) - 1)] - o.t)) > self.cfg.max_keyframe_dt_s:
                 self.rejections.add("far_from_keyframe", o.origin)
                 continue
-            D = along(o.t) if along is not None else None
             if D is None:
                 D = gtsam.Pose3.Expmap(xi * (dt / span)) if span > 0 else gtsam.Pose3()
             Rd = D.rotation().matrix()
@@ -477,9 +514,10 @@ class LandmarkFrontend(Frontend):
                 self._tentative(pg, k, T, o)
         self._expire(k)
 
-    def _within_step(self, pg: PoseGraph, k: int, step: gtsam.Pose3) -> Optional[Callable[[float], Optional[gtsam.Pose3]]]:
-        """body(t_k)_T_body(t) for t inside the step k -> k+1: the odometry's own motion up to t, its
-        distance and turn rescaled to match ``step`` (None: no odometry).
+    def _within_step(self, pg: PoseGraph, k: int, step: gtsam.Pose3,
+                     ts: list[float]) -> list[Optional[gtsam.Pose3]]:
+        """body(t_k)_T_body(t) for each t of ``ts`` inside the step k -> k+1: the odometry's own motion
+        up to t, its distance and turn rescaled to match ``step`` (None: no odometry, or t not after t_k).
 
         Why not ``step`` at the time fraction: at 6-8 m/s^2 of braking or acceleration the car is not
         halfway along a 0.1 s step at its midpoint but dt^2 a / 8 = 7.5-10 mm off, and entering a turn
@@ -487,28 +525,25 @@ class LandmarkFrontend(Frontend):
         scales the odometry's distance and the track width its turn, not their shape within one step.
         """
         hint = self.motion_hint
+        none: list[Optional[gtsam.Pose3]] = [None] * len(ts)
         if hint is None:
-            return None
+            return none
         t0, t1 = pg.times[k], pg.times[k + 1]
-        full = hint(t0, t1)
+        inside = sorted(set(t for t in ts if t > t0))
+        got = hint(t0, inside + [t1])  # one pass over the odometry for the whole sweep
+        full = got[-1]
         if full is None:
-            return None
+            return none
         d_full = float(np.linalg.norm(full.translation()))
         a_full = float(np.linalg.norm(gtsam.Rot3.Logmap(full.rotation())))
         if d_full < 1e-3:
-            return None
+            return none
         s_t = float(np.linalg.norm(step.translation())) / d_full
         s_r = float(np.linalg.norm(gtsam.Rot3.Logmap(step.rotation()))) / a_full if a_full > 1e-6 else 1.0
-
-        def at(t: float) -> Optional[gtsam.Pose3]:
-            if t <= t0:
-                return None
-            part = hint(t0, t)
-            if part is None:
-                return None
-            return gtsam.Pose3(gtsam.Rot3.Expmap(gtsam.Rot3.Logmap(part.rotation()) * s_r), part.translation() * s_t)
-
-        return at
+        at = {t: None if part is None else gtsam.Pose3(gtsam.Rot3.Expmap(gtsam.Rot3.Logmap(part.rotation()) * s_r),
+                                                       part.translation() * s_t)
+              for t, part in zip(inside, got[:-1])}
+        return [at.get(t) for t in ts]
 
     def _keep_odometry(self, f: gtsam.NonlinearFactor, keys: list[int]) -> None:
         """Remember an odometry factor between consecutive keyframes (and, at most, vector states such
@@ -599,8 +634,8 @@ class LandmarkFrontend(Frontend):
             # the cached positions are refreshed every 50 keyframes; after a loop closure the map
             # moves by metres in between, so candidates are read from iSAM2 now
             for lm in lms:
-                if L(lm.j) in self._in_isam:
-                    lm.xyz = self.isam.calculateEstimatePoint3(L(lm.j))
+                if lm.isam_key in self._in_isam:
+                    lm.xyz = self.isam.calculateEstimatePoint3(lm.isam_key)
             xyz = np.array([lm.xyz for lm in lms])
             h3 = (xyz - tw) @ Rw
             keep = np.flatnonzero(np.hypot(h3[:, 0], h3[:, 1]) < self.cfg.detection.max_range + 3.0)
@@ -617,18 +652,19 @@ class LandmarkFrontend(Frontend):
             C = self.isam.marginalCovariance(X(k_pose))  # [rot, trans] in the body frame
             idx = [3, 4, 2]
             pose_cov = pose_cov + C[np.ix_(idx, idx)]
-            P = np.array([R2.T @ (self.isam.marginalCovariance(L(lm.j))[:2, :2] if L(lm.j) in self._in_isam else lm.cov2)
+            P = np.array([R2.T @ (self.isam.marginalCovariance(lm.isam_key)[:2, :2] if lm.isam_key in self._in_isam else lm.cov2)
                           @ R2 for lm in lms])
         else:
-            P = np.array([R2.T @ lm.cov2 @ R2 for lm in lms])
+            P = np.einsum("ji,mjk,kl->mil", R2, _inv2_all(np.array([lm.info for lm in lms]) + np.eye(2) * 1e-9), R2)
         allowed = np.ones((len(obs), len(lms)), bool)
-        if ac.use_colour:
-            for a, o in enumerate(obs):
-                if o.probs is None:
-                    continue
-                for b, lm in enumerate(lms):
-                    if lm.n and float(o.probs @ lm.probs) < ac.min_colour_agreement:
-                        allowed[a, b] = False
+        have = [a for a, o in enumerate(obs) if o.probs is not None] if ac.use_colour else []
+        seen = np.array([lm.n > 0 for lm in lms])
+        if have and seen.any():
+            # colour as a constraint: a pairing whose class distributions agree too little is not allowed
+            # (landmarks never sighted, e.g. loaded without colour, constrain nothing)
+            Lp = np.array([lm.probs if lm.n else np.zeros(len(CLASSES)) for lm in lms])
+            agree = np.array([obs[a].probs for a in have]) @ Lp.T
+            allowed[have] = ~((agree < ac.min_colour_agreement) & seen[None, :])
         pb = AssociationProblem(z, Rz, h, P, pose_cov, allowed, ac.gate_probability)
         n_cand = pb.candidates()
         assign, ran_jcbb = associate(pb, ac.method, ac.jcbb_max_nodes)
@@ -672,27 +708,43 @@ class LandmarkFrontend(Frontend):
         expanded by 2.2e-4 with exact, noise-only detections (noise x0.5: 0.85e-4), and by less than
         0.1e-4 with the Jacobian at the prediction (the same rule as ``centroid_covariance``'s range).
         """
-        r = float(np.linalg.norm(p))
+        # 3x3 algebra on Python floats: numpy's per-call overhead (3-8 us a call on this kind of
+        # machine) made this function 150 us, for a dozen multiply-adds per entry
+        px, py, pz = (float(v) for v in p)
+        r = math.sqrt(px * px + py * py + pz * pz)
         u = gtsam.Unit3(p)
-        B = u.basis()
-        q = p if at is None else np.asarray(at, dtype=np.float64)
-        rq = float(np.linalg.norm(q))
-        if not np.isfinite(rq) or rq < 1e-3:
-            q, rq = p, r
-        n = q / rq
-        J = np.vstack([B.T @ (np.eye(3) - np.outer(n, n)) / rq, n[None, :]])
-        S = J @ cov @ J.T + np.diag([self.cfg.bearing_sigma_floor_rad ** 2] * 2 + [self.cfg.range_sigma_floor_m ** 2])
+        (b00, b01), (b10, b11), (b20, b21) = u.basis().tolist()
+        qx, qy, qz = (px, py, pz) if at is None else (float(at[0]), float(at[1]), float(at[2]))
+        rq = math.sqrt(qx * qx + qy * qy + qz * qz)
+        if not math.isfinite(rq) or rq < 1e-3:
+            qx, qy, qz, rq = px, py, pz, r
+        nx, ny, nz = qx / rq, qy / rq, qz / rq
+        d0 = b00 * nx + b10 * ny + b20 * nz
+        d1 = b01 * nx + b11 * ny + b21 * nz
+        # J = [B^T (I - n n^T) / rq; n^T]: bearing (Unit3 tangent) and range rows at the prediction
+        J = (((b00 - d0 * nx) / rq, (b10 - d0 * ny) / rq, (b20 - d0 * nz) / rq),
+             ((b01 - d1 * nx) / rq, (b11 - d1 * ny) / rq, (b21 - d1 * nz) / rq), (nx, ny, nz))
+        C = cov.tolist()
+        JC = [[a[0] * C[0][c] + a[1] * C[1][c] + a[2] * C[2][c] for c in range(3)] for a in J]
+        S = [[ja[0] * jb[0] + ja[1] * jb[1] + ja[2] * jb[2] for jb in J] for ja in JC]
+        for r_ in range(3):
+            for c_ in range(r_):
+                S[r_][c_] = S[c_][r_] = 0.5 * (S[r_][c_] + S[c_][r_])
+        fb = self.cfg.bearing_sigma_floor_rad ** 2
+        S[0][0] += fb
+        S[1][1] += fb
+        S[2][2] += self.cfg.range_sigma_floor_m ** 2
         # S is positive definite by construction (a covariance carried by J plus diagonal floors): GTSAM's
         # own Cholesky, without from_covariance's eigenvalue check (a third of this function's time)
-        base = gtsam.noiseModel.Gaussian.Covariance(0.5 * (S + S.T))
+        base = gtsam.noiseModel.Gaussian.Covariance(np.array(S))
         model = noise.robust(base, self.cfg.robust, self.cfg.robust_k)
         return gtsam.BearingRangeFactor3D(X(k), L(j), u, r, model)
 
     def _emit(self, pg: PoseGraph, k: int, j: int, p: np.ndarray, cov: np.ndarray, truth: Optional[int],
-              at: Optional[np.ndarray] = None) -> None:
+              at: Optional[np.ndarray] = None, isam_key: Optional[int] = None) -> None:
         f = self._factor(k, j, p, cov, at)
         pg.add(f, self.tag, t=pg.times[k], landmark=j, keyframe=k)
-        self._new_f.add(f)
+        self._new_f.add(f if isam_key is None or isam_key == L(j) else f.rekey([X(k), isam_key]))
         self.associations.append((k, j, p[:2].copy(), truth))
         self.stats["factors"] += 1
 
@@ -754,9 +806,38 @@ class LandmarkFrontend(Frontend):
         if self._beyond_range(s):
             self.rejections.add("beyond_max_range_predicted", o.origin)
             return
+        key = self._revisit_key(lm, k)
         self._observe(lm, k, T, o)
-        self._emit(pg, k, lm.j, self._placed(lm, o), self._factor_cov(o, s), o.truth, self._predicted_body(o, s))
+        self._emit(pg, k, lm.j, self._placed(lm, o), self._factor_cov(o, s), o.truth, self._predicted_body(o, s), key)
         self.stats["matched"] += 1
+
+    def _revisit_key(self, lm: _Lm, k: int) -> int:
+        """The iSAM2 variable a sighting of ``lm`` at keyframe k goes to: the landmark's current one, or,
+        when it comes back into view after ``isam_revisit_gap_keyframes``, a new one held by a prior at
+        the landmark's estimate (its covariance from its sightings, floored at ``map_sigma_floor_m``).
+
+        Why: this iSAM2 only says where the car is for association. Tied to the variable it had a lap
+        ago, each sighting re-eliminates every clique from that landmark's to the root: on ten
+        small_track laps the update grew from 1.2 ms in the first lap to 10 ms from the fifth. With a
+        new variable per visit the frontend localizes against the map it already built (what the
+        KTH car was to do after its first lap) and each update stays at first-lap cost. The PoseGraph,
+        and so the batch solution and the cone map, keep one variable per landmark with every sighting.
+        """
+        key = lm.isam_key
+        gap = self.cfg.isam_revisit_gap_keyframes
+        if not gap or lm.last_k < 0 or k - lm.last_k <= gap or key not in self._in_isam:
+            return key
+        new = R(self._revisits)
+        self._revisits += 1
+        fl = self.cfg.map_sigma_floor_m ** 2
+        C = np.eye(3) * (self.cfg.detection.z_sigma_m ** 2 + fl)
+        C[:2, :2] = (lm.cov2 if lm.n else np.zeros((2, 2))) + np.eye(2) * fl
+        xyz = np.asarray(lm.xyz, dtype=np.float64)
+        self._new_v.insert(new, xyz)
+        self._new_f.add(gtsam.PriorFactorPoint3(new, xyz, noise.from_covariance(C)))
+        lm.key = new
+        self.stats["isam_revisits"] += 1
+        return new
 
     def _tentative(self, pg: PoseGraph, k: int, T: gtsam.Pose3, o: _Obs) -> None:
         ac = self.cfg.association
@@ -790,20 +871,27 @@ class LandmarkFrontend(Frontend):
 
     def _confirm(self, pg: PoseGraph, lm: _Lm) -> None:
         del self.tentative[lm.j]
-        lm.confirmed = True
-        self.lms[lm.j] = lm
         if self._is_big(lm):  # its tentative position is the mean of small-cone placements
             lm.xyz = np.mean([self._world_xy(T, self._placed(lm, o)) for _, _, o, T in lm.pending], axis=0)
-            self.stats["big_cones"] += 1
-        pg.values.insert(L(lm.j), lm.xyz)
-        self._new_v.insert(L(lm.j), lm.xyz)
+        keep = []
         for k, _, o, T in lm.pending:
             s = self._predicted(o, T, lm.xyz)
             if self._beyond_range(s):
                 self.rejections.add("beyond_max_range_predicted", o.origin)
-                continue
-            self._emit(pg, k, lm.j, self._placed(lm, o), self._factor_cov(o, s), o.truth, self._predicted_body(o, s))
+            else:
+                keep.append((k, o, s))
         lm.pending = []
+        if not keep:  # every sighting beyond the range once placed: no factor would hold the variable
+            self.stats["tentative_dropped"] += 1
+            return
+        lm.confirmed = True
+        self.lms[lm.j] = lm
+        if self._is_big(lm):
+            self.stats["big_cones"] += 1
+        pg.values.insert(L(lm.j), lm.xyz)
+        self._new_v.insert(L(lm.j), lm.xyz)
+        for k, o, s in keep:
+            self._emit(pg, k, lm.j, self._placed(lm, o), self._factor_cov(o, s), o.truth, self._predicted_body(o, s))
         self.stats["confirmed"] += 1
 
     def _given(self, pg: PoseGraph, k: int, T: gtsam.Pose3, o: _Obs) -> None:

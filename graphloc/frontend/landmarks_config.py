@@ -159,6 +159,12 @@ class LandmarkConfig(_M):
     robust: Literal["none", "huber", "cauchy", "tukey"] = "huber"
     robust_k: float = Field(2.0, gt=0.0)
     anchor_sigma: float = Field(1e-3, gt=0.0, description="prior on the first pose of the frontend's own iSAM2 estimate")
+    estimate_every: int = Field(5, ge=1, description="solve the frontend's iSAM2 for the newest pose every this many "
+                                "keyframes, carry it by the predicted odometry step in between (1: every keyframe)")
+    isam_revisit_gap_keyframes: int = Field(
+        30, ge=0, description="a landmark seen again after this many keyframes out of view gets a new variable in the "
+        "frontend's own iSAM2, held by a prior at its estimate (update cost flat over laps; the graph keeps one "
+        "variable); 0: one variable throughout")
     isam_relinearize_threshold: float = Field(0.05, gt=0.0)
     isam_relinearize_skip: int = Field(10, ge=1, description="relinearize every this many updates: latency")
     isam_factorization: Literal["QR", "CHOLESKY"] = Field(

@@ -11,7 +11,7 @@ are states and the steps only carry the encoders' white noise (graphloc.frontend
 from __future__ import annotations
 
 import bisect
-from typing import Callable, Optional
+from typing import Callable, Optional, Sequence
 
 import gtsam
 import numpy as np
@@ -24,37 +24,50 @@ from .base import Frontend, FrontendContext
 from .wheel_calibration import S, calibrated_odometry_factor
 from .wheel_spin import SpinDetector
 
-__all__ = ["WheelOdometryFrontend", "integrate_twist"]
+__all__ = ["WheelOdometryFrontend", "integrate_twist", "integrate_twist_to"]
+
+
+def integrate_twist_to(times: list[float], twists: list[np.ndarray], t0: float, ends: Sequence[float],
+                       linear: bool = False) -> list[gtsam.Pose3]:
+    """body(t0)_T_body(t) for each t of the ascending ``ends``, in one pass over the stamps: the
+    pieces up to a stamp are shared, so each end costs its last partial piece only (the landmark
+    frontend asks for every detection of a sweep inside one keyframe step).
+
+    Twists [v, w] are held constant from each stamp to the next, or (``linear``) interpolated linearly
+    between stamps, each piece at its midpoint twist: the second-order rule for samples of the
+    instantaneous velocity (holding them lags by half a sample period: 1.6 mrad of yaw over a 15 Hz
+    step entering a curve at 2.4 rad/s^2)."""
+    if not times:
+        return [gtsam.Pose3() for _ in ends]
+
+    def piece(k: int, a: float, b: float) -> gtsam.Pose3:
+        tw = twists[k]
+        if linear and k + 1 < len(times) and times[k + 1] > times[k]:
+            f = min(1.0, max(0.0, (0.5 * (a + b) - times[k]) / (times[k + 1] - times[k])))
+            tw = (1.0 - f) * twists[k] + f * twists[k + 1]
+        dt = b - a
+        return gtsam.Pose3.Expmap(np.concatenate([tw[3:] * dt, tw[:3] * dt]))
+
+    out = []
+    T, t = gtsam.Pose3(), t0
+    k = max(0, bisect.bisect_right(times, t0) - 1)
+    for t1 in ends:
+        if t1 <= t0:
+            out.append(gtsam.Pose3())
+            continue
+        while k + 1 < len(times) and times[k + 1] <= t1:  # whole pieces up to the last stamp before t1
+            if times[k + 1] > t:
+                T = T.compose(piece(k, t, times[k + 1]))
+                t = times[k + 1]
+            k += 1
+        out.append(T.compose(piece(k, t, t1)) if t1 > t else T)
+    return out
 
 
 def integrate_twist(times: list[float], twists: list[np.ndarray], t0: float, t1: float,
                     linear: bool = False) -> gtsam.Pose3:
-    """body(t0)_T_body(t1) from body twists [v, w] held constant from each stamp to the next, or
-    (``linear``) interpolated linearly between stamps, each piece at its midpoint twist: the
-    second-order rule for samples of the instantaneous velocity (holding them lags by half a
-    sample period: 1.6 mrad of yaw over a 15 Hz step entering a curve at 2.4 rad/s^2)."""
-    T = gtsam.Pose3()
-    if t1 <= t0 or not times:
-        return T
-    k = max(0, bisect.bisect_right(times, t0) - 1)
-    t = t0
-    while t < t1:
-        t_next = times[k + 1] if k + 1 < len(times) else t1
-        seg_end = min(t1, t_next)
-        dt = seg_end - t
-        if dt > 0:
-            tw = twists[k]
-            if linear and k + 1 < len(times) and times[k + 1] > times[k]:
-                f = min(1.0, max(0.0, (0.5 * (t + seg_end) - times[k]) / (times[k + 1] - times[k])))
-                tw = (1.0 - f) * twists[k] + f * twists[k + 1]
-            v, w = tw[:3], tw[3:]
-            T = T.compose(gtsam.Pose3.Expmap(np.concatenate([w * dt, v * dt])))
-        t = seg_end
-        if k + 1 < len(times) and t >= t_next:
-            k += 1
-        elif t_next >= t1:
-            break
-    return T
+    """body(t0)_T_body(t1): :func:`integrate_twist_to` for one end."""
+    return integrate_twist_to(times, twists, t0, [t1], linear)[0]
 
 
 class WheelOdometryFrontend(Frontend):
@@ -126,17 +139,26 @@ class WheelOdometryFrontend(Frontend):
         return self.poses[k - 1].slerp(a, self.poses[k])
 
     def predict(self, t0: float, t1: float) -> Optional[gtsam.Pose3]:
+        return self.predict_many(t0, [t1])[0]
+
+    def predict_many(self, t0: float, ends: Sequence[float]) -> list[Optional[gtsam.Pose3]]:
+        """:meth:`predict` from t0 to each of the ascending ``ends`` (None where the odometry cannot tell)."""
         if not self.times or t0 < self.times[0] - self.cfg.max_gap_s:
-            return None
+            return [None] * len(ends)
         if self.cfg.use == "twist":
-            k = bisect.bisect_right(self.times, t1) - 1
-            if k < 0 or t1 - self.times[max(k, 0)] > self.cfg.max_gap_s:
-                return None
-            return integrate_twist(self.times, self.twists, t0, t1, self._linear)
-        a, b = self._pose_at(t0), self._pose_at(t1)
-        if a is None or b is None:
-            return None
-        return a.between(b)
+            known = []
+            for t1 in ends:
+                k = bisect.bisect_right(self.times, t1) - 1
+                known.append(k >= 0 and t1 - self.times[k] <= self.cfg.max_gap_s)
+            poses = integrate_twist_to(self.times, self.twists, t0, [t for t, ok in zip(ends, known) if ok], self._linear)
+            it = iter(poses)
+            return [next(it) if ok else None for ok in known]
+        a = self._pose_at(t0)
+        out: list[Optional[gtsam.Pose3]] = []
+        for t1 in ends:
+            b = self._pose_at(t1)
+            out.append(None if a is None or b is None else a.between(b))
+        return out
 
     def _noise(self, delta: gtsam.Pose3) -> gtsam.noiseModel.Base:
         c = self.cfg

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Literal, Optional
 
 import gtsam
@@ -34,7 +35,13 @@ def robust(base: gtsam.noiseModel.Base, kernel: RobustKernel, k: float) -> gtsam
     """Wrap ``base`` in a GTSAM M-estimator; ``k`` is in units of the whitened residual (sigmas)."""
     if kernel == "none":
         return base
+    return gtsam.noiseModel.Robust.Create(_estimator(kernel, float(k)), base)
+
+
+@lru_cache(maxsize=64)
+def _estimator(kernel: RobustKernel, k: float) -> gtsam.noiseModel.mEstimator.Base:
+    """One M-estimator per (kernel, k): they hold only k, and the landmark frontend wraps thousands of
+    factors a lap (creating one costs 4 us, a quarter of making the factor)."""
     m = gtsam.noiseModel.mEstimator
-    est = {"huber": m.Huber, "cauchy": m.Cauchy, "tukey": m.Tukey, "dcs": m.DCS,
-           "geman_mcclure": m.GemanMcClure}[kernel].Create(float(k))
-    return gtsam.noiseModel.Robust.Create(est, base)
+    return {"huber": m.Huber, "cauchy": m.Cauchy, "tukey": m.Tukey, "dcs": m.DCS,
+            "geman_mcclure": m.GemanMcClure}[kernel].Create(k)

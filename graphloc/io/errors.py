@@ -37,8 +37,11 @@ class Rejections:
     examples: dict[str, list[str]] = field(default_factory=dict)
     max_examples: int = 5
 
-    def add(self, reason: str, where: str = "") -> None:
-        self.counts[reason] += 1
+    def add(self, reason: str, where: str = "", n: int = 1) -> None:
+        """Count ``n`` rejections for ``reason`` (n = 0 counts nothing: callers that gate arrays pass sums)."""
+        if n <= 0:
+            return
+        self.counts[reason] += n
         ex = self.examples.setdefault(reason, [])
         if where and len(ex) < self.max_examples:
             ex.append(where)

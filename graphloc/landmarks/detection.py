@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
@@ -55,8 +55,8 @@ from ..frontend.landmarks_config import ConeGeometry, DetectionConfig
 from ..io.errors import Rejections
 from ..types import LidarScan
 
-__all__ = ["Detection", "expected_depth", "centroid_covariance", "euclidean_clusters", "remove_ground", "detect_planar", "detect_3d", "detect", "is_planar",
-           "fits_circle", "planar_size"]
+__all__ = ["Detection", "expected_depth", "expected_depths", "centroid_covariance", "euclidean_clusters", "remove_ground", "detect_planar", "detect_3d", "detect", "is_planar",
+           "fits_circle", "planar_size", "planar_sizes"]
 
 _DEPTH_FACTOR = np.pi / 4  # mean depth of returns spread evenly across the visible half of a circle
 
@@ -65,6 +65,38 @@ def _half_circle_area(u: np.ndarray) -> np.ndarray:
     """Antiderivative of sqrt(1 - u^2): the area under the unit half circle from 0 to u."""
     u = np.clip(u, -1.0, 1.0)
     return 0.5 * (u * np.sqrt(1.0 - u * u) + np.arcsin(u))
+
+
+def expected_depths(lateral: np.ndarray, valid: np.ndarray, step: Optional[np.ndarray],
+                    radius: np.ndarray | float) -> np.ndarray:
+    """:func:`expected_depth` of many clusters at once: row i holds cluster i's lateral offsets where
+    ``valid[i]`` (padded rows), with its beam spacing ``step[i]`` and circle ``radius[i]``.
+
+    Why all at once: a 2D sweep holds ten or more cones and the closed form costs a few numpy calls
+    either way; one Python pass per cluster was half the detector's time."""
+    y = np.asarray(lateral, dtype=np.float64)
+    valid = np.asarray(valid, bool)
+    r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(y),)).copy()
+    out = _DEPTH_FACTOR * r
+    if step is None or y.size == 0:
+        return out
+    step = np.broadcast_to(np.asarray(step, dtype=np.float64), (len(y),))
+    cnt = valid.sum(axis=1)
+    has = cnt > 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ymax = np.where(valid, y, -np.inf).max(axis=1)
+        ymin = np.where(valid, y, np.inf).min(axis=1)
+        lo = np.maximum(ymax - r, ymin + r - step)
+        hi = np.minimum(ymin + r, ymax - r + step)
+        span = hi - lo
+        rr = r[:, None]
+        area = _half_circle_area((hi[:, None] - y) / rr) - _half_circle_area((lo[:, None] - y) / rr)
+        n = np.maximum(cnt, 1)
+        interval = r * r * np.where(valid, area, 0.0).sum(axis=1) / n / np.where(span > 0, span, 1.0)
+        c = 0.5 * (lo + hi)
+        point = np.where(valid, np.sqrt(np.clip(rr * rr - (y - c[:, None]) ** 2, 0.0, None)), 0.0).sum(axis=1) / n
+    tol = 1e-9 * r
+    return np.where(has & (span > tol), interval, np.where(has & (span > -tol), point, out))
 
 
 def expected_depth(lateral: np.ndarray, step: Optional[float], radius: float) -> float:
@@ -77,19 +109,9 @@ def expected_depth(lateral: np.ndarray, step: Optional[float], radius: float) ->
     return integrates in closed form. ``step`` None (unknown beam spacing) or an empty interval (returns
     wider than the circle: a bearing error) gives the per-return average pi/4 r.
     """
-    r = float(radius)
-    y = np.asarray(lateral, dtype=np.float64)
-    if step is None or len(y) == 0:
-        return _DEPTH_FACTOR * r
-    lo = max(float(y.max()) - r, float(y.min()) + r - step)
-    hi = min(float(y.min()) + r, float(y.max()) - r + step)
-    if hi - lo > 1e-9 * r:
-        area = _half_circle_area((hi - y) / r) - _half_circle_area((lo - y) / r)
-        return float(r * r * area.mean() / (hi - lo))
-    if hi - lo > -1e-9 * r:  # one axis position only
-        c = 0.5 * (lo + hi)
-        return float(np.mean(np.sqrt(np.clip(r * r - (y - c) ** 2, 0.0, None))))
-    return _DEPTH_FACTOR * r
+    y = np.asarray(lateral, dtype=np.float64).reshape(1, -1)
+    return float(expected_depths(y, np.ones(y.shape, bool), None if step is None else np.array([float(step)]),
+                                 float(radius))[0])
 
 
 def _angle_step(scan: LidarScan) -> Optional[float]:
@@ -116,9 +138,15 @@ def _lateral(p: np.ndarray, m: np.ndarray, rm: float) -> np.ndarray:
     return rm * np.arctan2(u[0] * p[:, 1] - u[1] * p[:, 0], p @ u)
 
 
-def _planar_depth(p: np.ndarray, m: np.ndarray, rm: float, step: Optional[float], radius: float) -> float:
-    """:func:`expected_depth` of one planar cluster, beam spacing ``rm * step``."""
-    return expected_depth(_lateral(p, m, rm), None if step is None else rm * step, radius)
+def _laterals(P: np.ndarray, m: np.ndarray, rm: np.ndarray) -> np.ndarray:
+    """:func:`_lateral` of padded clusters: P (C, N, 2), their mean points m (C, 2) at ranges rm (C,)."""
+    u = m / rm[:, None]
+    return rm[:, None] * np.arctan2(u[:, None, 0] * P[..., 1] - u[:, None, 1] * P[..., 0],
+                                    u[:, None, 0] * P[..., 0] + u[:, None, 1] * P[..., 1])
+
+
+def _fits(extent: np.ndarray, spacing: np.ndarray, radius: float, tol: np.ndarray) -> np.ndarray:
+    return (2.0 * radius - 2.0 * spacing - tol <= extent) & (extent <= 2.0 * radius + tol)
 
 
 def fits_circle(extent: float, spacing: Optional[float], radius: float, tol: float) -> Optional[bool]:
@@ -127,16 +155,23 @@ def fits_circle(extent: float, spacing: Optional[float], radius: float, tol: flo
     outermost returns would have hit it too. ``tol`` widens both ends (bearing jitter). None: spacing unknown."""
     if spacing is None:
         return None
-    return 2.0 * radius - 2.0 * spacing - tol <= extent <= 2.0 * radius + tol
+    return bool(_fits(np.float64(extent), np.float64(spacing), radius, np.float64(tol)))
+
+
+def planar_sizes(extent: np.ndarray, spacing: Optional[np.ndarray], small: float, big: float,
+                 tol: np.ndarray) -> list[Optional[str]]:
+    """:func:`planar_size` of many clusters from their lateral extents."""
+    if spacing is None:
+        return [None] * len(extent)
+    fs, fb = _fits(extent, spacing, small, tol), _fits(extent, spacing, big, tol)
+    return [None if a == b else ("small" if a else "big") for a, b in zip(fs.tolist(), fb.tolist())]
 
 
 def planar_size(lateral: np.ndarray, spacing: Optional[float], small: float, big: float, tol: float) -> Optional[str]:
     """"small" or "big" where exactly one of the two circles fits the returns' extent, else None."""
     extent = float(np.ptp(lateral)) if len(lateral) else 0.0
-    fs, fb = fits_circle(extent, spacing, small, tol), fits_circle(extent, spacing, big, tol)
-    if fs is None or fs == fb:
-        return None
-    return "small" if fs else "big"
+    return planar_sizes(np.array([extent]), None if spacing is None else np.array([spacing]), small, big,
+                        np.array([tol]))[0]
 
 
 @dataclass
@@ -167,7 +202,11 @@ def euclidean_clusters(points: np.ndarray, tolerance: float) -> np.ndarray:
     if n == 0:
         return np.zeros(0, dtype=np.int64)
     pairs = cKDTree(points).query_pairs(tolerance, output_type="ndarray")
-    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    # the radius graph straight in CSR form (rows sorted): scipy's COO route costs 0.2 ms of checks a sweep
+    o = np.argsort(pairs[:, 0], kind="stable")
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(pairs[:, 0], minlength=n), out=indptr[1:])
+    g = csr_matrix((np.ones(len(pairs)), pairs[o, 1], indptr), shape=(n, n))
     _, labels = connected_components(g, directed=False)
     return labels
 
@@ -198,28 +237,69 @@ def remove_ground(points: np.ndarray, cfg: DetectionConfig, seed: int = 0) -> tu
     return h, np.array([a, b, c, d]) / n
 
 
-def _gates(xy: np.ndarray, labels: np.ndarray, cfg: DetectionConfig, rej: Rejections, origin: str):
-    """Yield index arrays of the clusters that pass the count, width and isolation gates."""
-    tree = cKDTree(xy) if cfg.isolation_m > 0 else None
-    for lab in np.unique(labels):
-        idx = np.flatnonzero(labels == lab)
-        if len(idx) < cfg.min_points:
-            rej.add("too_few_points", origin)
-            continue
-        if len(idx) > cfg.max_points:
-            rej.add("too_many_points", origin)
-            continue
-        p = xy[idx]
-        width = float(np.max(np.linalg.norm(p[:, None] - p[None], axis=-1))) if len(idx) > 1 else 0.0
-        if width > cfg.max_width_m:
-            rej.add("too_wide", origin)
-            continue
-        if tree is not None:
-            near = tree.query_ball_point(p.mean(axis=0), r=width / 2 + cfg.isolation_m)
-            if len(near) > len(idx):
-                rej.add("not_isolated", origin)
-                continue
-        yield idx, width
+_PAIRWISE_MAX = 32  # clusters up to this size get their widths from one padded array, larger ones one by one
+
+
+def _rows(members: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Index lists as rows of a padded matrix (C, N), padded with each row's first index, and the mask
+    of real entries."""
+    lens = np.array([len(m) for m in members])
+    n = int(lens.max())
+    valid = np.arange(n)[None, :] < lens[:, None]
+    idx = np.empty((len(members), n), dtype=np.int64)
+    for a, m in enumerate(members):
+        idx[a, :len(m)] = m
+        idx[a, len(m):] = m[0]
+    return idx, valid
+
+
+def _masked_mean(X: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Row means of a padded (C, N, ...) array over its valid entries."""
+    w = valid.reshape(valid.shape + (1,) * (X.ndim - 2))
+    return (X * w).sum(axis=1) / valid.sum(axis=1).reshape((-1,) + (1,) * (X.ndim - 2))
+
+
+def _gates(xy: np.ndarray, labels: np.ndarray, cfg: DetectionConfig, rej: Rejections,
+           origin: str) -> list[tuple[np.ndarray, float]]:
+    """Index arrays (ascending, in label order) and widths of the clusters that pass the count, width
+    and isolation gates, in that order of precedence.
+
+    All clusters are gated at once: a sweep holds dozens of clusters (cones, and one-return specks
+    that the isolation gate drops), and a Python pass each cost a millisecond a sweep."""
+    if not len(labels):
+        return []
+    counts = np.bincount(labels)
+    order = np.argsort(labels, kind="stable")
+    starts = np.cumsum(counts) - counts
+    few = (counts > 0) & (counts < cfg.min_points)
+    many = counts > cfg.max_points
+    rej.add("too_few_points", origin, int(few.sum()))
+    rej.add("too_many_points", origin, int(many.sum()))
+    cand = np.flatnonzero((counts > 0) & ~few & ~many)
+    if not len(cand):
+        return []
+    width = np.zeros(len(cand))
+    small = counts[cand] <= _PAIRWISE_MAX
+    if small.any():
+        cs = cand[small]
+        col = np.arange(int(counts[cs].max()))
+        # padded with the first member: a point's distance to itself changes no maximum
+        P = xy[order[starts[cs, None] + np.where(col[None] < counts[cs, None], col[None], 0)]]
+        width[small] = np.sqrt(((P[:, :, None] - P[:, None]) ** 2).sum(axis=-1)).max(axis=(1, 2))
+    for a in np.flatnonzero(~small):
+        p = xy[order[starts[cand[a]]:starts[cand[a]] + counts[cand[a]]]]
+        width[a] = float(np.max(np.linalg.norm(p[:, None] - p[None], axis=-1)))
+    narrow = width <= cfg.max_width_m
+    rej.add("too_wide", origin, int((~narrow).sum()))
+    cand, width = cand[narrow], width[narrow]
+    if cfg.isolation_m > 0 and len(cand):
+        mean = np.stack([np.bincount(labels, weights=xy[:, 0]), np.bincount(labels, weights=xy[:, 1])], axis=1)
+        mean = mean[cand] / counts[cand, None]
+        n_near = cKDTree(xy).query_ball_point(mean, r=width / 2 + cfg.isolation_m, return_length=True)
+        lone = np.asarray(n_near) <= counts[cand]
+        rej.add("not_isolated", origin, int((~lone).sum()))
+        cand, width = cand[lone], width[lone]
+    return [(order[starts[c]:starts[c] + counts[c]], float(w)) for c, w in zip(cand, width)]
 
 
 def centroid_covariance(centre_xy: np.ndarray, n: int, cfg: DetectionConfig) -> np.ndarray:
@@ -256,7 +336,8 @@ def _times(scan: LidarScan) -> np.ndarray:
 def detect_planar(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, scan_height: float,
                   rej: Rejections, big: Optional[ConeGeometry] = None) -> list[Detection]:
     """Cones in a 2D scan (z = 0 plane of the sensor, ``scan_height`` above the ground); with ``big``,
-    each also placed as the big cone, and its size told where its width decides it."""
+    each also placed as the big cone, and its size told where its width decides it. The clusters
+    that pass the gates are placed together (padded arrays), one detection object each at the end."""
     xy = scan.points[:, :2]
     r = np.hypot(xy[:, 0], xy[:, 1])
     gate = cfg.range_gate_m()
@@ -265,27 +346,44 @@ def detect_planar(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, sca
     times = _times(scan)[ok]
     inten = None if scan.intensity is None else np.asarray(scan.intensity, dtype=np.float64)[ok]
     labels = euclidean_clusters(xy, cfg.cluster_tolerance_m)
-    out = []
+    kept = _gates(xy, labels, cfg, rej, scan.origin)
+    if not kept:
+        return []
+    idx, valid = _rows([k for k, _ in kept])
+    P = xy[idx]
+    m = _masked_mean(P, valid)
+    rm = np.hypot(m[:, 0], m[:, 1])
+    near = rm <= gate
+    rej.add("beyond_max_range", scan.origin, int((~near).sum()))
+    if not near.any():
+        return []
+    sel = np.flatnonzero(near)
+    idx, valid, P, m, rm = idx[sel], valid[sel], P[sel], m[sel], rm[sel]
+    n = valid.sum(axis=1)
     radius = float(cone.radius_at(scan_height))
-    r_big = None if big is None else float(big.radius_at(scan_height))
     step = _angle_step(scan) if len(xy) > 1 else None
-    for idx, width in _gates(xy, labels, cfg, rej, scan.origin):
-        m = xy[idx].mean(axis=0)
-        rm = float(np.hypot(*m))
-        if rm > gate:
-            rej.add("beyond_max_range", scan.origin)
-            continue
-        lat = _lateral(xy[idx], m, rm)
-        spacing = None if step is None else rm * step
-        c = m + expected_depth(lat, spacing, radius) * m / rm
-        d = Detection(float(times[idx].mean()), np.array([c[0], c[1], 0.0]), centroid_covariance(c, len(idx), cfg),
-                      len(idx), width, None if inten is None else inten[idx],
-                      np.full(len(idx), scan_height), origin=scan.origin)
-        if r_big is not None:
-            d.size = planar_size(lat, spacing, radius, r_big, rm * cfg.bearing_sigma_rad)
+    spacing = None if step is None else rm * step
+    lat = _laterals(P, m, rm)
+    u = m / rm[:, None]
+    c = m + expected_depths(lat, valid, spacing, radius)[:, None] * u
+    t = _masked_mean(times[idx], valid)
+    sizes: list[Optional[str]] = [None] * len(sel)
+    cb = None
+    if big is not None:
+        r_big = float(big.radius_at(scan_height))
+        extent = np.where(valid, lat, -np.inf).max(axis=1) - np.where(valid, lat, np.inf).min(axis=1)
+        sizes = planar_sizes(extent, spacing, radius, r_big, rm * cfg.bearing_sigma_rad)
+        cb = m + expected_depths(lat, valid, spacing, r_big)[:, None] * u
+    out = []
+    for a, g in enumerate(sel):
+        members = kept[g][0]
+        d = Detection(float(t[a]), np.array([c[a, 0], c[a, 1], 0.0]), centroid_covariance(c[a], int(n[a]), cfg),
+                      int(n[a]), kept[g][1],
+                      None if inten is None else inten[members], np.full(int(n[a]), scan_height), origin=scan.origin)
+        if cb is not None:
+            d.size = sizes[a]
             if d.size != "small":  # a detection told small is never placed as a big cone
-                cb = m + expected_depth(lat, spacing, r_big) * m / rm
-                d.position_big = np.array([cb[0], cb[1], 0.0])
+                d.position_big = np.array([cb[a, 0], cb[a, 1], 0.0])
         out.append(d)
     return out
 
