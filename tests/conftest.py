@@ -61,3 +61,9 @@ def track_laps(out: Path, laps: int):
 
     cfg = TrackSimConfig(laps=laps, lidar_3d=None, camera=CameraConfig(enabled=False), imu=ImuConfig(rate_hz=50.0))
     return simulate_track(out, SMALL_TRACK, cfg)
+
+
+@pytest.fixture(scope="session")
+def two_laps(tmp_path_factory):
+    """Two laps of small_track (shared: the online and the batch cone SLAM tests both drive them)."""
+    return track_laps(tmp_path_factory.mktemp("two_laps") / "sim", 2)

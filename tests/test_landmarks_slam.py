@@ -210,3 +210,25 @@ def test_victoria_park_drift_factor_jacobians_and_bias_recovery():
     vals.insert(W(0), np.zeros(1))
     res = gtsam.LevenbergMarquardtOptimizer(g, vals).optimize()
     assert abs(res.atVector(W(0))[0] - beta) < 2e-4
+
+
+def test_revisited_cones_get_new_association_variables_not_new_landmarks(two_laps):
+    """On the second lap every cone comes back into view: the frontend's own iSAM2 takes it as a new
+    variable held at its estimate (so its update does not re-eliminate the first lap), while the graph
+    keeps one variable per cone with all its sightings, and the result is that of one variable
+    throughout."""
+    on = _run(two_laps.bag)
+    off = _run(two_laps.bag, isam_revisit_gap_keyframes=0)
+    fon, foff = on.frontends["landmarks"], off.frontends["landmarks"]
+    assert fon.stats["isam_revisits"] >= 77 and foff.stats["isam_revisits"] == 0
+    for res in (on, off):
+        n_landmarks = sum(1 for k in res.values.keys() if chr(gtsam.Symbol(k).chr()) == "l")
+        assert n_landmarks == 77
+        assert res.graph.count_by_tag()["landmarks"] == res.frontends["landmarks"].summary()["association"]["factors"]
+    isam_points = [k for k in fon.isam.calculateEstimate().keys() if chr(gtsam.Symbol(k).chr()) == "r"]
+    assert len(isam_points) == fon.stats["isam_revisits"]
+    p_on, d_on, j_on, _ = _errors(on, two_laps.out_dir)
+    p_off, d_off, _, _ = _errors(off, two_laps.out_dir)
+    assert len(set(j_on[d_on < 0.5])) == 77
+    assert p_on < 0.045 and abs(p_on - p_off) < 0.003
+    assert abs(d_on.mean() - d_off.mean()) < 0.003

@@ -12,15 +12,14 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from conftest import track_laps
 
 REPO = Path(__file__).resolve().parents[1]
 LAYOUT = REPO / "data" / "sim" / "small_track.csv"
 
 
 @pytest.fixture(scope="module")
-def laps(tmp_path_factory):
-    return track_laps(tmp_path_factory.mktemp("laps") / "sim", 2)
+def laps(two_laps):
+    return two_laps
 
 
 def _causal(sim, keep_map_variables: bool):

@@ -693,8 +693,16 @@ class LandmarkFrontend(Frontend):
         return np.asarray(T.transformFrom(p), dtype=np.float64)
 
     def _info_world(self, T: gtsam.Pose3, cov: np.ndarray) -> np.ndarray:
-        R2 = T.rotation().matrix()[:2, :2]
-        return _inv2(R2 @ cov[:2, :2] @ R2.T)
+        """The detection's planar information in the world frame: (R C R^T)^-1 = R C^-1 R^T with R the
+        pose's yaw (on floats: two numpy products and an inverse cost more than the arithmetic)."""
+        c, s = math.cos(T.rotation().yaw()), math.sin(T.rotation().yaw())
+        a, b, d = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
+        det = a * d - b * b
+        ia, ib, id_ = d / det, -b / det, a / det  # C^-1 (symmetric)
+        xx = c * c * ia - 2 * c * s * ib + s * s * id_
+        xy = c * s * (ia - id_) + (c * c - s * s) * ib
+        yy = s * s * ia + 2 * c * s * ib + c * c * id_
+        return np.array([[xx, xy], [xy, yy]])
 
     def _factor(self, k: int, j: int, p: np.ndarray, cov: np.ndarray,
                 at: Optional[np.ndarray] = None) -> gtsam.NonlinearFactor:
