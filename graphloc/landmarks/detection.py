@@ -402,24 +402,46 @@ def _ring_step(points: np.ndarray, ring: np.ndarray, near: np.ndarray) -> Option
     return _angle_step(LidarScan(t=0.0, points=sel))
 
 
-def _ring_centre(q: np.ndarray, heights: np.ndarray, ring: np.ndarray, step: float, cone: ConeGeometry) -> np.ndarray:
-    """A 3D cluster's centre: each ring's returns placed as a planar cluster at the body radius of
-    their height (:func:`expected_depth`), the rings' centres averaged by their returns."""
-    total = np.zeros(2)
-    for rg in np.unique(ring):
-        sel = ring == rg
-        qr = q[sel]
-        m = qr.mean(axis=0)
-        rm = float(np.hypot(*m))
-        depth = expected_depth(_lateral(qr, m, rm), rm * step, float(cone.radius_at(float(heights[sel].mean()))))
-        total += sel.sum() * (m + depth * m / rm)
-    return total / len(q)
+def _ring_centres(Q: np.ndarray, H: np.ndarray, ring: np.ndarray, valid: np.ndarray, step: float,
+                  cone: ConeGeometry) -> np.ndarray:
+    """Centres of padded 3D clusters (C, N): each ring's returns placed as a planar cluster at the body
+    radius of their height (:func:`expected_depths`), the rings' centres averaged by their returns.
+
+    All (cluster, ring) groups at once: a VLP-16 sweep holds dozens of them, and one Python pass per
+    group was most of the 3D detector's time."""
+    C = len(Q)
+    a, col = np.nonzero(valid)
+    q, h, rg = Q[a, col], H[a, col], ring[a, col].astype(np.int64)
+    rg = rg - int(rg.min())
+    _, g = np.unique(a * (int(rg.max()) + 1) + rg, return_inverse=True)  # group per return, in (cluster, ring) order
+    g = g.ravel()
+    cnt = np.bincount(g).astype(np.float64)
+    m = np.stack([np.bincount(g, weights=q[:, 0]), np.bincount(g, weights=q[:, 1])], axis=1) / cnt[:, None]
+    rm = np.hypot(m[:, 0], m[:, 1])
+    u = m / rm[:, None]
+    lat = rm[g] * np.arctan2(u[g, 0] * q[:, 1] - u[g, 1] * q[:, 0], u[g, 0] * q[:, 0] + u[g, 1] * q[:, 1])
+    o = np.argsort(g, kind="stable")  # each group's returns contiguous, then a column each within its row
+    starts = np.cumsum(cnt.astype(np.int64)) - cnt.astype(np.int64)
+    pos = np.empty(len(g), dtype=np.int64)
+    pos[o] = np.arange(len(g)) - starts[g[o]]
+    Y = np.zeros((len(cnt), int(cnt.max())))
+    V = np.zeros(Y.shape, bool)
+    Y[g, pos], V[g, pos] = lat, True
+    radius = np.asarray(cone.radius_at(np.bincount(g, weights=h) / cnt), dtype=np.float64)
+    depth = expected_depths(Y, V, rm * step, radius)
+    centre = m + (depth / rm)[:, None] * m
+    owner = np.zeros(len(cnt), dtype=np.int64)
+    owner[g] = a
+    tot = np.stack([np.bincount(owner, weights=cnt * centre[:, 0], minlength=C),
+                    np.bincount(owner, weights=cnt * centre[:, 1], minlength=C)], axis=1)
+    return tot / valid.sum(axis=1)[:, None]
 
 
 def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Rejections,
               big: Optional[ConeGeometry] = None) -> list[Detection]:
     """Cones in a 3D sweep: RANSAC ground, points between min and max height, clusters, gates; with
-    ``big``, each also placed as the big cone, and told big when it has returns above ``cone``'s top."""
+    ``big``, each also placed as the big cone, and told big when it has returns above ``cone``'s top.
+    The clusters that pass the gates are placed together (padded arrays), as in :func:`detect_planar`."""
     pts = scan.points
     r = np.hypot(pts[:, 0], pts[:, 1])
     try:
@@ -436,33 +458,49 @@ def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Re
     inten = None if scan.intensity is None else np.asarray(scan.intensity, dtype=np.float64)[idx_keep]
     labels = euclidean_clusters(p, cfg.cluster_tolerance_m)
     ring = None if scan.ring is None or len(scan.ring) != scan.n_points else np.asarray(scan.ring)
-    ring_k = None if ring is None else ring[idx_keep]
     step = None if ring is None else _ring_step(pts, ring, r <= gate)
+    kept = _gates(p[:, :2], labels, cfg, rej, scan.origin)
+    if not kept:
+        return []
+    idx, valid = _rows([k for k, _ in kept])
+    H = hk[idx]
+    hmax = np.where(valid, H, -np.inf).max(axis=1)
+    short = hmax <= cfg.max_height_m
+    rej.add("too_tall", scan.origin, int((~short).sum()))
+    sel = np.flatnonzero(short)
+    if not len(sel):
+        return []
+    idx, valid, H, hmax = idx[sel], valid[sel], H[sel], hmax[sel]
+    Q = p[idx, :2]
+    U = Q / np.linalg.norm(Q, axis=-1, keepdims=True)
+    if step is not None:
+        c = _ring_centres(Q, H, ring[idx_keep][idx], valid, step, cone)
+    else:
+        c = _masked_mean(Q + _DEPTH_FACTOR * cone.radius_at(H)[..., None] * U, valid)
+    near = np.hypot(c[:, 0], c[:, 1]) <= gate
+    rej.add("beyond_max_range", scan.origin, int((~near).sum()))
+    keep_c = np.flatnonzero(near)
+    if not len(keep_c):
+        return []
+    sel, idx, valid, H, hmax, Q, U, c = sel[keep_c], idx[keep_c], valid[keep_c], H[keep_c], hmax[keep_c], Q[keep_c], U[keep_c], c[keep_c]
+    a, b, cc, d = plane
+    z0 = -(a * c[:, 0] + b * c[:, 1] + d) / cc  # ground under the cone: its reference point is the base
+    t = _masked_mean(times[idx], valid)
+    n = valid.sum(axis=1)
+    cb = None
+    if big is not None:  # per return: few cones are big, and ring by ring would double the cost
+        cb = _masked_mean(Q + _DEPTH_FACTOR * big.radius_at(H)[..., None] * U, valid)
+        zb = -(a * cb[:, 0] + b * cb[:, 1] + d) / cc
     out = []
-    for idx, width in _gates(p[:, :2], labels, cfg, rej, scan.origin):
-        if hk[idx].max() > cfg.max_height_m:
-            rej.add("too_tall", scan.origin)
-            continue
-        q = p[idx, :2]
-        u = q / np.linalg.norm(q, axis=1, keepdims=True)
-        if step is not None:
-            c = _ring_centre(q, hk[idx], ring_k[idx], step, cone)
-        else:
-            c = (q + _DEPTH_FACTOR * cone.radius_at(hk[idx])[:, None] * u).mean(axis=0)
-        rc = float(np.hypot(*c))
-        if rc > gate:
-            rej.add("beyond_max_range", scan.origin)
-            continue
-        a, b, cc, d = plane
-        z0 = -(a * c[0] + b * c[1] + d) / cc  # ground under the cone: its reference point is the base
-        det = Detection(float(times[idx].mean()), np.array([c[0], c[1], z0]), centroid_covariance(c, len(idx), cfg),
-                        len(idx), width, None if inten is None else inten[idx], hk[idx], origin=scan.origin)
-        if big is not None:  # per return: few cones are big, and this is half the cost of ring by ring
-            cb = (q + _DEPTH_FACTOR * big.radius_at(hk[idx])[:, None] * u).mean(axis=0)
-            det.position_big = np.array([cb[0], cb[1], -(a * cb[0] + b * cb[1] + d) / cc])
+    for i, g in enumerate(sel):
+        members, width = kept[g]
+        det = Detection(float(t[i]), np.array([c[i, 0], c[i, 1], z0[i]]), centroid_covariance(c[i], int(n[i]), cfg),
+                        int(n[i]), width, None if inten is None else inten[members], hk[members], origin=scan.origin)
+        if cb is not None:
+            det.position_big = np.array([cb[i, 0], cb[i, 1], zb[i]])
             # returns above the small cone's top (plus the ground fit's inlier band) are a big cone's; none
             # there decides nothing (the rings may pass above or below it)
-            det.size = "big" if float(hk[idx].max()) > cone.height + cfg.ground_distance_m else None
+            det.size = "big" if float(hmax[i]) > cone.height + cfg.ground_distance_m else None
         out.append(det)
     return out
 
