@@ -395,8 +395,9 @@ def _ring_step(points: np.ndarray, ring: np.ndarray, near: np.ndarray) -> Option
     rk = ring[near]
     if len(rk) < 2:
         return None
-    r0 = np.bincount(rk.astype(np.int64) - int(rk.min())).argmax() + int(rk.min())
-    sel = points[near][rk == r0]
+    lo = int(rk.min())
+    r0 = np.bincount(rk.astype(np.int64) - lo).argmax() + lo
+    sel = points[near & (ring == r0)]
     if len(sel) < 2:
         return None
     return _angle_step(LidarScan(t=0.0, points=sel))
