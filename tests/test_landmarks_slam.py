@@ -217,8 +217,8 @@ def test_revisited_cones_get_new_association_variables_not_new_landmarks(two_lap
     variable held at its estimate (so its update does not re-eliminate the first lap), while the graph
     keeps one variable per cone with all its sightings, and the result is that of one variable
     throughout."""
-    on = _run(two_laps.bag)
-    off = _run(two_laps.bag, isam_revisit_gap_keyframes=0)
+    on = _run(two_laps.bag, isam_window_keyframes=0)
+    off = _run(two_laps.bag, isam_revisit_gap_keyframes=0, isam_window_keyframes=0)
     fon, foff = on.frontends["landmarks"], off.frontends["landmarks"]
     assert fon.stats["isam_revisits"] >= 77 and foff.stats["isam_revisits"] == 0
     for res in (on, off):
@@ -227,6 +227,29 @@ def test_revisited_cones_get_new_association_variables_not_new_landmarks(two_lap
         assert res.graph.count_by_tag()["landmarks"] == res.frontends["landmarks"].summary()["association"]["factors"]
     isam_points = [k for k in fon.isam.calculateEstimate().keys() if chr(gtsam.Symbol(k).chr()) == "r"]
     assert len(isam_points) == fon.stats["isam_revisits"]
+    p_on, d_on, j_on, _ = _errors(on, two_laps.out_dir)
+    p_off, d_off, _, _ = _errors(off, two_laps.out_dir)
+    assert len(set(j_on[d_on < 0.5])) == 77
+    assert p_on < 0.045 and abs(p_on - p_off) < 0.003
+    assert abs(d_on.mean() - d_off.mean()) < 0.003
+
+
+def test_frontend_isam_restarts_from_its_newest_pose_and_map_with_the_same_result(two_laps):
+    """Every ``isam_window_keyframes`` the frontend's own iSAM2 starts afresh (its update cost has a part
+    linear in what it holds): it then holds only the poses since, every cone is still one landmark in
+    the graph with all its sightings, and the batch result is that of the run that never restarts."""
+    win = 100
+    on = _run(two_laps.bag, isam_window_keyframes=win)
+    off = _run(two_laps.bag, isam_window_keyframes=0)
+    fon = on.frontends["landmarks"]
+    n_kf = len(on.trajectory)
+    assert fon.stats["isam_rebases"] == (n_kf - 1) // win and off.frontends["landmarks"].stats["isam_rebases"] == 0
+    poses = sorted(gtsam.Symbol(k).index() for k in fon.isam.calculateEstimate().keys()
+                   if chr(gtsam.Symbol(k).chr()) == "x")
+    assert poses == list(range(fon._isam_since, n_kf))
+    for res in (on, off):
+        assert sum(1 for k in res.values.keys() if chr(gtsam.Symbol(k).chr()) == "l") == 77
+        assert res.graph.count_by_tag()["landmarks"] == res.frontends["landmarks"].summary()["association"]["factors"]
     p_on, d_on, j_on, _ = _errors(on, two_laps.out_dir)
     p_off, d_off, _, _ = _errors(off, two_laps.out_dir)
     assert len(set(j_on[d_on < 0.5])) == 77

@@ -153,6 +153,8 @@ class LandmarkFrontend(Frontend):
         p.setFactorization(cfg.isam_factorization)
         self.isam = gtsam.ISAM2(p)
         self._in_isam: set[int] = set()
+        self._isam_since = 0  # keyframe the frontend's iSAM2 (re)started at (_rebase)
+        self._last_covered: set[int] = set()  # keys of the factors the last _sync brought in
         self._synced = 0
         self._anchored = False
         self._est_pose: dict[int, gtsam.Pose3] = {}
@@ -302,6 +304,7 @@ class LandmarkFrontend(Frontend):
             if self.cfg.predict_step and pg.tags[idx] == self.cfg.step_from_tag:
                 self._keep_odometry(f, keys)
         self._synced = n
+        self._last_covered = covered
         return covered
 
     def _ensure_pose(self, pg: PoseGraph, k: int, covered: set) -> None:
@@ -382,6 +385,9 @@ class LandmarkFrontend(Frontend):
             pg.values.update(X(i), est)
         if i % 50 == 0:
             self._refresh_all()
+        w = self.cfg.isam_window_keyframes
+        if w and X(i) in self._in_isam and i - self._isam_since >= w:
+            self._rebase(i)
         self.update_ms.append((time.perf_counter() - t0) * 1e3 + self._det_acc)
         self._det_acc = 0.0
 
@@ -443,6 +449,58 @@ class LandmarkFrontend(Frontend):
             key = lm.isam_key
             if key in self._in_isam:
                 lm.xyz = est.atPoint3(key) if est is not None else self.isam.calculateEstimatePoint3(key)
+
+    def _rebase(self, i: int) -> None:
+        """Start the frontend's iSAM2 afresh at keyframe i: X(i) and the states the latest factors reach
+        (wheel calibration, velocity, bias, drift rates) held by priors at their estimates and
+        marginals, every landmark a new variable held at its estimate (what a revisit does, for all).
+
+        Why: iSAM2's update has a part linear in the variables it holds. On ten FSDS_Training laps the
+        frontend's update grew from 1.1 to 10.8 ms p50 while it re-eliminated 24 variables throughout.
+        This estimate only says where the car is, for association and the newest pose, and the map
+        built so far holds that; the PoseGraph keeps every factor for the batch solution. The priors
+        drop the correlations between the carried states, as a revisit drops a landmark's.
+        """
+        carry = [X(i)] + sorted(k for k in self._last_covered
+                                if k in self._in_isam and chr(gtsam.Symbol(k).chr()) not in "xlr")
+        f, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for key in carry:
+            C = np.asarray(self.isam.marginalCovariance(key), dtype=np.float64)
+            c = chr(gtsam.Symbol(key).chr())
+            if c == "x":
+                val = self.isam.calculateEstimatePose3(key)
+                f.add(gtsam.PriorFactorPose3(key, val, noise.from_covariance(C)))
+            elif c == "b":
+                val = self.isam.calculateEstimateConstantBias(key)
+                f.add(gtsam.PriorFactorConstantBias(key, val, noise.from_covariance(C)))
+            else:
+                val = np.asarray(self.isam.calculateEstimateVector(key), dtype=np.float64)
+                f.add(gtsam.PriorFactorVector(key, val, noise.from_covariance(C)))
+            v.insert(key, val)
+        self._refresh_all()
+        p = self.isam.params()
+        self.isam = gtsam.ISAM2(p)
+        self._in_isam = set()
+        for lm in self.lms.values():
+            self._hold_at_estimate(lm, f, v)
+        self.isam.update(f, v)
+        self._in_isam = set(v.keys())
+        self._isam_since = i
+        self.stats["isam_rebases"] += 1
+
+    def _hold_at_estimate(self, lm: _Lm, f: gtsam.NonlinearFactorGraph, v: gtsam.Values) -> int:
+        """A new iSAM2 variable R(n) for ``lm`` at its estimate, held by a prior with its covariance
+        from its sightings (floored at ``map_sigma_floor_m``), added to ``f`` and ``v``."""
+        new = R(self._revisits)
+        self._revisits += 1
+        fl = self.cfg.map_sigma_floor_m ** 2
+        C = np.eye(3) * (self.cfg.detection.z_sigma_m ** 2 + fl)
+        C[:2, :2] = (lm.cov2 if lm.n or lm.from_map else np.zeros((2, 2))) + np.eye(2) * fl
+        xyz = np.asarray(lm.xyz, dtype=np.float64)
+        v.insert(new, xyz)
+        f.add(gtsam.PriorFactorPoint3(new, xyz, noise.from_covariance(C)))
+        lm.key = new
+        return new
 
     def _load_map(self, pg: PoseGraph) -> None:
         floor = self.cfg.map_sigma_floor_m
@@ -752,7 +810,10 @@ class LandmarkFrontend(Frontend):
               at: Optional[np.ndarray] = None, isam_key: Optional[int] = None) -> None:
         f = self._factor(k, j, p, cov, at)
         pg.add(f, self.tag, t=pg.times[k], landmark=j, keyframe=k)
-        self._new_f.add(f if isam_key is None or isam_key == L(j) else f.rekey([X(k), isam_key]))
+        if X(k) in self._in_isam or self._new_v.exists(X(k)):
+            self._new_f.add(f if isam_key is None or isam_key == L(j) else f.rekey([X(k), isam_key]))
+        else:  # a sighting from before the frontend's iSAM2 restarted (_rebase): the graph has it
+            self.stats["isam_sighting_before_rebase"] += 1
         self.associations.append((k, j, p[:2].copy(), truth))
         self.stats["factors"] += 1
 
@@ -835,15 +896,7 @@ class LandmarkFrontend(Frontend):
         gap = self.cfg.isam_revisit_gap_keyframes
         if not gap or lm.last_k < 0 or k - lm.last_k <= gap or key not in self._in_isam:
             return key
-        new = R(self._revisits)
-        self._revisits += 1
-        fl = self.cfg.map_sigma_floor_m ** 2
-        C = np.eye(3) * (self.cfg.detection.z_sigma_m ** 2 + fl)
-        C[:2, :2] = (lm.cov2 if lm.n else np.zeros((2, 2))) + np.eye(2) * fl
-        xyz = np.asarray(lm.xyz, dtype=np.float64)
-        self._new_v.insert(new, xyz)
-        self._new_f.add(gtsam.PriorFactorPoint3(new, xyz, noise.from_covariance(C)))
-        lm.key = new
+        new = self._hold_at_estimate(lm, self._new_f, self._new_v)
         self.stats["isam_revisits"] += 1
         return new
 
@@ -897,9 +950,13 @@ class LandmarkFrontend(Frontend):
         if self._is_big(lm):
             self.stats["big_cones"] += 1
         pg.values.insert(L(lm.j), lm.xyz)
-        self._new_v.insert(L(lm.j), lm.xyz)
+        if any(X(k) in self._in_isam or self._new_v.exists(X(k)) for k, _, _ in keep):
+            self._new_v.insert(L(lm.j), lm.xyz)
+        else:  # all its sightings are from before the iSAM2 restarted: held at its estimate there
+            self._hold_at_estimate(lm, self._new_f, self._new_v)
         for k, o, s in keep:
-            self._emit(pg, k, lm.j, self._placed(lm, o), self._factor_cov(o, s), o.truth, self._predicted_body(o, s))
+            self._emit(pg, k, lm.j, self._placed(lm, o), self._factor_cov(o, s), o.truth, self._predicted_body(o, s),
+                       lm.isam_key)
         self.stats["confirmed"] += 1
 
     def _given(self, pg: PoseGraph, k: int, T: gtsam.Pose3, o: _Obs) -> None:

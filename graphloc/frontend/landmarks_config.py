@@ -165,6 +165,10 @@ class LandmarkConfig(_M):
         30, ge=0, description="a landmark seen again after this many keyframes out of view gets a new variable in the "
         "frontend's own iSAM2, held by a prior at its estimate (update cost flat over laps; the graph keeps one "
         "variable); 0: one variable throughout")
+    isam_window_keyframes: int = Field(
+        300, ge=0, description="every this many keyframes the frontend's own iSAM2 starts afresh from the newest pose, "
+        "its calibration states and every landmark, held by priors at their estimates and marginals (iSAM2's update "
+        "has a part linear in the variables it holds: FSDS_Training 1.1 -> 10.8 ms p50 over ten laps without); 0: never")
     isam_relinearize_threshold: float = Field(0.05, gt=0.0)
     isam_relinearize_skip: int = Field(10, ge=1, description="relinearize every this many updates: latency")
     isam_factorization: Literal["QR", "CHOLESKY"] = Field(
