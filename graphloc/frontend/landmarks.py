@@ -155,6 +155,8 @@ class LandmarkFrontend(Frontend):
         self._in_isam: set[int] = set()
         self._isam_since = 0  # keyframe the frontend's iSAM2 (re)started at (_rebase)
         self._last_covered: set[int] = set()  # keys of the factors the last _sync brought in
+        # landmark xy for the new-landmark separation test, rebuilt when the landmarks move or one is added
+        self._lm_xy: Optional[np.ndarray] = None
         self._synced = 0
         self._anchored = False
         self._est_pose: dict[int, gtsam.Pose3] = {}
@@ -445,6 +447,7 @@ class LandmarkFrontend(Frontend):
                     pg.values.update(L(lm.j), np.asarray(lm.xyz, dtype=np.float64))
 
     def _refresh_all(self, est: Optional[gtsam.Values] = None) -> None:
+        self._lm_xy = None
         for lm in self.lms.values():
             key = lm.isam_key
             if key in self._in_isam:
@@ -694,6 +697,7 @@ class LandmarkFrontend(Frontend):
             for lm in lms:
                 if lm.isam_key in self._in_isam:
                     lm.xyz = self.isam.calculateEstimatePoint3(lm.isam_key)
+            self._lm_xy = None
             xyz = np.array([lm.xyz for lm in lms])
             h3 = (xyz - tw) @ Rw
             keep = np.flatnonzero(np.hypot(h3[:, 0], h3[:, 1]) < self.cfg.detection.max_range + 3.0)
@@ -903,8 +907,10 @@ class LandmarkFrontend(Frontend):
     def _tentative(self, pg: PoseGraph, k: int, T: gtsam.Pose3, o: _Obs) -> None:
         ac = self.cfg.association
         w = self._world_xy(T, o.p)
-        near = [lm for lm in self.lms.values() if np.linalg.norm(lm.xyz[:2] - w[:2]) < ac.new_landmark_min_separation_m]
-        if near:
+        if self._lm_xy is None or len(self._lm_xy) != len(self.lms):
+            self._lm_xy = np.array([lm.xyz[:2] for lm in self.lms.values()]).reshape(-1, 2)
+        d = self._lm_xy - w[:2]
+        if len(d) and float(np.min(d[:, 0] ** 2 + d[:, 1] ** 2)) < ac.new_landmark_min_separation_m ** 2:
             self.rejections.add("outside_gate_near_landmark", o.origin)
             return
         best, best_d = None, np.inf
