@@ -60,6 +60,13 @@ def vp_config(method: str, gate: float = 0.999) -> LandmarkConfig:
     cfg.detection.max_range = 80.0
     cfg.detection.z_sigma_m = 0.5
     cfg.robust = "huber"
+    # odometry that drifts by metres, and loops that close on it: the frontend's iSAM2 is solved for
+    # every keyframe and keeps one variable per tree with its history (with the cone-track defaults,
+    # newest pose every 5 keyframes, revisit variables and restarts, iSAM2 stops on an indeterminate
+    # system at pose 1465)
+    cfg.estimate_every = 1
+    cfg.isam_revisit_gap_keyframes = 0
+    cfg.isam_window_keyframes = 0
     return cfg
 
 

@@ -454,9 +454,10 @@ class LandmarkFrontend(Frontend):
                 lm.xyz = est.atPoint3(key) if est is not None else self.isam.calculateEstimatePoint3(key)
 
     def _rebase(self, i: int) -> None:
-        """Start the frontend's iSAM2 afresh at keyframe i: X(i) and the states the latest factors reach
-        (wheel calibration, velocity, bias, drift rates) held by priors at their estimates and
-        marginals, every landmark a new variable held at its estimate (what a revisit does, for all).
+        """Start the frontend's iSAM2 afresh at keyframe i: X(i) and the poses and states the latest
+        factors reach (wheel calibration, velocity, bias, drift rates) held by priors at their
+        estimates and marginals, every landmark a new variable held at its estimate (what a revisit
+        does, for all).
 
         Why: iSAM2's update has a part linear in the variables it holds. On ten FSDS_Training laps the
         frontend's update grew from 1.1 to 10.8 ms p50 while it re-eliminated 24 variables throughout.
@@ -464,8 +465,11 @@ class LandmarkFrontend(Frontend):
         built so far holds that; the PoseGraph keeps every factor for the batch solution. The priors
         drop the correlations between the carried states, as a revisit drops a landmark's.
         """
-        carry = [X(i)] + sorted(k for k in self._last_covered
-                                if k in self._in_isam and chr(gtsam.Symbol(k).chr()) not in "xlr")
+        # the poses of the factors synced last carry too: where odometry reaches X(i) only at the next
+        # sync (Victoria Park), X(i) alone is held by landmarks and a weak prior, and the chain's
+        # roll, pitch and height would then hang on that prior
+        carry = sorted({X(i)} | {k for k in self._last_covered
+                                 if k in self._in_isam and chr(gtsam.Symbol(k).chr()) not in "lr"})
         f, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
         for key in carry:
             C = np.asarray(self.isam.marginalCovariance(key), dtype=np.float64)
