@@ -246,7 +246,8 @@ def test_frontend_isam_restarts_from_its_newest_pose_and_map_with_the_same_resul
     assert fon.stats["isam_rebases"] == (n_kf - 1) // win and off.frontends["landmarks"].stats["isam_rebases"] == 0
     poses = sorted(gtsam.Symbol(k).index() for k in fon.isam.calculateEstimate().keys()
                    if chr(gtsam.Symbol(k).chr()) == "x")
-    assert poses == list(range(fon._isam_since, n_kf))
+    # the newest pose at the last restart and the one its odometry factor reaches back to, then all since
+    assert poses == list(range(fon._isam_since - 1, n_kf))
     for res in (on, off):
         assert sum(1 for k in res.values.keys() if chr(gtsam.Symbol(k).chr()) == "l") == 77
         assert res.graph.count_by_tag()["landmarks"] == res.frontends["landmarks"].summary()["association"]["factors"]
