@@ -288,7 +288,7 @@ class LandmarkFrontend(Frontend):
             vals = {}
             ok = True
             for key in keys:
-                if key in self._in_isam or self._new_v.exists(key):
+                if self._isam_has(key):
                     continue
                 v = self._value_of(pg, key) if pg.values.exists(key) else None
                 if v is None:
@@ -343,6 +343,10 @@ class LandmarkFrontend(Frontend):
         if X(k) in self._in_isam:
             return self.isam.calculateEstimatePose3(X(k))
         return pg.pose(k)
+
+    def _isam_has(self, key: int) -> bool:
+        """Whether ``key`` is in the frontend's iSAM2 or its next batch (a factor on it may go there)."""
+        return key in self._in_isam or self._new_v.exists(key)
 
     def _update(self) -> None:
         if self._new_f.size() == 0 and self._new_v.size() == 0:
@@ -485,9 +489,7 @@ class LandmarkFrontend(Frontend):
                 f.add(gtsam.PriorFactorVector(key, val, noise.from_covariance(C)))
             v.insert(key, val)
         self._refresh_all()
-        p = self.isam.params()
-        self.isam = gtsam.ISAM2(p)
-        self._in_isam = set()
+        self.isam = gtsam.ISAM2(self.isam.params())
         for lm in self.lms.values():
             self._hold_at_estimate(lm, f, v)
         self.isam.update(f, v)
@@ -818,7 +820,7 @@ class LandmarkFrontend(Frontend):
               at: Optional[np.ndarray] = None, isam_key: Optional[int] = None) -> None:
         f = self._factor(k, j, p, cov, at)
         pg.add(f, self.tag, t=pg.times[k], landmark=j, keyframe=k)
-        if X(k) in self._in_isam or self._new_v.exists(X(k)):
+        if self._isam_has(X(k)):
             self._new_f.add(f if isam_key is None or isam_key == L(j) else f.rekey([X(k), isam_key]))
         else:  # a sighting from before the frontend's iSAM2 restarted (_rebase): the graph has it
             self.stats["isam_sighting_before_rebase"] += 1
@@ -960,7 +962,7 @@ class LandmarkFrontend(Frontend):
         if self._is_big(lm):
             self.stats["big_cones"] += 1
         pg.values.insert(L(lm.j), lm.xyz)
-        if any(X(k) in self._in_isam or self._new_v.exists(X(k)) for k, _, _ in keep):
+        if any(self._isam_has(X(k)) for k, _, _ in keep):
             self._new_v.insert(L(lm.j), lm.xyz)
         else:  # all its sightings are from before the iSAM2 restarted: held at its estimate there
             self._hold_at_estimate(lm, self._new_f, self._new_v)

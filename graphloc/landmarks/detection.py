@@ -131,15 +131,9 @@ def _angle_step(scan: LidarScan) -> Optional[float]:
     return float(np.median(d[d < 1.5 * d0]))  # jittered angles: the typical gap near the smallest
 
 
-def _lateral(p: np.ndarray, m: np.ndarray, rm: float) -> np.ndarray:
-    """Lateral offsets of a planar cluster's returns about its mean direction, from their bearings
-    (bearings carry no range noise)."""
-    u = m / rm
-    return rm * np.arctan2(u[0] * p[:, 1] - u[1] * p[:, 0], p @ u)
-
-
 def _laterals(P: np.ndarray, m: np.ndarray, rm: np.ndarray) -> np.ndarray:
-    """:func:`_lateral` of padded clusters: P (C, N, 2), their mean points m (C, 2) at ranges rm (C,)."""
+    """Lateral offsets of padded clusters' returns about their mean directions, from their bearings
+    (bearings carry no range noise): P (C, N, 2), their mean points m (C, 2) at ranges rm (C,)."""
     u = m / rm[:, None]
     return rm[:, None] * np.arctan2(u[:, None, 0] * P[..., 1] - u[:, None, 1] * P[..., 0],
                                     u[:, None, 0] * P[..., 0] + u[:, None, 1] * P[..., 1])
@@ -416,23 +410,15 @@ def _ring_centres(Q: np.ndarray, H: np.ndarray, ring: np.ndarray, valid: np.ndar
     rg = rg - int(rg.min())
     _, g = np.unique(a * (int(rg.max()) + 1) + rg, return_inverse=True)  # group per return, in (cluster, ring) order
     g = g.ravel()
-    cnt = np.bincount(g).astype(np.float64)
-    m = np.stack([np.bincount(g, weights=q[:, 0]), np.bincount(g, weights=q[:, 1])], axis=1) / cnt[:, None]
+    cnt = np.bincount(g)
+    members = np.split(np.argsort(g, kind="stable"), np.cumsum(cnt)[:-1])
+    idx, V = _rows(members)
+    m = _masked_mean(q[idx], V)
     rm = np.hypot(m[:, 0], m[:, 1])
-    u = m / rm[:, None]
-    lat = rm[g] * np.arctan2(u[g, 0] * q[:, 1] - u[g, 1] * q[:, 0], u[g, 0] * q[:, 0] + u[g, 1] * q[:, 1])
-    o = np.argsort(g, kind="stable")  # each group's returns contiguous, then a column each within its row
-    starts = np.cumsum(cnt.astype(np.int64)) - cnt.astype(np.int64)
-    pos = np.empty(len(g), dtype=np.int64)
-    pos[o] = np.arange(len(g)) - starts[g[o]]
-    Y = np.zeros((len(cnt), int(cnt.max())))
-    V = np.zeros(Y.shape, bool)
-    Y[g, pos], V[g, pos] = lat, True
-    radius = np.asarray(cone.radius_at(np.bincount(g, weights=h) / cnt), dtype=np.float64)
-    depth = expected_depths(Y, V, rm * step, radius)
+    radius = np.asarray(cone.radius_at(_masked_mean(h[idx], V)), dtype=np.float64)
+    depth = expected_depths(_laterals(q[idx], m, rm), V, rm * step, radius)
     centre = m + (depth / rm)[:, None] * m
-    owner = np.zeros(len(cnt), dtype=np.int64)
-    owner[g] = a
+    owner = a[idx[:, 0]]
     tot = np.stack([np.bincount(owner, weights=cnt * centre[:, 0], minlength=C),
                     np.bincount(owner, weights=cnt * centre[:, 1], minlength=C)], axis=1)
     return tot / valid.sum(axis=1)[:, None]
