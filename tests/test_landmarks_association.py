@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from graphloc.landmarks.association import AssociationProblem, associate, hybrid, icnn, jcbb
 
@@ -63,3 +64,32 @@ def test_empty_inputs():
     pb = AssociationProblem(np.zeros((0, 2)), np.zeros((0, 2, 2)), LMS, np.tile(np.eye(2), (5, 1, 1)), np.eye(3),
                             np.zeros((0, 5), bool))
     assert icnn(pb).tolist() == [] and jcbb(pb)[0].tolist() == []
+
+
+def test_pairwise_nis_is_the_full_innovation_covariance_one():
+    """The closed form (Woodbury, 2x2 and 3x3 by hand) against nu^T S^-1 nu with S = R + P + J C J^T
+    built and inverted in full, and the joint NIS of two pairings against the stacked 4x4 one."""
+    rng = np.random.default_rng(3)
+    k, m = 4, 6
+    z, h = rng.uniform(-8, 8, (k, 2)), rng.uniform(-8, 8, (m, 2))
+    A = rng.normal(size=(k, 2, 2)) * 0.1
+    R = A @ A.transpose(0, 2, 1) + np.eye(2) * 1e-3
+    Bm = rng.normal(size=(m, 2, 2)) * 0.05
+    P = Bm @ Bm.transpose(0, 2, 1) + np.eye(2) * 1e-4
+    G = rng.normal(size=(3, 3)) * 0.05
+    C = G @ G.T + np.diag([1e-3, 1e-3, 1e-4])
+    pb = AssociationProblem(z, R, h, P, C, np.ones((k, m), bool))
+    J = [np.array([[-1.0, 0.0, hj[1]], [0.0, -1.0, -hj[0]]]) for hj in h]
+    for i in range(k):
+        for j in range(m):
+            nu = z[i] - h[j]
+            S = R[i] + P[j] + J[j] @ C @ J[j].T
+            assert pb.d2[i, j] == pytest.approx(nu @ np.linalg.solve(S, nu), rel=1e-9)
+    pairs = [(0, 2), (3, 5)]
+    nu = np.concatenate([z[i] - h[j] for i, j in pairs])
+    Js = np.vstack([J[j] for _, j in pairs])
+    S = np.zeros((4, 4))
+    for a, (i, j) in enumerate(pairs):
+        S[2 * a:2 * a + 2, 2 * a:2 * a + 2] = R[i] + P[j]
+    S += Js @ C @ Js.T
+    assert pb.joint_nis(pairs) == pytest.approx(nu @ np.linalg.solve(S, nu), rel=1e-9)

@@ -59,3 +59,18 @@ def test_camera_cnn_on_fresh_patches():
         ok += int((pred == np.array(truth)).sum())
         n += len(labels)
     assert n > 10 and ok / n > 0.85
+
+
+def test_profile_features_of_many_clusters_are_each_clusters_own():
+    rng = np.random.default_rng(5)
+    H = [rng.uniform(-0.1, 0.7, n) for n in (1, 7, 40)] + [np.zeros(0)] + [rng.uniform(0, 0.5, 12)]
+    Ii = [rng.uniform(-5, 300, len(h)) for h in H]
+    from graphloc.landmarks.colour import profile_features_all
+    F = profile_features_all(H, Ii)
+    assert F.shape == (5, N_FEATURES)
+    for f, h, i in zip(F, H, Ii):
+        if len(h):
+            one = profile_features(h, i)
+            np.testing.assert_array_equal(f, one)
+            assert f[:-2].sum() == pytest.approx(1.0) and f[-2] == pytest.approx(h.max(), rel=1e-6)
+    assert F[3, :-1].sum() == 0 and F[3, -1] == 0  # an empty cluster: no histogram, no top, log1p(0)

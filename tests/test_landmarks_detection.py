@@ -282,3 +282,40 @@ def test_detection_placed_inside_a_step_by_the_odometry_shape():
     mid = truth(0.0, 0.05)
     assert np.linalg.norm(lin.translation() - mid.translation()) > 0.006
     assert abs(lin.rotation().yaw() - mid.rotation().yaw()) > 0.005
+
+
+def test_column_step_from_the_clusters_rings_equals_the_sweeps():
+    """The azimuth step read off the gated clusters' rings is the one a whole ring gives, missed beams
+    and a cluster across +-pi included; too few gaps in the clusters give None (the caller then reads
+    a whole ring)."""
+    from graphloc.landmarks.detection import _cluster_ring_step, _ring_step, _rows
+
+    step = np.radians(0.2)
+    cols = np.arange(1800)
+    ring_pts, rings = [], []
+    for rg in range(4):  # four rings, each a circle of returns 8 m out, one beam in 7 missed
+        az = -np.pi + (cols + 0.3 * rg) * step
+        keep = cols % 7 != 3
+        ring_pts.append(np.column_stack([8 * np.cos(az[keep]), 8 * np.sin(az[keep]), np.full(keep.sum(), -1.0)]))
+        rings.append(np.full(keep.sum(), rg))
+    pts, ring = np.vstack(ring_pts), np.concatenate(rings)
+    whole = _ring_step(pts, ring, np.arange(len(pts)))
+    assert whole == pytest.approx(step, rel=1e-9)
+    az = np.arctan2(pts[:, 1], pts[:, 0])
+    members = [np.flatnonzero(np.abs(az - a0) < np.radians(1.1)) for a0 in (0.3, -2.0)]
+    members.append(np.flatnonzero(np.abs(np.abs(az) - np.pi) < np.radians(0.9)))  # across +-pi
+    idx, valid = _rows(members)
+    Q, Rg = pts[idx, :2], ring[idx]
+    assert _cluster_ring_step(Q, Rg, valid) == pytest.approx(step, rel=1e-9)
+    one, v1 = _rows([members[0][:3]])
+    assert _cluster_ring_step(pts[one, :2], ring[one], v1) is None
+
+
+def test_ground_sample_takes_one_index_from_each_run():
+    from graphloc.landmarks.detection import _spread_sample
+
+    s = _spread_sample(8918, 2000, 0)
+    assert len(s) == 2000 == len(np.unique(s)) and s.min() >= 0 and s.max() < 8918
+    edges = (np.arange(2001) * 8918) // 2000
+    assert np.all((s >= edges[:-1]) & (s < edges[1:]))
+    np.testing.assert_array_equal(s, _spread_sample(8918, 2000, 0))

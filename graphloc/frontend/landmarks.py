@@ -42,7 +42,7 @@ from ..graph import noise
 from ..graph.pose_graph import PoseGraph, X
 from ..landmarks import CLASSES
 from ..landmarks.association import AssociationProblem, associate
-from ..landmarks.colour import combine, load_intensity_classifier, planar_probs, profile_features, DEFAULT_INTENSITY_WEIGHTS
+from ..landmarks.colour import combine, load_intensity_classifier, planar_probs, profile_features_all, DEFAULT_INTENSITY_WEIGHTS
 from ..landmarks.cone_map import ConeMap, read_cone_map
 from ..landmarks.detection import centroid_covariance, detect, is_planar
 from ..types import LandmarkObservation, LidarScan, Stamped
@@ -243,7 +243,7 @@ class LandmarkFrontend(Frontend):
         todo = [a for a, d in enumerate(dets) if d.intensity is not None]
         if not todo or self._load_classifier() is None:
             return out
-        probs = self._classifier.predict(np.array([profile_features(dets[a].heights, dets[a].intensity) for a in todo]))
+        probs = self._classifier.predict(profile_features_all([dets[a].heights for a in todo], [dets[a].intensity for a in todo]))
         for a, p in zip(todo, probs):
             out[a] = p if p.max() >= cc.min_confidence else None
         return out

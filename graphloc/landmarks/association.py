@@ -17,7 +17,7 @@ individual compatibility, and it is evaluated with the Woodbury identity, so a J
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 from scipy.stats import chi2
@@ -58,21 +58,42 @@ class AssociationProblem:
             self.b = np.zeros((k, m, 3))
             self.d2 = np.full((k, m), np.inf)
             return
-        nu = self.z[:, None, :] - self.h[None, :, :]  # (k, m, 2)
-        D = self.R[:, None] + self.P[None, :]  # (k, m, 2, 2)
-        Dinv = np.linalg.inv(D)
-        J = np.zeros((m, 2, 3))
-        J[:, 0, 0] = J[:, 1, 1] = -1.0
-        J[:, 0, 2] = self.h[:, 1]  # -perp(h) = [h_y, -h_x]
-        J[:, 1, 2] = -self.h[:, 0]
-        Dnu = np.einsum("kmij,kmj->kmi", Dinv, nu)
-        self.a = np.einsum("kmi,kmi->km", nu, Dnu)
-        self.b = np.einsum("mij,kmi->kmj", J, Dnu)
-        self.B = np.einsum("mia,kmij,mjb->kmab", J, Dinv, J)
-        M = self._Pinv[None, None] + self.B
-        self.d2 = self.a - np.einsum("kmi,kmi->km", self.b, np.linalg.solve(M, self.b[..., None])[..., 0])
+        # every (detection, landmark) pairing in closed form on (k, m) arrays: batched inv/solve and a
+        # three-operand einsum cost 0.9 ms a keyframe for k=8, m=30, all of it per-call overhead
+        nx = self.z[:, None, 0] - self.h[None, :, 0]  # nu = z - h, (k, m)
+        ny = self.z[:, None, 1] - self.h[None, :, 1]
+        p = self.R[:, None, 0, 0] + self.P[None, :, 0, 0]  # D = R + P = [[p, q], [q, r]]
+        q = 0.5 * (self.R[:, None, 0, 1] + self.R[:, None, 1, 0] + self.P[None, :, 0, 1] + self.P[None, :, 1, 0])
+        r = self.R[:, None, 1, 1] + self.P[None, :, 1, 1]
+        det = p * r - q * q
+        ia, ib, ic = r / det, -q / det, p / det  # D^-1 = [[ia, ib], [ib, ic]]
+        hx, hy = self.h[None, :, 0], self.h[None, :, 1]
+        d0, d1 = ia * nx + ib * ny, ib * nx + ic * ny  # D^-1 nu
+        self.a = nx * d0 + ny * d1
+        # J = [[-1, 0, h_y], [0, -1, -h_x]] (J = [-I, -perp(h)]): b = J^T D^-1 nu, B = J^T D^-1 J
+        b2 = hy * d0 - hx * d1
+        self.b = np.stack([-d0, -d1, b2], axis=-1)
+        u, v = ia * hy - ib * hx, ib * hy - ic * hx  # D^-1 [h_y, -h_x]
+        B22 = hy * u - hx * v
+        self._B_terms = (ia, ib, ic, u, v, B22)
+        Pi = 0.5 * (self._Pinv + self._Pinv.T)
+        # M = P_pose^-1 + B (symmetric 3x3): b^T M^-1 b by its adjugate
+        m00, m01, m02 = Pi[0, 0] + ia, Pi[0, 1] + ib, Pi[0, 2] - u
+        m11, m12, m22 = Pi[1, 1] + ic, Pi[1, 2] - v, Pi[2, 2] + B22
+        c00, c01, c02 = m11 * m22 - m12 * m12, m02 * m12 - m01 * m22, m01 * m12 - m02 * m11
+        c11, c12, c22 = m00 * m22 - m02 * m02, m01 * m02 - m00 * m12, m00 * m11 - m01 * m01
+        detM = m00 * c00 + m01 * c01 + m02 * c02
+        b0, b1 = -d0, -d1
+        quad = (c00 * b0 * b0 + c11 * b1 * b1 + c22 * b2 * b2 + 2 * (c01 * b0 * b1 + c02 * b0 * b2 + c12 * b1 * b2))
+        self.d2 = self.a - quad / detM
         self.gate1 = _gate(self.gate_probability, 2)
         self.compatible = (self.d2 < self.gate1) & self.allowed
+
+    @cached_property
+    def B(self) -> np.ndarray:
+        """J^T D^-1 J per pairing (k, m, 3, 3): only JCBB's joint NIS needs it, so only JCBB builds it."""
+        ia, ib, ic, u, v, B22 = self._B_terms
+        return np.stack([np.stack([ia, ib, -u], -1), np.stack([ib, ic, -v], -1), np.stack([-u, -v, B22], -1)], -2)
 
     @property
     def k(self) -> int:

@@ -19,7 +19,7 @@ import numpy as np
 
 from . import CLASSES
 
-__all__ = ["planar_probs", "profile_features", "IntensityClassifier", "DEFAULT_INTENSITY_WEIGHTS", "N_FEATURES",
+__all__ = ["planar_probs", "profile_features", "profile_features_all", "IntensityClassifier", "DEFAULT_INTENSITY_WEIGHTS", "N_FEATURES",
            "combine"]
 
 MODELS = Path(__file__).resolve().parents[2] / "data" / "models"
@@ -44,14 +44,35 @@ def planar_probs(intensity: Optional[np.ndarray], dark: float, bright: float) ->
 
 def profile_features(heights: np.ndarray, intensity: np.ndarray) -> np.ndarray:
     """Normalised 8x8 (height above ground, intensity) histogram, the top height and log point count."""
-    hgt = np.asarray(heights, dtype=np.float64)
-    inten = np.asarray(intensity, dtype=np.float64)
-    # np.histogram2d's bins by searchsorted, without its per-call overhead (0.2 ms a cluster)
+    return profile_features_all([heights], [intensity])[0]
+
+
+def profile_features_all(heights: list[np.ndarray], intensity: list[np.ndarray]) -> np.ndarray:
+    """:func:`profile_features` of each cluster, (C, N_FEATURES): one pass over all their returns.
+
+    Why together: np.histogram2d costs 0.2 ms a cluster in per-call overhead, and even binned by hand
+    each cluster paid ~60 us of numpy calls; a sweep has a dozen clusters."""
+    C = len(heights)
+    n = np.array([len(h) for h in heights], dtype=np.int64)
+    out = np.zeros((C, N_FEATURES), dtype=np.float64)
+    if C == 0:
+        return out.astype(np.float32)
+    hgt = np.concatenate([np.asarray(h, dtype=np.float64).ravel() for h in heights])
+    inten = np.concatenate([np.asarray(i, dtype=np.float64).ravel() for i in intensity])
+    if len(inten) != len(hgt):
+        raise ValueError(f"{len(hgt)} heights but {len(inten)} intensities")
     nh, ni = len(H_EDGES) - 1, len(I_EDGES) - 1
     ih = np.searchsorted(H_EDGES, np.clip(hgt, 0, H_EDGES[-1] - 1e-6), side="right") - 1
     ii = np.searchsorted(I_EDGES, np.clip(inten, 0, 255.9), side="right") - 1
-    hist = np.bincount(ih * ni + ii, minlength=nh * ni).astype(np.float64) / max(1, len(hgt))
-    return np.concatenate([hist, [float(hgt.max()) if len(hgt) else 0.0, np.log1p(len(hgt))]]).astype(np.float32)
+    owner = np.repeat(np.arange(C), n)
+    hist = np.bincount(owner * (nh * ni) + ih * ni + ii, minlength=C * nh * ni).reshape(C, nh * ni)
+    out[:, :nh * ni] = hist / np.maximum(1, n)[:, None]
+    has = n > 0
+    if has.any():
+        starts = np.cumsum(n) - n
+        out[has, nh * ni] = np.maximum.reduceat(hgt, starts[has])
+    out[:, nh * ni + 1] = np.log1p(n)
+    return out.astype(np.float32)
 
 
 def _mlp(n_in: int, n_hidden: int, n_out: int):

@@ -44,6 +44,7 @@ the frontend places each detection at its own time between keyframes, not at the
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Optional
 
 import numpy as np
@@ -55,7 +56,7 @@ from ..frontend.landmarks_config import ConeGeometry, DetectionConfig
 from ..io.errors import Rejections
 from ..types import LidarScan
 
-__all__ = ["Detection", "expected_depth", "expected_depths", "centroid_covariance", "euclidean_clusters", "remove_ground", "detect_planar", "detect_3d", "detect", "is_planar",
+__all__ = ["Detection", "expected_depth", "expected_depths", "centroid_covariance", "euclidean_clusters", "remove_ground", "planar_range", "detect_planar", "detect_3d", "detect", "is_planar",
            "fits_circle", "planar_size", "planar_sizes"]
 
 _DEPTH_FACTOR = np.pi / 4  # mean depth of returns spread evenly across the visible half of a circle
@@ -123,12 +124,17 @@ def _angle_step(scan: LidarScan) -> Optional[float]:
     if len(ang) < 2:
         return None
     a = np.sort(np.mod(np.asarray(ang, dtype=np.float64), 2 * np.pi))
-    d = np.diff(np.append(a, a[0] + 2 * np.pi))  # the gap across +-pi too
+    return _step_of_gaps(np.diff(np.append(a, a[0] + 2 * np.pi)))  # the gap across +-pi too
+
+
+def _step_of_gaps(d: np.ndarray) -> Optional[float]:
+    """The beam step from gaps between neighbouring returns: the typical gap near the smallest (angles
+    jitter; missed beams make multiples of it)."""
     d = d[d > 1e-6]
     if not len(d):
         return None
     d0 = float(d.min())
-    return float(np.median(d[d < 1.5 * d0]))  # jittered angles: the typical gap near the smallest
+    return float(np.median(d[d < 1.5 * d0]))
 
 
 def _laterals(P: np.ndarray, m: np.ndarray, rm: np.ndarray) -> np.ndarray:
@@ -205,22 +211,47 @@ def euclidean_clusters(points: np.ndarray, tolerance: float) -> np.ndarray:
     return labels
 
 
-def remove_ground(points: np.ndarray, cfg: DetectionConfig, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def planar_range(points: np.ndarray) -> np.ndarray:
+    """Range in the sensor's xy-plane per point (``np.hypot`` costs five times as much for no accuracy a
+    LiDAR return needs)."""
+    return np.sqrt(points[:, 0] ** 2 + points[:, 1] ** 2)
+
+
+@lru_cache(maxsize=8)
+def _jitter(m: int, seed: int) -> np.ndarray:
+    """m fixed uniform draws in [0, 1) per (m, seed): where in its run each sampled index falls."""
+    return np.random.default_rng(seed).random(m)
+
+
+def _spread_sample(n: int, m: int, seed: int) -> np.ndarray:
+    """m of n > m indices, one from each of m runs of consecutive indices of (near) equal length.
+
+    Why not ``rng.choice(n, m, replace=False)``: that cost 0.13 ms a sweep here, a third of the RANSAC
+    it feeds; runs of consecutive returns cover the sweep evenly, and the jitter keeps the sample off
+    any period of the scan order (rings, columns)."""
+    edges = (np.arange(m + 1) * n) // m  # run a is [edges[a], edges[a + 1]), at least one index long
+    return edges[:-1] + (_jitter(m, seed) * np.diff(edges)).astype(np.intp)
+
+
+def remove_ground(points: np.ndarray, cfg: DetectionConfig, seed: int = 0,
+                  r: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray]:
     """Ground plane by RANSAC (open3d's ``segment_plane``) -> (height above it per point, plane abcd).
 
     The plane is fitted to the points below the sensor within the detection range only: tarmac
-    relief over 10 m is a few centimetres, over 50 m it is not a plane.
+    relief over 10 m is a few centimetres, over 50 m it is not a plane. ``r``: the points'
+    :func:`planar_range`, where the caller has it.
     """
     import open3d as o3d
 
-    r = np.hypot(points[:, 0], points[:, 1])
-    cand = (r < cfg.range_gate_m() + 2.0) & (points[:, 2] < 0.0)
-    if cand.sum() < 3:
+    if r is None:
+        r = planar_range(points)
+    # index arrays, not boolean masks: a masked copy of a 12 000-point sweep costs 0.4 ms here, a take 0.1 ms
+    cand = np.flatnonzero((r < cfg.range_gate_m() + 2.0) & (points[:, 2] < 0.0))
+    if len(cand) < 3:
         raise ValueError("fewer than 3 points below the sensor: no ground to fit")
-    pts = points[cand]
-    if len(pts) > cfg.ground_max_points:  # RANSAC's cost is points x iterations; a plane needs far fewer
-        pts = pts[np.random.default_rng(seed).choice(len(pts), cfg.ground_max_points, replace=False)]
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    if len(cand) > cfg.ground_max_points:  # RANSAC's cost is points x iterations; a plane needs far fewer
+        cand = cand[_spread_sample(len(cand), cfg.ground_max_points, seed)]
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.take(cand, axis=0)))
     o3d.utility.random.seed(seed)
     plane, _ = pcd.segment_plane(cfg.ground_distance_m, 3, cfg.ground_iterations)
     a, b, c, d = plane
@@ -321,10 +352,13 @@ def is_planar(scan: LidarScan) -> bool:
     return scan.ranges is not None or (scan.n_points > 0 and float(np.ptp(scan.points[:, 2])) < 1e-6)
 
 
-def _times(scan: LidarScan) -> np.ndarray:
+def _times(scan: LidarScan, idx: Optional[np.ndarray] = None) -> np.ndarray:
+    """Each return's time (the scan's where it has none), of the returns ``idx`` (None: all)."""
+    n = scan.n_points if idx is None else len(idx)
     if scan.point_times is not None and len(scan.point_times) == scan.n_points:
-        return np.asarray(scan.point_times, dtype=np.float64)
-    return np.full(scan.n_points, scan.t)
+        pt = np.asarray(scan.point_times)
+        return (pt if idx is None else pt.take(idx)).astype(np.float64)
+    return np.full(n, scan.t)
 
 
 def detect_planar(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, scan_height: float,
@@ -382,16 +416,38 @@ def detect_planar(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, sca
     return out
 
 
+_MIN_CLUSTER_GAPS = 8  # fewer column gaps inside the gated clusters than this: the step from a whole ring
+
+
+def _cluster_ring_step(Q: np.ndarray, ring: np.ndarray, valid: np.ndarray) -> Optional[float]:
+    """Azimuth step between neighbouring columns of a multi-beam sweep, from the returns of its padded
+    clusters (C, N): inside one ring of one cone, neighbouring returns are one column apart. None when
+    they hold fewer than ``_MIN_CLUSTER_GAPS`` such gaps.
+
+    Why not from a whole ring (:func:`_ring_step`): a sweep's densest ring is a thousand returns to
+    select, take the bearings of and sort, 0.5 ms a sweep here; the clusters hold a tenth of that."""
+    a, col = np.nonzero(valid)
+    az = np.arctan2(Q[a, col, 1], Q[a, col, 0])
+    rg = ring[a, col]
+    o = np.lexsort((az, rg, a))  # by cluster, then ring, then bearing
+    a, rg, az = a[o], rg[o], az[o]
+    same = (a[1:] == a[:-1]) & (rg[1:] == rg[:-1])
+    d = np.diff(az)[same]  # a cluster across +-pi gives one gap near 2 pi: never near the smallest
+    if np.count_nonzero(d > 1e-6) < _MIN_CLUSTER_GAPS:
+        return None
+    return _step_of_gaps(d)
+
+
 def _ring_step(points: np.ndarray, ring: np.ndarray, near: np.ndarray) -> Optional[float]:
     """Azimuth step between neighbouring columns of a multi-beam sweep, from the ring with the most
-    returns within the detection range (``near``): within one ring, neighbouring returns are one
-    column apart (rings fire at slightly different azimuths, so all rings together are not)."""
-    rk = ring[near]
+    returns within the detection range (``near``, indices): within one ring, neighbouring returns are
+    one column apart (rings fire at slightly different azimuths, so all rings together are not)."""
+    rk = ring.take(near)
     if len(rk) < 2:
         return None
     lo = int(rk.min())
     r0 = np.bincount(rk.astype(np.int64) - lo).argmax() + lo
-    sel = points[near & (ring == r0)]
+    sel = points.take(near[rk == r0], axis=0)
     if len(sel) < 2:
         return None
     return _angle_step(LidarScan(t=0.0, points=sel))
@@ -430,9 +486,9 @@ def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Re
     ``big``, each also placed as the big cone, and told big when it has returns above ``cone``'s top.
     The clusters that pass the gates are placed together (padded arrays), as in :func:`detect_planar`."""
     pts = scan.points
-    r = np.hypot(pts[:, 0], pts[:, 1])
+    r = planar_range(pts)
     try:
-        h, plane = remove_ground(pts, cfg)
+        h, plane = remove_ground(pts, cfg, r=r)
     except ValueError:
         rej.add("no_ground", scan.origin)
         return []
@@ -440,12 +496,11 @@ def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Re
     keep = (h > cfg.min_height_m) & (h < cfg.max_height_m + 0.3) & (r >= cfg.min_range) & (
         r <= gate + cfg.isolation_m + cfg.max_width_m)
     idx_keep = np.flatnonzero(keep)
-    p, hk = pts[idx_keep], h[idx_keep]
-    times = _times(scan)[idx_keep]
-    inten = None if scan.intensity is None else np.asarray(scan.intensity, dtype=np.float64)[idx_keep]
+    p, hk = pts.take(idx_keep, axis=0), h.take(idx_keep)
+    times = _times(scan, idx_keep)
+    inten = None if scan.intensity is None else np.asarray(scan.intensity).take(idx_keep).astype(np.float64)
     labels = euclidean_clusters(p, cfg.cluster_tolerance_m)
     ring = None if scan.ring is None or len(scan.ring) != scan.n_points else np.asarray(scan.ring)
-    step = None if ring is None else _ring_step(pts, ring, r <= gate)
     kept = _gates(p[:, :2], labels, cfg, rej, scan.origin)
     if not kept:
         return []
@@ -460,8 +515,12 @@ def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Re
     idx, valid, H, hmax = idx[sel], valid[sel], H[sel], hmax[sel]
     Q = p[idx, :2]
     U = Q / np.linalg.norm(Q, axis=-1, keepdims=True)
+    Rg = None if ring is None else ring[idx_keep][idx]
+    step = None if Rg is None else _cluster_ring_step(Q, Rg, valid)
+    if step is None and Rg is not None:
+        step = _ring_step(pts, ring, np.flatnonzero(r <= gate))
     if step is not None:
-        c = _ring_centres(Q, H, ring[idx_keep][idx], valid, step, cone)
+        c = _ring_centres(Q, H, Rg, valid, step, cone)
     else:
         c = _masked_mean(Q + _DEPTH_FACTOR * cone.radius_at(H)[..., None] * U, valid)
     near = np.hypot(c[:, 0], c[:, 1]) <= gate
