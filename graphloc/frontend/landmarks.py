@@ -71,6 +71,7 @@ class _Obs:
     # the same detection placed as the big cone (body frame), and its own size verdict (detection.Detection)
     p_big: Optional[np.ndarray] = None
     size: Optional[str] = None
+    logp: Optional[np.ndarray] = None  # log of probs, clipped (what a sighting adds to its landmark's evidence)
 
 
 @dataclass
@@ -124,6 +125,29 @@ def _inv2_all(A: np.ndarray) -> np.ndarray:
     return out / (A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0])[:, None, None]
 
 
+def _log_probs(probs: list[Optional[np.ndarray]]) -> list[Optional[np.ndarray]]:
+    """Clipped log-probabilities of class distributions (None stays None), all in one numpy call: the
+    evidence each sighting adds to its landmark (:func:`~graphloc.landmarks.colour.combine`)."""
+    have = [a for a, p in enumerate(probs) if p is not None]
+    out: list[Optional[np.ndarray]] = [None] * len(probs)
+    if have:
+        L_ = np.log(np.clip(np.array([probs[a] for a in have], dtype=np.float64), 1e-3, 1.0))
+        for a, row in zip(have, L_):
+            out[a] = row
+    return out
+
+
+def _rotated_to_body(C: np.ndarray, c: float, s: float) -> np.ndarray:
+    """R^T C R for a stack of symmetric 2x2 world covariances C (m, 2, 2) and the yaw rotation R with
+    cos ``c``, sin ``s``: in closed form (a three-operand einsum cost 0.1 ms a keyframe)."""
+    a, b, d = C[:, 0, 0], 0.5 * (C[:, 0, 1] + C[:, 1, 0]), C[:, 1, 1]
+    out = np.empty_like(C)
+    out[:, 0, 0] = c * c * a + 2 * c * s * b + s * s * d
+    out[:, 0, 1] = out[:, 1, 0] = -c * s * a + (c * c - s * s) * b + c * s * d
+    out[:, 1, 1] = s * s * a - 2 * c * s * b + c * c * d
+    return out
+
+
 def _yaw(R: np.ndarray) -> float:
     return float(np.arctan2(R[1, 0], R[0, 0]))
 
@@ -155,8 +179,9 @@ class LandmarkFrontend(Frontend):
         self._in_isam: set[int] = set()
         self._isam_since = 0  # keyframe the frontend's iSAM2 (re)started at (_rebase)
         self._last_covered: set[int] = set()  # keys of the factors the last _sync brought in
-        # landmark xy for the new-landmark separation test, rebuilt when the landmarks move or one is added
-        self._lm_xy: Optional[np.ndarray] = None
+        # the confirmed landmarks and their positions (association's candidates, the new-landmark
+        # separation test), rebuilt when the landmarks move or one is added (_landmark_array)
+        self._lm_arr: Optional[tuple[list[_Lm], np.ndarray]] = None
         self._synced = 0
         self._anchored = False
         self._est_pose: dict[int, gtsam.Pose3] = {}
@@ -183,19 +208,32 @@ class LandmarkFrontend(Frontend):
         self._map_loaded = False
         if self.map is not None:
             self._next_j = int(self.map.ids.max()) + 1 if len(self.map) else 0
+        if "lidar" in self.kinds:
+            # open3d (clusters, ground) and torch (the 3D profile classifier) take seconds to import:
+            # here, not inside the first sweep's update (a stall the daemon would publish late)
+            import open3d  # noqa: F401
+
+            if cfg.detection.mode != "planar" and cfg.colour.lidar_intensity:
+                self._load_classifier()
 
     # -- input -------------------------------------------------------------------------------------
     def push(self, msg: Stamped) -> None:
         if isinstance(msg, LidarScan) and "lidar" in self.kinds:
             t0 = time.perf_counter()
-            dets = detect(msg, self.cfg.detection, self.cfg.cone, self.scan_height, self.rejections, self.cfg.big_cone)
-            R_m, t_m = self.M[:3, :3], self.M[:3, 3]
-            for d, probs in zip(dets, self._colours(dets, is_planar(msg))):
-                p = R_m @ d.position + t_m
-                cov = R_m @ d.covariance @ R_m.T
-                p_big = None if d.position_big is None else R_m @ d.position_big + t_m
-                self.pending.append(_Obs(d.t, p, cov, probs, None, d.origin, d.n_points, R_m.copy(), t_m.copy(),
-                                         p_big, d.size))
+            planar = is_planar(msg)
+            dets = detect(msg, self.cfg.detection, self.cfg.cone, self.scan_height, self.rejections, self.cfg.big_cone,
+                          planar)
+            if dets:
+                # the sweep's detections into the body frame together, one mount for all of them
+                R_m, t_m = self.M[:3, :3].copy(), self.M[:3, 3].copy()
+                P = np.array([d.position for d in dets]) @ R_m.T + t_m
+                C = R_m @ np.array([d.covariance for d in dets]) @ R_m.T
+                probs = self._colours(dets, planar)
+                logp = _log_probs(probs)
+                for a, d in enumerate(dets):
+                    p_big = None if d.position_big is None else R_m @ d.position_big + t_m
+                    self.pending.append(_Obs(d.t, P[a], C[a], probs[a], None, d.origin, d.n_points, R_m, t_m,
+                                             p_big, d.size, logp[a]))
             dt = (time.perf_counter() - t0) * 1e3
             self.det_ms.append(dt)
             self._det_acc += dt
@@ -227,7 +265,8 @@ class LandmarkFrontend(Frontend):
                 probs = np.full(len(CLASSES), (1 - msg.confidence) / (len(CLASSES) - 1))
                 probs[CLASSES.index(msg.label)] = msg.confidence
             R, tr = self.M_obs[:3, :3], self.M_obs[:3, 3]
-            self.pending.append(_Obs(msg.t, R @ pos + tr, R @ cov @ R.T, probs, msg.landmark_id, msg.origin))
+            self.pending.append(_Obs(msg.t, R @ pos + tr, R @ cov @ R.T, probs, msg.landmark_id, msg.origin,
+                                     logp=_log_probs([probs])[0]))
             self.accepted += 1
 
     def _colours(self, dets: list, planar: bool) -> list[Optional[np.ndarray]]:
@@ -451,7 +490,7 @@ class LandmarkFrontend(Frontend):
                     pg.values.update(L(lm.j), np.asarray(lm.xyz, dtype=np.float64))
 
     def _refresh_all(self, est: Optional[gtsam.Values] = None) -> None:
-        self._lm_xy = None
+        self._lm_arr = None
         for lm in self.lms.values():
             key = lm.isam_key
             if key in self._in_isam:
@@ -685,11 +724,10 @@ class LandmarkFrontend(Frontend):
     def _associate(self, T: gtsam.Pose3, z: np.ndarray, Rz: np.ndarray, obs: list[_Obs],
                    k_pose: Optional[int] = None) -> np.ndarray:
         ac = self.cfg.association
-        lms = [lm for lm in self.lms.values() if lm.confirmed]
+        lms, xyz = self._landmark_array()
         out = np.full(len(obs), -1, dtype=int)
         if not lms:
             return out
-        xyz = np.array([lm.xyz for lm in lms])
         Tm = T.matrix()
         Rw, tw = Tm[:3, :3], Tm[:3, 3]
         h3 = (xyz - tw) @ Rw
@@ -703,7 +741,7 @@ class LandmarkFrontend(Frontend):
             for lm in lms:
                 if lm.isam_key in self._in_isam:
                     lm.xyz = self.isam.calculateEstimatePoint3(lm.isam_key)
-            self._lm_xy = None
+            self._lm_arr = None
             xyz = np.array([lm.xyz for lm in lms])
             h3 = (xyz - tw) @ Rw
             keep = np.flatnonzero(np.hypot(h3[:, 0], h3[:, 1]) < self.cfg.detection.max_range + 3.0)
@@ -723,7 +761,7 @@ class LandmarkFrontend(Frontend):
             P = np.array([R2.T @ (self.isam.marginalCovariance(lm.isam_key)[:2, :2] if lm.isam_key in self._in_isam else lm.cov2)
                           @ R2 for lm in lms])
         else:
-            P = np.einsum("ji,mjk,kl->mil", R2, _inv2_all(np.array([lm.info for lm in lms]) + np.eye(2) * 1e-9), R2)
+            P = _rotated_to_body(_inv2_all(np.array([lm.info for lm in lms]) + np.eye(2) * 1e-9), c, s)
         allowed = np.ones((len(obs), len(lms)), bool)
         have = [a for a, o in enumerate(obs) if o.probs is not None] if ac.use_colour else []
         seen = np.array([lm.n > 0 for lm in lms])
@@ -756,6 +794,14 @@ class LandmarkFrontend(Frontend):
                         self.stats["loop_closures"] += 1
                         break
         return np.array([lms[a].j if a >= 0 else -1 for a in assign], dtype=int)
+
+    def _landmark_array(self) -> tuple[list[_Lm], np.ndarray]:
+        """The confirmed landmarks and their positions (m, 3): a list and an array rebuilt only when a
+        landmark is added or they move (every detection of every keyframe looks at all of them)."""
+        if self._lm_arr is None or len(self._lm_arr[0]) != len(self.lms):
+            lms = [lm for lm in self.lms.values() if lm.confirmed]
+            self._lm_arr = (lms, np.array([lm.xyz for lm in lms], dtype=np.float64).reshape(-1, 3))
+        return self._lm_arr
 
     def _world_xy(self, T: gtsam.Pose3, p: np.ndarray) -> np.ndarray:
         return np.asarray(T.transformFrom(p), dtype=np.float64)
@@ -832,7 +878,7 @@ class LandmarkFrontend(Frontend):
         lm.last_k = k
         lm.info = lm.info + self._info_world(T, o.cov)
         if o.probs is not None:
-            lm.logp = lm.logp + np.log(np.clip(o.probs, 1e-3, 1.0))
+            lm.logp = lm.logp + (o.logp if o.logp is not None else _log_probs([o.probs])[0])
         if o.truth is not None:
             lm.truth[o.truth] += 1
         if o.size is not None:
@@ -861,7 +907,8 @@ class LandmarkFrontend(Frontend):
         if not o.n:
             return None
         s = self._in_sensor(o, T.transformTo(np.asarray(xyz, dtype=np.float64)))
-        return s if np.all(np.isfinite(s)) and np.hypot(s[0], s[1]) > 1e-3 else None
+        x, y, z = s.tolist()  # on floats: two numpy reductions cost more than the test
+        return s if math.isfinite(x + y + z) and x * x + y * y > 1e-6 else None
 
     @staticmethod
     def _predicted_body(o: _Obs, s: Optional[np.ndarray]) -> Optional[np.ndarray]:
@@ -913,9 +960,7 @@ class LandmarkFrontend(Frontend):
     def _tentative(self, pg: PoseGraph, k: int, T: gtsam.Pose3, o: _Obs) -> None:
         ac = self.cfg.association
         w = self._world_xy(T, o.p)
-        if self._lm_xy is None or len(self._lm_xy) != len(self.lms):
-            self._lm_xy = np.array([lm.xyz[:2] for lm in self.lms.values()]).reshape(-1, 2)
-        d = self._lm_xy - w[:2]
+        d = self._landmark_array()[1][:, :2] - w[:2]
         if len(d) and float(np.min(d[:, 0] ** 2 + d[:, 1] ** 2)) < ac.new_landmark_min_separation_m ** 2:
             self.rejections.add("outside_gate_near_landmark", o.origin)
             return

@@ -27,6 +27,9 @@ from .wheel_spin import SpinDetector
 __all__ = ["WheelOdometryFrontend", "integrate_twist", "integrate_twist_to"]
 
 
+_WV = np.array([3, 4, 5, 0, 1, 2])  # a twist [v, w] in GTSAM's tangent order [w, v]
+
+
 def integrate_twist_to(times: list[float], twists: list[np.ndarray], t0: float, ends: Sequence[float],
                        linear: bool = False) -> list[gtsam.Pose3]:
     """body(t0)_T_body(t) for each t of the ascending ``ends``, in one pass over the stamps: the
@@ -45,8 +48,7 @@ def integrate_twist_to(times: list[float], twists: list[np.ndarray], t0: float, 
         if linear and k + 1 < len(times) and times[k + 1] > times[k]:
             f = min(1.0, max(0.0, (0.5 * (a + b) - times[k]) / (times[k + 1] - times[k])))
             tw = (1.0 - f) * twists[k] + f * twists[k + 1]
-        dt = b - a
-        return gtsam.Pose3.Expmap(np.concatenate([tw[3:] * dt, tw[:3] * dt]))
+        return gtsam.Pose3.Expmap(tw[_WV] * (b - a))
 
     out = []
     T, t = gtsam.Pose3(), t0

@@ -48,8 +48,6 @@ from functools import lru_cache
 from typing import Optional
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from ..frontend.landmarks_config import ConeGeometry, DetectionConfig
@@ -193,22 +191,23 @@ class Detection:
 
 
 def euclidean_clusters(points: np.ndarray, tolerance: float) -> np.ndarray:
-    """Cluster label per point: points joined by any chain of neighbours closer than ``tolerance``.
+    """Cluster label per point: points joined by any chain of neighbours closer than ``tolerance``;
+    labels in order of each cluster's first point.
 
-    A radius graph from scipy's KD-tree and its connected components (PCL's EuclideanClusterExtraction,
-    without PCL).
+    PCL's EuclideanClusterExtraction, without PCL: open3d's DBSCAN with one point per core is exactly
+    that (every point is a core point, so clusters are the connected components of the radius graph).
+    scipy's KD-tree pairs, CSR graph and connected components gave the same labels at 0.4-0.5 ms a
+    sweep of a few dozen points, nearly all of it per-call checks; open3d takes 0.04-0.1 ms.
     """
+    import open3d as o3d
+
     n = len(points)
     if n == 0:
         return np.zeros(0, dtype=np.int64)
-    pairs = cKDTree(points).query_pairs(tolerance, output_type="ndarray")
-    # the radius graph straight in CSR form (rows sorted): scipy's COO route costs 0.2 ms of checks a sweep
-    o = np.argsort(pairs[:, 0], kind="stable")
-    indptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(pairs[:, 0], minlength=n), out=indptr[1:])
-    g = csr_matrix((np.ones(len(pairs)), pairs[o, 1], indptr), shape=(n, n))
-    _, labels = connected_components(g, directed=False)
-    return labels
+    P = np.zeros((n, 3))
+    P[:, :points.shape[1]] = points  # planar points (n, 2) in the z = 0 plane
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    return np.asarray(pcd.cluster_dbscan(tolerance, 1, False), dtype=np.int64)
 
 
 def planar_range(points: np.ndarray) -> np.ndarray:
@@ -552,12 +551,13 @@ def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Re
 
 
 def detect(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, scan_height: float,
-           rej: Rejections, big: Optional[ConeGeometry] = None) -> list[Detection]:
-    """Planar or 3D detection by ``cfg.mode`` (auto: planar when the scan is a 2D range scan)."""
+           rej: Rejections, big: Optional[ConeGeometry] = None, planar_scan: Optional[bool] = None) -> list[Detection]:
+    """Planar or 3D detection by ``cfg.mode`` (auto: planar when the scan is a 2D range scan;
+    ``planar_scan``: :func:`is_planar` of it where the caller has it)."""
     if scan.n_points == 0:
         rej.add("empty_scan", scan.origin)
         return []
-    planar = cfg.mode == "planar" or (cfg.mode == "auto" and is_planar(scan))
+    planar = cfg.mode == "planar" or (cfg.mode == "auto" and (is_planar(scan) if planar_scan is None else planar_scan))
     if planar:
         return detect_planar(scan, cfg, cone, scan_height, rej, big)
     return detect_3d(scan, cfg, cone, rej, big)
