@@ -32,7 +32,7 @@ import math
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Optional, Sequence
 
 import gtsam
 import numpy as np
@@ -44,7 +44,7 @@ from ..landmarks import CLASSES
 from ..landmarks.association import AssociationProblem, associate
 from ..landmarks.colour import combine, load_intensity_classifier, planar_probs, profile_features_all, DEFAULT_INTENSITY_WEIGHTS
 from ..landmarks.cone_map import ConeMap, read_cone_map
-from ..landmarks.detection import centroid_covariance, detect, is_planar
+from ..landmarks.detection import centroid_covariances, detect, is_planar
 from ..types import LandmarkObservation, LidarScan, Stamped
 from .base import Frontend, FrontendContext
 from .landmarks_config import LandmarkConfig
@@ -611,10 +611,11 @@ class LandmarkFrontend(Frontend):
         z = np.array(z)
         Rz = np.array(Rz)
         assign = self._associate(T, z, Rz, keep, k)
+        self._add_sightings(pg, k, T, [(self.lms[j], o) for o, j in zip(keep, assign) if j >= 0])
         for o, j in zip(keep, assign):
             if j >= 0:
-                self._add_sighting(pg, k, T, self.lms[j], o)
-            elif self.map is not None:
+                continue
+            if self.map is not None:
                 self.rejections.add("no_map_match", o.origin)
             else:
                 self._tentative(pg, k, T, o)
@@ -830,41 +831,43 @@ class LandmarkFrontend(Frontend):
         expanded by 2.2e-4 with exact, noise-only detections (noise x0.5: 0.85e-4), and by less than
         0.1e-4 with the Jacobian at the prediction (the same rule as ``centroid_covariance``'s range).
         """
-        # 3x3 algebra on Python floats: numpy's per-call overhead (3-8 us a call on this kind of
-        # machine) made this function 150 us, for a dozen multiply-adds per entry
-        px, py, pz = (float(v) for v in p)
-        r = math.sqrt(px * px + py * py + pz * pz)
-        u = gtsam.Unit3(p)
-        (b00, b01), (b10, b11), (b20, b21) = u.basis().tolist()
-        qx, qy, qz = (px, py, pz) if at is None else (float(at[0]), float(at[1]), float(at[2]))
-        rq = math.sqrt(qx * qx + qy * qy + qz * qz)
-        if not math.isfinite(rq) or rq < 1e-3:
-            qx, qy, qz, rq = px, py, pz, r
-        nx, ny, nz = qx / rq, qy / rq, qz / rq
-        d0 = b00 * nx + b10 * ny + b20 * nz
-        d1 = b01 * nx + b11 * ny + b21 * nz
-        # J = [B^T (I - n n^T) / rq; n^T]: bearing (Unit3 tangent) and range rows at the prediction
-        J = (((b00 - d0 * nx) / rq, (b10 - d0 * ny) / rq, (b20 - d0 * nz) / rq),
-             ((b01 - d1 * nx) / rq, (b11 - d1 * ny) / rq, (b21 - d1 * nz) / rq), (nx, ny, nz))
-        C = cov.tolist()
-        JC = [[a[0] * C[0][c] + a[1] * C[1][c] + a[2] * C[2][c] for c in range(3)] for a in J]
-        S = [[ja[0] * jb[0] + ja[1] * jb[1] + ja[2] * jb[2] for jb in J] for ja in JC]
-        for r_ in range(3):
-            for c_ in range(r_):
-                S[r_][c_] = S[c_][r_] = 0.5 * (S[r_][c_] + S[c_][r_])
-        fb = self.cfg.bearing_sigma_floor_rad ** 2
-        S[0][0] += fb
-        S[1][1] += fb
-        S[2][2] += self.cfg.range_sigma_floor_m ** 2
-        # S is positive definite by construction (a covariance carried by J plus diagonal floors): GTSAM's
-        # own Cholesky, without from_covariance's eigenvalue check (a third of this function's time)
-        base = gtsam.noiseModel.Gaussian.Covariance(np.array(S))
-        model = noise.robust(base, self.cfg.robust, self.cfg.robust_k)
-        return gtsam.BearingRangeFactor3D(X(k), L(j), u, r, model)
+        return self._factors([k], [j], np.asarray(p, dtype=np.float64).reshape(1, 3), np.asarray(cov).reshape(1, 3, 3),
+                             [at])[0]
 
-    def _emit(self, pg: PoseGraph, k: int, j: int, p: np.ndarray, cov: np.ndarray, truth: Optional[int],
-              at: Optional[np.ndarray] = None, isam_key: Optional[int] = None) -> None:
-        f = self._factor(k, j, p, cov, at)
+    def _factors(self, ks: Sequence[int], js: Sequence[int], P: np.ndarray, covs: np.ndarray,
+                 ats: Sequence[Optional[np.ndarray]]) -> list[gtsam.NonlinearFactor]:
+        """:meth:`_factor` of many sightings (X(ks[a]) sees L(js[a]) at P[a]): the Jacobians and
+        bearing/range covariances of all of them in one set of numpy calls (a keyframe's sightings
+        cost ~45 us each in Python floats), then GTSAM's noise model and factor for each."""
+        n = len(ks)
+        units = [gtsam.Unit3(p) for p in P]
+        Bt = np.array([u.basis() for u in units]).transpose(0, 2, 1)  # (n, 2, 3): the Unit3 tangent basis
+        Q = np.array([p if q is None else q for p, q in zip(P, ats)], dtype=np.float64).reshape(n, 3)
+        rq = np.sqrt((Q * Q).sum(axis=1))
+        bad = ~np.isfinite(rq) | (rq < 1e-3)
+        if bad.any():
+            Q[bad] = P[bad]
+            rq[bad] = np.sqrt((P[bad] ** 2).sum(axis=1))
+        N = Q / rq[:, None]
+        # J = [B^T (I - n n^T) / rq; n^T]: bearing (Unit3 tangent) and range rows at the prediction
+        d = np.einsum("nij,nj->ni", Bt, N)
+        J = np.concatenate([(Bt - d[:, :, None] * N[:, None, :]) / rq[:, None, None], N[:, None, :]], axis=1)
+        S = J @ covs @ J.transpose(0, 2, 1)
+        S = 0.5 * (S + S.transpose(0, 2, 1))
+        fb = self.cfg.bearing_sigma_floor_rad ** 2
+        S[:, 0, 0] += fb
+        S[:, 1, 1] += fb
+        S[:, 2, 2] += self.cfg.range_sigma_floor_m ** 2
+        r = np.sqrt((P * P).sum(axis=1)).tolist()
+        # S is positive definite by construction (a covariance carried by J plus diagonal floors): GTSAM's
+        # own Cholesky, without from_covariance's eigenvalue check
+        return [gtsam.BearingRangeFactor3D(X(k), L(j), u, rr, noise.robust(gtsam.noiseModel.Gaussian.Covariance(Sa),
+                                                                         self.cfg.robust, self.cfg.robust_k))
+                for k, j, u, rr, Sa in zip(ks, js, units, r, S)]
+
+    def _record(self, pg: PoseGraph, k: int, j: int, f: gtsam.NonlinearFactor, p: np.ndarray, truth: Optional[int],
+                isam_key: Optional[int] = None) -> None:
+        """A sighting's factor into the graph, and into iSAM2 on the landmark's variable there."""
         pg.add(f, self.tag, t=pg.times[k], landmark=j, keyframe=k)
         if self._isam_has(X(k)):
             self._new_f.add(f if isam_key is None or isam_key == L(j) else f.rekey([X(k), isam_key]))
@@ -904,11 +907,23 @@ class LandmarkFrontend(Frontend):
 
     def _predicted(self, o: _Obs, T: gtsam.Pose3, xyz: np.ndarray) -> Optional[np.ndarray]:
         """Where the landmark estimate puts a LiDAR detection in its sensor's frame (None: not a LiDAR one)."""
-        if not o.n:
-            return None
-        s = self._in_sensor(o, T.transformTo(np.asarray(xyz, dtype=np.float64)))
-        x, y, z = s.tolist()  # on floats: two numpy reductions cost more than the test
-        return s if math.isfinite(x + y + z) and x * x + y * y > 1e-6 else None
+        return self._predicted_all([o], T, np.asarray(xyz, dtype=np.float64).reshape(1, 3))[0]
+
+    def _predicted_all(self, obs: Sequence[_Obs], T: gtsam.Pose3, xyz: np.ndarray) -> list[Optional[np.ndarray]]:
+        """:meth:`_predicted` of many detections seen from pose T, their landmarks at ``xyz`` (n, 3)."""
+        out: list[Optional[np.ndarray]] = [None] * len(obs)
+        lid = [a for a, o in enumerate(obs) if o.n]
+        if not lid:
+            return out
+        Tm = T.matrix()
+        body = (xyz[lid] - Tm[:3, 3]) @ Tm[:3, :3]  # T^-1 xyz
+        Rs = np.array([obs[a].R_s for a in lid])
+        sens = np.einsum("nji,nj->ni", Rs, body - np.array([obs[a].s0 for a in lid]))  # R_s^T (body - s0)
+        ok = np.isfinite(sens).all(axis=1) & (sens[:, 0] ** 2 + sens[:, 1] ** 2 > 1e-6)
+        for a, row, good in zip(lid, sens, ok.tolist()):
+            if good:
+                out[a] = row
+        return out
 
     @staticmethod
     def _predicted_body(o: _Obs, s: Optional[np.ndarray]) -> Optional[np.ndarray]:
@@ -918,9 +933,18 @@ class LandmarkFrontend(Frontend):
     def _factor_cov(self, o: _Obs, s: Optional[np.ndarray]) -> np.ndarray:
         """The detection's covariance at the predicted range ``s``, not the measured one (see
         ``centroid_covariance``: weights from measured ranges bias the map short)."""
-        if s is None:
-            return o.cov
-        return o.R_s @ centroid_covariance(s[:2], o.n, self.cfg.detection) @ o.R_s.T
+        return self._factor_covs([o], [s])[0]
+
+    def _factor_covs(self, obs: Sequence[_Obs], S: Sequence[Optional[np.ndarray]]) -> np.ndarray:
+        """:meth:`_factor_cov` of many detections (n, 3, 3), the LiDAR ones' in one set of numpy calls."""
+        out = np.array([o.cov for o in obs], dtype=np.float64).reshape(len(obs), 3, 3)
+        lid = [a for a, s in enumerate(S) if s is not None]
+        if lid:
+            Rs = np.array([obs[a].R_s for a in lid])
+            C = centroid_covariances(np.array([S[a][:2] for a in lid]), np.array([obs[a].n for a in lid]),
+                                     self.cfg.detection)
+            out[lid] = Rs @ C @ Rs.transpose(0, 2, 1)
+        return out
 
     def _beyond_range(self, s: Optional[np.ndarray]) -> bool:
         """The max-range gate on the predicted range: detection kept returns to max_range plus the
@@ -928,14 +952,32 @@ class LandmarkFrontend(Frontend):
         return s is not None and float(np.hypot(s[0], s[1])) > self.cfg.detection.max_range
 
     def _add_sighting(self, pg: PoseGraph, k: int, T: gtsam.Pose3, lm: _Lm, o: _Obs) -> None:
-        s = self._predicted(o, T, lm.xyz)
-        if self._beyond_range(s):
-            self.rejections.add("beyond_max_range_predicted", o.origin)
+        self._add_sightings(pg, k, T, [(lm, o)])
+
+    def _add_sightings(self, pg: PoseGraph, k: int, T: gtsam.Pose3, pairs: Sequence[tuple[_Lm, _Obs]]) -> None:
+        """Keyframe k's detections matched to confirmed landmarks (``pairs``): each gated on its predicted
+        range, counted into its landmark, and made a factor; predictions, covariances and Jacobians of
+        all of them together (one sighting at a time they were 0.2 ms of small numpy calls each)."""
+        if not pairs:
             return
-        key = self._revisit_key(lm, k)
-        self._observe(lm, k, T, o)
-        self._emit(pg, k, lm.j, self._placed(lm, o), self._factor_cov(o, s), o.truth, self._predicted_body(o, s), key)
-        self.stats["matched"] += 1
+        S = self._predicted_all([o for _, o in pairs], T, np.array([lm.xyz for lm, _ in pairs], dtype=np.float64))
+        keep = []
+        for (lm, o), s in zip(pairs, S):
+            if self._beyond_range(s):
+                self.rejections.add("beyond_max_range_predicted", o.origin)
+                continue
+            key = self._revisit_key(lm, k)
+            self._observe(lm, k, T, o)
+            keep.append((lm, o, s, key))
+        if not keep:
+            return
+        obs, S = [o for _, o, _, _ in keep], [s for _, _, s, _ in keep]
+        P = np.array([self._placed(lm, o) for lm, o, _, _ in keep], dtype=np.float64).reshape(len(keep), 3)
+        fs = self._factors([k] * len(keep), [lm.j for lm, _, _, _ in keep], P, self._factor_covs(obs, S),
+                           [self._predicted_body(o, s) for o, s in zip(obs, S)])
+        for (lm, o, _, key), f, p in zip(keep, fs, P):
+            self._record(pg, k, lm.j, f, p, o.truth, key)
+        self.stats["matched"] += len(keep)
 
     def _revisit_key(self, lm: _Lm, k: int) -> int:
         """The iSAM2 variable a sighting of ``lm`` at keyframe k goes to: the landmark's current one, or,
@@ -1011,9 +1053,12 @@ class LandmarkFrontend(Frontend):
             self._new_v.insert(L(lm.j), lm.xyz)
         else:  # all its sightings are from before the iSAM2 restarted: held at its estimate there
             self._hold_at_estimate(lm, self._new_f, self._new_v)
-        for k, o, s in keep:
-            self._emit(pg, k, lm.j, self._placed(lm, o), self._factor_cov(o, s), o.truth, self._predicted_body(o, s),
-                       lm.isam_key)
+        obs, S = [o for _, o, _ in keep], [s for _, _, s in keep]
+        P = np.array([self._placed(lm, o) for o in obs], dtype=np.float64).reshape(len(obs), 3)
+        fs = self._factors([k for k, _, _ in keep], [lm.j] * len(keep), P, self._factor_covs(obs, S),
+                           [self._predicted_body(o, s) for o, s in zip(obs, S)])
+        for (k, o, _), f, p in zip(keep, fs, P):
+            self._record(pg, k, lm.j, f, p, o.truth, lm.isam_key)
         self.stats["confirmed"] += 1
 
     def _given(self, pg: PoseGraph, k: int, T: gtsam.Pose3, o: _Obs) -> None:

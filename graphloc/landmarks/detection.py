@@ -54,7 +54,7 @@ from ..frontend.landmarks_config import ConeGeometry, DetectionConfig
 from ..io.errors import Rejections
 from ..types import LidarScan
 
-__all__ = ["Detection", "expected_depth", "expected_depths", "centroid_covariance", "euclidean_clusters", "remove_ground", "planar_range", "detect_planar", "detect_3d", "detect", "is_planar",
+__all__ = ["Detection", "expected_depth", "expected_depths", "centroid_covariance", "centroid_covariances", "euclidean_clusters", "remove_ground", "planar_range", "detect_planar", "detect_3d", "detect", "is_planar",
            "fits_circle", "planar_size", "planar_sizes"]
 
 _DEPTH_FACTOR = np.pi / 4  # mean depth of returns spread evenly across the visible half of a circle
@@ -277,6 +277,19 @@ def _rows(members: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return idx, valid
 
 
+def _rows_of_labels(g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_rows` of the groups of a label array (labels 0..G-1, each present): row a holds the
+    indices labelled a, ascending, without a Python pass over the groups (a sweep has ~100 of them)."""
+    order = np.argsort(g, kind="stable")
+    cnt = np.bincount(g)
+    starts = np.cumsum(cnt) - cnt
+    n = int(cnt.max())
+    valid = np.arange(n)[None, :] < cnt[:, None]
+    idx = np.repeat(order[starts], n).reshape(len(cnt), n)  # padded with each row's first index
+    idx[np.repeat(np.arange(len(cnt)), cnt), np.arange(len(g)) - np.repeat(starts, cnt)] = order
+    return idx, valid
+
+
 def _masked_mean(X: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Row means of a padded (C, N, ...) array over its valid entries."""
     w = valid.reshape(valid.shape + (1,) * (X.ndim - 2))
@@ -335,16 +348,28 @@ def centroid_covariance(centre_xy: np.ndarray, n: int, cfg: DetectionConfig) -> 
     calibrated wheel scale then follows). The landmark frontend re-evaluates this at the predicted
     range when it makes the factor.
     """
-    x, y = float(centre_xy[0]), float(centre_xy[1])
-    rng = float(np.hypot(x, y))
-    ux, uy = (x / rng, y / rng) if rng > 1e-9 else (1.0, 0.0)
-    s_r = max(cfg.range_sigma_min, cfg.range_sigma_rel * rng)
+    return centroid_covariances(np.asarray(centre_xy, dtype=np.float64).reshape(1, -1)[:, :2], np.array([n]), cfg)[0]
+
+
+def centroid_covariances(centre_xy: np.ndarray, n: np.ndarray, cfg: DetectionConfig) -> np.ndarray:
+    """:func:`centroid_covariance` of many centres (m, 2) with their return counts (m,): (m, 3, 3),
+    in one set of numpy calls (a sweep's detections, a keyframe's sightings)."""
+    x, y = centre_xy[:, 0], centre_xy[:, 1]
+    rng = np.sqrt(x * x + y * y)
+    far = rng > 1e-9
+    safe = np.where(far, rng, 1.0)
+    ux, uy = np.where(far, x / safe, 1.0), np.where(far, y / safe, 0.0)
+    s_r = np.maximum(cfg.range_sigma_min, cfg.range_sigma_rel * rng)
     s_t = rng * cfg.bearing_sigma_rad
     fl = cfg.centroid_sigma_floor_m ** 2
+    n = np.asarray(n, dtype=np.float64)
     vr, vt = s_r ** 2 / n + fl, s_t ** 2 / n + fl  # radial, tangential: R diag(vr, vt) R^T in closed form
-    cxy = (vr - vt) * ux * uy
-    return np.array([[vr * ux * ux + vt * uy * uy, cxy, 0.0], [cxy, vr * uy * uy + vt * ux * ux, 0.0],
-                     [0.0, 0.0, cfg.z_sigma_m ** 2]])
+    out = np.zeros((len(x), 3, 3))
+    out[:, 0, 0] = vr * ux * ux + vt * uy * uy
+    out[:, 0, 1] = out[:, 1, 0] = (vr - vt) * ux * uy
+    out[:, 1, 1] = vr * uy * uy + vt * ux * ux
+    out[:, 2, 2] = cfg.z_sigma_m ** 2
+    return out
 
 
 def is_planar(scan: LidarScan) -> bool:
@@ -401,10 +426,11 @@ def detect_planar(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, sca
         extent = np.where(valid, lat, -np.inf).max(axis=1) - np.where(valid, lat, np.inf).min(axis=1)
         sizes = planar_sizes(extent, spacing, radius, r_big, rm * cfg.bearing_sigma_rad)
         cb = m + expected_depths(lat, valid, spacing, r_big)[:, None] * u
+    cov = centroid_covariances(c, n, cfg)
     out = []
     for a, g in enumerate(sel):
         members = kept[g][0]
-        d = Detection(float(t[a]), np.array([c[a, 0], c[a, 1], 0.0]), centroid_covariance(c[a], int(n[a]), cfg),
+        d = Detection(float(t[a]), np.array([c[a, 0], c[a, 1], 0.0]), cov[a],
                       int(n[a]), kept[g][1],
                       None if inten is None else inten[members], np.full(int(n[a]), scan_height), origin=scan.origin)
         if cb is not None:
@@ -466,8 +492,7 @@ def _ring_centres(Q: np.ndarray, H: np.ndarray, ring: np.ndarray, valid: np.ndar
     _, g = np.unique(a * (int(rg.max()) + 1) + rg, return_inverse=True)  # group per return, in (cluster, ring) order
     g = g.ravel()
     cnt = np.bincount(g)
-    members = np.split(np.argsort(g, kind="stable"), np.cumsum(cnt)[:-1])
-    idx, V = _rows(members)
+    idx, V = _rows_of_labels(g)
     m = _masked_mean(q[idx], V)
     rm = np.hypot(m[:, 0], m[:, 1])
     radius = np.asarray(cone.radius_at(_masked_mean(h[idx], V)), dtype=np.float64)
@@ -536,10 +561,11 @@ def detect_3d(scan: LidarScan, cfg: DetectionConfig, cone: ConeGeometry, rej: Re
     if big is not None:  # per return: few cones are big, and ring by ring would double the cost
         cb = _masked_mean(Q + _DEPTH_FACTOR * big.radius_at(H)[..., None] * U, valid)
         zb = -(a * cb[:, 0] + b * cb[:, 1] + d) / cc
+    cov = centroid_covariances(c, n, cfg)
     out = []
     for i, g in enumerate(sel):
         members, width = kept[g]
-        det = Detection(float(t[i]), np.array([c[i, 0], c[i, 1], z0[i]]), centroid_covariance(c[i], int(n[i]), cfg),
+        det = Detection(float(t[i]), np.array([c[i, 0], c[i, 1], z0[i]]), cov[i],
                         int(n[i]), width, None if inten is None else inten[members], hk[members], origin=scan.origin)
         if cb is not None:
             det.position_big = np.array([cb[i, 0], cb[i, 1], zb[i]])
