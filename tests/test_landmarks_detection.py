@@ -319,3 +319,13 @@ def test_ground_sample_takes_one_index_from_each_run():
     edges = (np.arange(2001) * 8918) // 2000
     assert np.all((s >= edges[:-1]) & (s < edges[1:]))
     np.testing.assert_array_equal(s, _spread_sample(8918, 2000, 0))
+
+
+def test_rows_of_a_label_array_are_the_rows_of_its_groups():
+    from graphloc.landmarks.detection import _rows, _rows_of_labels
+
+    g = np.array([2, 0, 1, 2, 2, 0, 3, 1, 2])
+    idx, valid = _rows_of_labels(g)
+    ref_idx, ref_valid = _rows([np.flatnonzero(g == a) for a in range(4)])
+    np.testing.assert_array_equal(valid, ref_valid)
+    np.testing.assert_array_equal(idx, ref_idx)  # padding too: each row's first index
