@@ -969,15 +969,20 @@ class LandmarkFrontend(Frontend):
             key = self._revisit_key(lm, k)
             self._observe(lm, k, T, o)
             keep.append((lm, o, s, key))
-        if not keep:
-            return
-        obs, S = [o for _, o, _, _ in keep], [s for _, _, s, _ in keep]
-        P = np.array([self._placed(lm, o) for lm, o, _, _ in keep], dtype=np.float64).reshape(len(keep), 3)
-        fs = self._factors([k] * len(keep), [lm.j for lm, _, _, _ in keep], P, self._factor_covs(obs, S),
-                           [self._predicted_body(o, s) for o, s in zip(obs, S)])
-        for (lm, o, _, key), f, p in zip(keep, fs, P):
-            self._record(pg, k, lm.j, f, p, o.truth, key)
+        self._emit_sightings(pg, [(k, lm, o, s, key) for lm, o, s, key in keep])
         self.stats["matched"] += len(keep)
+
+    def _emit_sightings(self, pg: PoseGraph, items: Sequence[tuple[int, _Lm, _Obs, Optional[np.ndarray], int]]) -> None:
+        """Factors of sightings (keyframe, landmark, detection, its predicted sensor-frame point, the
+        landmark's iSAM2 variable), weighed and linearised together, into the graph and iSAM2."""
+        if not items:
+            return
+        obs, S = [o for _, _, o, _, _ in items], [s for _, _, _, s, _ in items]
+        P = np.array([self._placed(lm, o) for _, lm, o, _, _ in items], dtype=np.float64).reshape(len(items), 3)
+        fs = self._factors([k for k, _, _, _, _ in items], [lm.j for _, lm, _, _, _ in items], P,
+                           self._factor_covs(obs, S), [self._predicted_body(o, s) for o, s in zip(obs, S)])
+        for (k, lm, o, _, key), f, p in zip(items, fs, P):
+            self._record(pg, k, lm.j, f, p, o.truth, key)
 
     def _revisit_key(self, lm: _Lm, k: int) -> int:
         """The iSAM2 variable a sighting of ``lm`` at keyframe k goes to: the landmark's current one, or,
@@ -1053,12 +1058,7 @@ class LandmarkFrontend(Frontend):
             self._new_v.insert(L(lm.j), lm.xyz)
         else:  # all its sightings are from before the iSAM2 restarted: held at its estimate there
             self._hold_at_estimate(lm, self._new_f, self._new_v)
-        obs, S = [o for _, o, _ in keep], [s for _, _, s in keep]
-        P = np.array([self._placed(lm, o) for o in obs], dtype=np.float64).reshape(len(obs), 3)
-        fs = self._factors([k for k, _, _ in keep], [lm.j] * len(keep), P, self._factor_covs(obs, S),
-                           [self._predicted_body(o, s) for o, s in zip(obs, S)])
-        for (k, o, _), f, p in zip(keep, fs, P):
-            self._record(pg, k, lm.j, f, p, o.truth, lm.isam_key)
+        self._emit_sightings(pg, [(k, lm, o, s, lm.isam_key) for k, o, s in keep])
         self.stats["confirmed"] += 1
 
     def _given(self, pg: PoseGraph, k: int, T: gtsam.Pose3, o: _Obs) -> None:

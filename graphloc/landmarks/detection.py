@@ -265,16 +265,11 @@ _PAIRWISE_MAX = 32  # clusters up to this size get their widths from one padded 
 
 
 def _rows(members: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Index lists as rows of a padded matrix (C, N), padded with each row's first index, and the mask
-    of real entries."""
+    """Index lists (none empty) as rows of a padded matrix (C, N), padded with each row's first index,
+    and the mask of real entries."""
     lens = np.array([len(m) for m in members])
-    n = int(lens.max())
-    valid = np.arange(n)[None, :] < lens[:, None]
-    idx = np.empty((len(members), n), dtype=np.int64)
-    for a, m in enumerate(members):
-        idx[a, :len(m)] = m
-        idx[a, len(m):] = m[0]
-    return idx, valid
+    idx, valid = _rows_of_labels(np.repeat(np.arange(len(members)), lens))
+    return np.concatenate(members)[idx], valid
 
 
 def _rows_of_labels(g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -490,9 +485,8 @@ def _ring_centres(Q: np.ndarray, H: np.ndarray, ring: np.ndarray, valid: np.ndar
     q, h, rg = Q[a, col], H[a, col], ring[a, col].astype(np.int64)
     rg = rg - int(rg.min())
     _, g = np.unique(a * (int(rg.max()) + 1) + rg, return_inverse=True)  # group per return, in (cluster, ring) order
-    g = g.ravel()
-    cnt = np.bincount(g)
-    idx, V = _rows_of_labels(g)
+    idx, V = _rows_of_labels(g.ravel())
+    cnt = V.sum(axis=1)
     m = _masked_mean(q[idx], V)
     rm = np.hypot(m[:, 0], m[:, 1])
     radius = np.asarray(cone.radius_at(_masked_mean(h[idx], V)), dtype=np.float64)
