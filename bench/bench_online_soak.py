@@ -7,8 +7,12 @@ wall time, messages acknowledged, server and estimator resident memory, and the 
 p99 of that interval alone by kind (``iv99_*``: the difference of two scrapes of the latency
 histogram, as Prometheus' ``histogram_quantile(0.99, rate(...[5m]))``), next to the sliding-window
 summary's p99 (``p99_*``: the newest 20 000 samples of each kind, which at the Husky's rates spans
-several intervals); at the end, the spread of each after the first interval (warm-up) as a
-percentage of its mean: the daemon is flat if memory and the interval p99 stay within 10 %.
+several intervals); beside them the machine's own state over the interval: ``probe_p50_ms``
+(identical work, one IMU frame decoded, timed 10 times a second beside the daemon) and the VM's
+``steal_pct`` and ``busy_pct`` from /proc/stat; ``iv99_all_per_probe`` is the interval p99 in units
+of the probe, which stays flat if the daemon does and only the machine's speed moved. At the end,
+the spread of each after the first interval (warm-up) as a percentage of its mean: the daemon is
+flat if memory and the interval p99 stay within 10 %.
 """
 
 from __future__ import annotations
@@ -122,6 +126,64 @@ def pin_processes(server_pid: int) -> dict[str, list[int]]:
     return out
 
 
+def cpu_ticks() -> dict[str, int]:
+    """The machine's CPU time since boot from /proc/stat, in ticks: busy, idle and steal (Linux; {} elsewhere).
+
+    Steal is the time the hypervisor ran another guest while this VM's vCPU wanted to run: what the
+    daemon cannot see or change, and the first suspect when a whole interval's latency moves at once."""
+    try:
+        f = Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]
+    except OSError:
+        return {}
+    user, nice, system, idle, iowait, irq, softirq, steal = (int(x) for x in f[:8])
+    return {"busy": user + nice + system + irq + softirq, "idle": idle + iowait, "steal": steal}
+
+
+class SpeedProbe:
+    """The server's first piece of work on every message, decoding one IMU frame, timed 10 times a second
+    in a thread of this process: the machine's speed over the run, measured beside the daemon.
+
+    Why: the work is identical every time, so a change in its median between intervals is the machine's
+    (a neighbour on the host, the vCPU's wake-up from idle), not the daemon's. It sleeps between
+    calls as the server does between frames; 0.5 ms a 100 ms is 0.5 % of a core. On this project's
+    2-core VM, idle, its median over 10 s windows moved 0.445-0.551 ms (21 %)."""
+
+    def __init__(self, every_s: float = 0.1) -> None:
+        from graphloc.online.protocol import encode
+
+        self.every_s = float(every_s)
+        self.samples: list[float] = []
+        self._stop = threading.Event()
+        self._frame = encode(ImuSample(t=1.0, accel=np.ones(3), gyro=np.ones(3), orientation_xyzw=np.array([0, 0, 0, 1.0]),
+                                       orientation_covariance=np.eye(3), accel_covariance=np.eye(3),
+                                       gyro_covariance=np.eye(3), origin="probe"), 1)
+        self._th = threading.Thread(target=self._run, daemon=True)
+
+    def work(self) -> float:
+        from graphloc.online.protocol import decode
+
+        t0 = time.perf_counter()
+        decode(self._frame)
+        return time.perf_counter() - t0
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.every_s):
+            self.samples.append(self.work())
+
+    def start(self) -> "SpeedProbe":
+        self._th.start()
+        return self
+
+    def take(self) -> dict[str, float]:
+        s, self.samples = self.samples, []
+        if not s:
+            return {}
+        return {"probe_p50_ms": float(np.median(s)) * 1e3}
+
+    def stop(self) -> None:
+        self._stop.set()
+
+
 def scrape(d: Daemon, prev_hist: dict) -> dict:
     """One row: memory, sliding p99, and the p99 since the previous scrape (``prev_hist`` is updated)."""
     txt = d.get("/metrics").text
@@ -191,6 +253,8 @@ def main() -> None:
     prev_hist: dict = {}
     client_gc = GcPauses()  # the replay client runs in this process: its pauses delay sends, then burst them
     prev_client = client_gc.snapshot()
+    probe = SpeedProbe().start()
+    ticks = cpu_ticks()
     t0 = time.monotonic()
     th.start()
     try:
@@ -203,15 +267,25 @@ def main() -> None:
                 row[f"gc{g}_client_ms"] = (snap["total_s"][g] - prev_client["total_s"][g]) * 1e3
             row["gc2_client_longest_ms"] = snap["longest_s"][2] * 1e3
             prev_client = snap
+            row.update(probe.take())
+            if "probe_p50_ms" in row and "iv99_all_ms" in row:
+                row["iv99_all_per_probe"] = row["iv99_all_ms"] / row["probe_p50_ms"]
+            now = cpu_ticks()
+            if ticks and now:
+                total = sum(now[k] - ticks[k] for k in now) or 1
+                row["steal_pct"] = 100.0 * (now["steal"] - ticks["steal"]) / total
+                row["busy_pct"] = 100.0 * (now["busy"] - ticks["busy"]) / total
+            ticks = now
             rows.append(row)
             print(json.dumps({k: (round(v, 2) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
         stop.set()
+        probe.stop()
         th.join(timeout=180)
     finally:
         d.stop()
     steady = rows[1:] if len(rows) > 2 else rows
     summary = {}
-    for key in sorted({k for r in steady for k in r if k.startswith(("rss_", "p99_", "iv99_"))}):
+    for key in sorted({k for r in steady for k in r if k.startswith(("rss_", "p99_", "iv99_", "probe_"))}):
         vals = [r[key] for r in steady if key in r]
         mean = sum(vals) / len(vals)
         summary[key] = {"first": round(vals[0], 2), "last": round(vals[-1], 2), "mean": round(mean, 2),
