@@ -256,3 +256,58 @@ def test_frontend_isam_restarts_from_its_newest_pose_and_map_with_the_same_resul
     assert len(set(j_on[d_on < 0.5])) == 77
     assert p_on < 0.045 and abs(p_on - p_off) < 0.003
     assert abs(d_on.mean() - d_off.mean()) < 0.003
+
+
+def _stiff_chain_batches(n: int):
+    """A pose chain held absolutely only by a 1 km-wide prior and tied step to step at 0.1 mm: the
+    condition number (1e14) that GTSAM's Cholesky reports as an indeterminate system and QR solves."""
+    X = lambda i: gtsam.symbol("x", i)  # noqa: E731
+    step = gtsam.Pose3(gtsam.Rot3.Yaw(0.1), gtsam.Point3(1.0, 0.0, 0.0))
+    f, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    f.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e3)))
+    v.insert(X(0), gtsam.Pose3())
+    yield f, v
+    T = gtsam.Pose3()
+    for i in range(1, n):
+        T = T.compose(step)
+        f, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        f.add(gtsam.BetweenFactorPose3(X(i - 1), X(i), step, gtsam.noiseModel.Isotropic.Sigma(6, 1e-4)))
+        v.insert(X(i), T)
+        yield f, v
+
+
+def test_frontend_isam_refactors_by_qr_where_cholesky_finds_the_system_indeterminate():
+    from graphloc.frontend.base import FrontendContext
+    from graphloc.frontend.landmarks import LandmarkFrontend
+    from graphloc.frontend.landmarks_config import LandmarkConfig
+
+    # the same chain in a plain Cholesky iSAM2 throws: the case is real, not staged
+    plain = gtsam.ISAM2()
+    with pytest.raises(RuntimeError, match="Indeterminate"):
+        for f, v in _stiff_chain_batches(20):
+            plain.update(f, v)
+
+    fe = LandmarkFrontend(LandmarkConfig(), FrontendContext())
+    assert fe.isam.params().getFactorization() == "CHOLESKY"
+    for f, v in _stiff_chain_batches(20):
+        fe._new_f, fe._new_v = f, v
+        fe._update()
+    assert fe.stats["isam_qr_refactorizations"] == 1  # once: the window then stays on QR
+    assert fe.isam.params().getFactorization() == "QR"
+    assert len(fe._in_isam) == 20 and fe._new_f.size() == 0
+    expect = gtsam.Pose3()
+    for _ in range(19):
+        expect = expect.compose(gtsam.Pose3(gtsam.Rot3.Yaw(0.1), gtsam.Point3(1.0, 0.0, 0.0)))
+    got = fe.isam.calculateEstimatePose3(gtsam.symbol("x", 19))
+    assert np.linalg.norm(got.translation() - expect.translation()) < 1e-6
+    # every factor survived the refactorization (prior + 19 steps)
+    assert sum(fe.isam.getFactorsUnsafe().at(k) is not None for k in range(fe.isam.getFactorsUnsafe().size())) == 20
+
+    # a landmark seen by range alone is underdetermined for QR too: that error reaches the caller
+    fe._new_f = gtsam.NonlinearFactorGraph()
+    fe._new_v = gtsam.Values()
+    lk = gtsam.symbol("l", 0)
+    fe._new_f.add(gtsam.RangeFactor3D(gtsam.symbol("x", 19), lk, 5.0, gtsam.noiseModel.Isotropic.Sigma(1, 0.1)))
+    fe._new_v.insert(lk, np.asarray(got.translation()) + np.array([5.0, 0.0, 0.0]))
+    with pytest.raises(RuntimeError, match="Indeterminate"):
+        fe._update()

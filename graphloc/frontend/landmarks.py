@@ -171,11 +171,7 @@ class LandmarkFrontend(Frontend):
         self._next_j = 0
         self._revisits = 0  # iSAM2 variables R(n) started by revisits (_revisit_key)
         self._truth_to_j: dict[int, int] = {}
-        p = gtsam.ISAM2Params()
-        p.setRelinearizeThreshold(cfg.isam_relinearize_threshold)
-        p.relinearizeSkip = cfg.isam_relinearize_skip
-        p.setFactorization(cfg.isam_factorization)
-        self.isam = gtsam.ISAM2(p)
+        self.isam = gtsam.ISAM2(self._isam_params(cfg.isam_factorization))
         self._in_isam: set[int] = set()
         self._isam_since = 0  # keyframe the frontend's iSAM2 (re)started at (_rebase)
         self._last_covered: set[int] = set()  # keys of the factors the last _sync brought in
@@ -390,11 +386,46 @@ class LandmarkFrontend(Frontend):
     def _update(self) -> None:
         if self._new_f.size() == 0 and self._new_v.size() == 0:
             return
-        self.isam.update(self._new_f, self._new_v)
+        try:
+            self.isam.update(self._new_f, self._new_v)
+        except RuntimeError as exc:
+            self._refactor_with_qr(exc)
         for key in self._new_v.keys():
             self._in_isam.add(key)
         self._new_f = gtsam.NonlinearFactorGraph()
         self._new_v = gtsam.Values()
+
+    def _isam_params(self, factorization: str) -> gtsam.ISAM2Params:
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(self.cfg.isam_relinearize_threshold)
+        p.relinearizeSkip = self.cfg.isam_relinearize_skip
+        p.setFactorization(factorization)
+        return p
+
+    def _refactor_with_qr(self, exc: RuntimeError) -> None:
+        """The update Cholesky could not factor, done again by QR: a new iSAM2 over the same factors and
+        values, which this window then keeps (the next _rebase goes back to the configured factorization).
+
+        Why: GTSAM's Cholesky squares the system's condition number. On real Victoria Park with the
+        window and revisit defaults, 265 keyframes after a restart the frontend's Hessian spans
+        2.3e-4 (the block's common position, held only by the restart's metres-wide priors) to 7.5e6
+        (the 1 mm flat-ground ties), and Cholesky reports it indeterminate; QR factors the Jacobian
+        itself and solves it. ISAM2 takes a batch's factors and values in before it eliminates, so
+        both are read back from it. Anything else (QR failing too: a truly underdetermined system,
+        or an error before elimination) goes on to the caller.
+        """
+        theta = self.isam.getLinearizationPoint()
+        if (self.isam.params().getFactorization() == "QR" or "Indeterminate" not in str(exc)
+                or not all(theta.exists(key) for key in self._new_v.keys())):
+            raise exc
+        held = self.isam.getFactorsUnsafe()
+        f = gtsam.NonlinearFactorGraph()
+        for k in range(held.size()):
+            if held.at(k) is not None:
+                f.add(held.at(k))
+        self.isam = gtsam.ISAM2(self._isam_params("QR"))
+        self.isam.update(f, gtsam.Values(theta))
+        self.stats["isam_qr_refactorizations"] += 1
 
     # -- keyframes ---------------------------------------------------------------------------------
     def on_keyframe(self, pg: PoseGraph, i: int) -> None:
@@ -528,7 +559,7 @@ class LandmarkFrontend(Frontend):
                 f.add(gtsam.PriorFactorVector(key, val, noise.from_covariance(C)))
             v.insert(key, val)
         self._refresh_all()
-        self.isam = gtsam.ISAM2(self.isam.params())
+        self.isam = gtsam.ISAM2(self._isam_params(self.cfg.isam_factorization))
         for lm in self.lms.values():
             self._hold_at_estimate(lm, f, v)
         self.isam.update(f, v)
