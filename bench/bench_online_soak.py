@@ -9,8 +9,10 @@ histogram, as Prometheus' ``histogram_quantile(0.99, rate(...[5m]))``), next to 
 summary's p99 (``p99_*``: the newest 20 000 samples of each kind, which at the Husky's rates spans
 several intervals); beside them the machine's own state over the interval: ``probe_p50_ms``
 (identical work, one IMU frame decoded, timed 10 times a second beside the daemon) and the VM's
-``steal_pct`` and ``busy_pct`` from /proc/stat; ``iv99_all_per_probe`` is the interval p99 in units
-of the probe, which stays flat if the daemon does and only the machine's speed moved. At the end,
+``steal_pct`` and ``busy_pct`` from /proc/stat. Steal is what to read the p99 against: a vCPU
+taken away 1 % of an interval in slices of milliseconds lands on the messages of that 1 %, which is
+the p99's own tail (a 30-min run here: r = 0.97 between an interval's steal and its p99, which
+rose from 4.5 to 10.8 ms as steal went from 0.1 to 10 % and fell back with it). At the end,
 the spread of each after the first interval (warm-up) as a percentage of its mean: the daemon is
 flat if memory and the interval p99 stay within 10 %.
 """
@@ -268,8 +270,6 @@ def main() -> None:
             row["gc2_client_longest_ms"] = snap["longest_s"][2] * 1e3
             prev_client = snap
             row.update(probe.take())
-            if "probe_p50_ms" in row and "iv99_all_ms" in row:
-                row["iv99_all_per_probe"] = row["iv99_all_ms"] / row["probe_p50_ms"]
             now = cpu_ticks()
             if ticks and now:
                 total = sum(now[k] - ticks[k] for k in now) or 1
@@ -290,6 +290,13 @@ def main() -> None:
         mean = sum(vals) / len(vals)
         summary[key] = {"first": round(vals[0], 2), "last": round(vals[-1], 2), "mean": round(mean, 2),
                         "spread_pct": round(100 * (max(vals) - min(vals)) / mean, 1) if mean else 0.0}
+    pairs = [(r["steal_pct"], r["iv99_all_ms"]) for r in steady if "steal_pct" in r and "iv99_all_ms" in r]
+    if len(pairs) >= 3 and np.ptp([a for a, _ in pairs]) > 0 and np.ptp([b for _, b in pairs]) > 0:
+        st, p99 = np.array(pairs).T
+        slope, icpt = np.polyfit(st, p99, 1)
+        summary["p99_vs_steal"] = {"pearson_r": round(float(np.corrcoef(st, p99)[0, 1]), 3),
+                                   "ms_at_no_steal": round(float(icpt), 2), "ms_per_steal_pct": round(float(slope), 3),
+                                   "steal_pct_range": [round(float(st.min()), 2), round(float(st.max()), 2)]}
     out = {"rows": rows, "summary": summary, "messages_acked": rows[-1].get("acked") if rows else 0}
     (a.out / "soak.json").write_text(json.dumps(out, indent=2))
     print(json.dumps({"summary": summary}, indent=1))
