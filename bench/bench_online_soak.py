@@ -41,6 +41,7 @@ from graphloc.geo import Datum  # noqa: E402
 from graphloc.io.source import open_source  # noqa: E402
 from graphloc.online.gcstats import GcPauses  # noqa: E402
 from graphloc.online.metrics import LATENCY_BUCKETS, histogram_quantile, parse_histogram  # noqa: E402
+from graphloc.online.protocol import decode, encode  # noqa: E402
 from graphloc.online.replay import replay_messages  # noqa: E402
 from graphloc.types import GnssFix, ImuSample  # noqa: E402
 
@@ -151,8 +152,6 @@ class SpeedProbe:
     2-core VM, idle, its median over 10 s windows moved 0.445-0.551 ms (21 %)."""
 
     def __init__(self, every_s: float = 0.1) -> None:
-        from graphloc.online.protocol import encode
-
         self.every_s = float(every_s)
         self.samples: list[float] = []
         self._stop = threading.Event()
@@ -162,8 +161,6 @@ class SpeedProbe:
         self._th = threading.Thread(target=self._run, daemon=True)
 
     def work(self) -> float:
-        from graphloc.online.protocol import decode
-
         t0 = time.perf_counter()
         decode(self._frame)
         return time.perf_counter() - t0

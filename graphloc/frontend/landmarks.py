@@ -396,6 +396,8 @@ class LandmarkFrontend(Frontend):
         self._new_v = gtsam.Values()
 
     def _isam_params(self, factorization: str) -> gtsam.ISAM2Params:
+        """The config's iSAM2 settings with this factorization: built afresh because GTSAM's Python
+        ISAM2Params has no copy, and a restart after a QR refactor must not inherit QR."""
         p = gtsam.ISAM2Params()
         p.setRelinearizeThreshold(self.cfg.isam_relinearize_threshold)
         p.relinearizeSkip = self.cfg.isam_relinearize_skip
