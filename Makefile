@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo lint test bench clean
 
 setup: $(STAMP)
 
@@ -20,7 +20,10 @@ $(STAMP): pyproject.toml constraints.txt scripts/setup_system.sh
 demo: setup
 	MPLBACKEND=Agg $(BIN)/graphloc demo -o out/demo
 
-test: setup
+lint: setup
+	$(BIN)/ruff check graphloc priors tests bench scripts
+
+test: lint
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q tests
 
 bench: setup

@@ -37,7 +37,8 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
-from graphloc.frontend.buildings_config import BuildingLinesConfig
+from graphloc.config.buildings import BuildingLinesConfig
+from graphloc.config.extrinsic import Extrinsic
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -127,12 +128,12 @@ def ouster(d: Path = OUSTER_DATA, sdk: Path = OUSTER_SDK, repeats: int = 5) -> N
         return
     if str(sdk) not in sys.path:
         sys.path.append(str(sdk))  # after the venv: its rosbags etc. stay the ones graphloc uses
+    from ouster.sdk.util.pose_util import load_kitti_poses
     from scipy.spatial import cKDTree
 
     from graphloc.lines.realscans import compare_pair, segment_stats
     from graphloc.lines.segments import extract_segments
     from graphloc.lines.virtual_scan import deskew_points, virtual_scan
-    from ouster.sdk.util.pose_util import load_kitti_poses
 
     scans = ouster_scans(d)
     poses = load_kitti_poses(str(d / "OS-1-128_v2.3.0_1024x10_lb_n3_poses_kitti.txt"))
@@ -207,8 +208,8 @@ def speed(sim: Path, n: int) -> None:
     datum = Datum.from_dict(man["datum"])
     prior = prior_from_polygons(polygons(sim / "map_true.geojson", datum)[0], datum)
     gt = read_trajectory(sim / "ground_truth.tum")
-    cfg = BuildingLinesConfig(extrinsic_xyz=tuple(man["config"]["lidar"]["mount"]["xyz"]))
-    fe = BuildingLinesFrontend(cfg, FrontendContext(datum=datum, extras={"prior": prior, "world_anchored": True}))
+    cfg = BuildingLinesConfig(extrinsic=Extrinsic(xyz=tuple(man["config"]["lidar"]["mount"]["xyz"])))
+    fe = BuildingLinesFrontend(cfg, FrontendContext(datum=datum, prior=prior, world_anchored=True))
     pg = PoseGraph()
     npts = []
     k = 0

@@ -35,7 +35,7 @@ import numpy as np
 import shapely
 from shapely import affinity
 
-from graphloc.config import GraphlocConfig
+from graphloc.config import Extrinsic, GraphlocConfig
 from graphloc.graph.pose_graph import X
 from graphloc.graph.smoother import BatchSmoother
 from graphloc.io.rosbag import RosbagSource
@@ -47,7 +47,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def make_sim(out: Path, length: float, outage: float) -> None:
-    from graphloc.sim.config import DiscrepancyConfig, RouteConfig, UrbanSimConfig, lidar_preset
+    from graphloc.config.sim import DiscrepancyConfig, RouteConfig, UrbanSimConfig, lidar_preset
     from graphloc.sim.urban import simulate_urban
 
     cfg = UrbanSimConfig(seed=0, route=RouteConfig(length=length), lidar=lidar_preset("vlp16"),
@@ -135,9 +135,9 @@ def load_keyframes(a) -> dict:
     extraction is the slow part and does not depend on the odometry model or the map."""
     import pickle
 
+    from graphloc.config.buildings import BuildingLinesConfig
     from graphloc.frontend.base import FrontendContext
     from graphloc.frontend.buildings import BuildingLinesFrontend
-    from graphloc.frontend.buildings_config import BuildingLinesConfig
     from graphloc.geo import Datum
     from graphloc.graph.pose_graph import PoseGraph
 
@@ -148,7 +148,7 @@ def load_keyframes(a) -> dict:
     datum = Datum.from_dict(man["datum"])
     gt = read_trajectory(a.sim / "ground_truth.tum")
     mount = tuple(man["config"]["lidar"]["mount"]["xyz"])
-    fe = BuildingLinesFrontend(BuildingLinesConfig(extrinsic_xyz=mount), FrontendContext(datum=datum))
+    fe = BuildingLinesFrontend(BuildingLinesConfig(extrinsic=Extrinsic(xyz=mount)), FrontendContext(datum=datum))
     pg = PoseGraph()
     times, poses, fixes = [], [], []
     n_scan = 0
@@ -239,9 +239,9 @@ def gt_odometry(a) -> None:
     """The lidar+gnss(+imu attitude) graph, without and with building lines against each published map."""
     import copy
 
+    from graphloc.config.buildings import BuildingLinesConfig
     from graphloc.frontend.base import FrontendContext
     from graphloc.frontend.buildings import BuildingLinesFrontend
-    from graphloc.frontend.buildings_config import BuildingLinesConfig
     from graphloc.geo import Datum
 
     man = json.loads((a.sim / "manifest.json").read_text())
@@ -262,10 +262,10 @@ def gt_odometry(a) -> None:
     if a.gnss == "sim":
         print(f"sim fixes minus truth (body origin, lever {lever[:2]} ignored): mean {np.mean(fx - gxy, 0).round(2)} m, "
               f"median {np.median(fx - gxy, 0).round(2)} m: the absolute frame the map offset is judged against")
-    cfg = BuildingLinesConfig(extrinsic_xyz=mount)
+    cfg = BuildingLinesConfig(extrinsic=Extrinsic(xyz=mount))
     if a.no_tracking:
         cfg.association.track_corrections = False
-    fe = BuildingLinesFrontend(cfg, FrontendContext(datum=datum, extras={"prior": maps["exact"]}))
+    fe = BuildingLinesFrontend(cfg, FrontendContext(datum=datum, prior=maps["exact"]))
     fe.keyframes = copy.deepcopy(data["keyframes"])
     fe.segment_counts.update(data["segments"])
     fe.timing_s.update(data["timing_s"])
@@ -334,7 +334,8 @@ def figure(path, pg, v, base_v, gt, prior, man):
         ax.fill(p[:, 0], p[:, 1], color="0.85", lw=0)
     g = gt.positions
     ax.plot(g[:, 0], g[:, 1], "k-", lw=1, label="ground truth")
-    xy = lambda vals: np.array([vals.atPose3(X(i)).translation()[:2] for i in range(len(pg))])
+    def xy(vals):
+        return np.array([vals.atPose3(X(i)).translation()[:2] for i in range(len(pg))])
     ax.plot(*xy(base_v).T, "-", lw=1, label="odometry + GNSS")
     ax.plot(*xy(v).T, "-", lw=1, label="+ building lines")
     from graphloc.lines.evaluation import outage_window_times
@@ -417,11 +418,11 @@ def main() -> None:
     cfg = GraphlocConfig()
     mount = tuple(man["config"]["lidar"]["mount"]["xyz"])
     cfg.sensors.lidar.extrinsic.xyz = mount
-    cfg.sensors.buildings.extrinsic_xyz = mount
+    cfg.sensors.buildings.extrinsic = Extrinsic(xyz=mount)
     cfg.keyframes.min_interval_s = 0.19  # every second sweep: GNSS at 5 Hz lands on keyframes
     cfg.smoother.gating_rounds = a.rounds
     pipe = OfflinePipeline(cfg, ["lidar", "gnss", "buildings"], datum=exact.datum)
-    pipe.ctx.extras["prior"] = exact
+    pipe.ctx.prior = exact
     t0 = time.perf_counter()
     res = pipe.run(iter(RosbagSource(a.sim / "bag")))
     print(f"pipeline {time.perf_counter() - t0:.0f} s, {len(res.graph)} keyframes, factors {res.graph.count_by_tag()}")

@@ -27,10 +27,10 @@ sys.path.insert(0, str(REPO / "tests"))
 from test_online_server import CHROMIUM, SIM_YAML, Daemon, simulated_drive  # noqa: E402
 
 from graphloc.config import load_config  # noqa: E402
+from graphloc.config.online import load_daemon_config  # noqa: E402
 from graphloc.eval import metrics as M  # noqa: E402
 from graphloc.io.source import open_source  # noqa: E402
 from graphloc.io.trajectory_files import read_trajectory  # noqa: E402
-from graphloc.online.config import load_daemon_config  # noqa: E402
 from graphloc.online.replay import replay_messages  # noqa: E402
 from graphloc.pipeline import OfflinePipeline  # noqa: E402
 
@@ -129,12 +129,14 @@ def main() -> None:
     on = run_daemon(out / "state_sim", msgs, a.rate, "--config", str(sim_dir / "daemon.yaml"), "--prior", str(prior),
                     screenshot=shot)
     tr = on["result"].keyframe_trajectory()
-    fig["online"] = {"rate": a.rate, "lidar_queue_max": a.lidar_queue_max, **ate(tr, gt), "wall_s": on["wall_s"], "latency_server": on["latency_server"],
+    fig["online"] = {"rate": a.rate, "lidar_queue_max": a.lidar_queue_max, **ate(tr, gt), "wall_s": on["wall_s"],
+                     "latency_server": on["latency_server"],
                      "stages": on["stages"], "latency_client_round_trip": on["latency_client_round_trip"], "rejected": on["rejected"],
                      "keyframes": on["health"]["estimator"]["keyframes"], "screenshot": str(shot) if shot.exists() else None}
     print(json.dumps({"online": fig["online"]}), flush=True)
     if a.skip_husky:
-        (out / f"bench_online_latency_{int(a.length)}m_{a.columns}_q{a.lidar_queue_max}.json").write_text(json.dumps(fig, indent=2, default=str))
+        name = f"bench_online_latency_{int(a.length)}m_{a.columns}_q{a.lidar_queue_max}.json"
+        (out / name).write_text(json.dumps(fig, indent=2, default=str))
         return
     husky = open_source(REPO / "data" / "bags" / "husky_test1.bag").read_all()
     hb = OfflinePipeline(load_config(REPO / "data" / "configs" / "husky.yaml"), ["odom", "imu", "gnss"]).run(husky)

@@ -79,4 +79,5 @@ if __name__ == "__main__":
     r = main(d, sensors, int(sys.argv[3]) if len(sys.argv) > 3 else 2)
     print(json.dumps(r, indent=2, default=float))
     print(f"optimise {r['optimise_scans_per_s']:.1f} scans/s vs KISS-ICP alone {r['kiss_icp_scans_per_s']:.1f} scans/s "
-          f"(best of {len(r['optimise_runs'])} alternated runs each) on the same {r['scans']} scans: ratio {r['ratio']:.2f} (goal >= 0.9); peak RSS {r['peak_rss_mb']:.0f} MB")
+          f"(best of {len(r['optimise_runs'])} alternated runs each) on the same {r['scans']} scans: "
+          f"ratio {r['ratio']:.2f} (goal >= 0.9); peak RSS {r['peak_rss_mb']:.0f} MB")

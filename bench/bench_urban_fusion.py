@@ -11,9 +11,9 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
-from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))

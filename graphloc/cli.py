@@ -82,8 +82,8 @@ def eval_cmd(
     json_out: Optional[Path] = typer.Option(None, "--json", help="write every figure as JSON"),
 ) -> None:
     """ATE, RPE, KITTI and RIT relative errors, the ordered-NN distance; or the relation error."""
+    from .core.rejections import LogReadError
     from .eval.evaluate import evaluate, evaluate_relations, load_estimate
-    from .io.errors import LogReadError
     from .io.trajectory_files import read_trajectory
 
     if align not in ("se3", "sim3", "none"):
@@ -117,7 +117,7 @@ def info_cmd(log: Path = typer.Argument(..., help="a sensor log: rosbag/MCAP, KI
     """Read a whole log: messages by kind, time span, and every rejection with its reason."""
     from rich.progress import Progress
 
-    from .io.errors import LogReadError
+    from .core.rejections import LogReadError
     from .io.source import open_source
 
     try:
@@ -181,8 +181,8 @@ def optimise_cmd(
 ) -> None:
     """Batch fusion of a whole log into one optimised trajectory, with report and rejections."""
     from .config import ConfigError, load_config
-    from .frontend.registry import CORE_SENSORS, SENSOR_KINDS, SENSOR_NAMES
-    from .io.errors import LogReadError
+    from .core.rejections import LogReadError
+    from .frontend.registry import SENSOR_KINDS, SENSOR_NAMES
     from .io.trajectory_files import read_trajectory
     from .pipeline import OfflinePipeline
     from .run_outputs import write_run_outputs
@@ -192,7 +192,7 @@ def optimise_cmd(
         present = _kinds_in(log, cfg)
     except (ConfigError, LogReadError) as exc:
         _fail(str(exc))
-    wanted = [s.strip() for s in sensors.split(",")] if sensors else list(CORE_SENSORS)
+    wanted = [s.strip() for s in sensors.split(",")] if sensors else list(cfg.sensors.default)
     unknown = [s for s in wanted if s not in SENSOR_NAMES]
     if unknown:
         _fail(f"unknown sensor(s) {', '.join(unknown)}; known: {', '.join(SENSOR_NAMES)}")
@@ -218,7 +218,7 @@ def optimise_cmd(
             use.append("buildings")
         pipe = OfflinePipeline(cfg, use, datum=datum)
         if prior is not None:
-            pipe.ctx.extras["prior"] = pr
+            pipe.ctx.prior = pr
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
         src = _open_log(log, cfg)

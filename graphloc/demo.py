@@ -25,7 +25,6 @@ HUSKY_BAG = DATA_DIR / "bags" / "husky_test1.bag"
 def husky_tracks(bag: Path = HUSKY_BAG) -> tuple[Trajectory, Trajectory, dict]:
     """Wheel-odometry track and GNSS track (ENU at the first fix) of the Husky bag, with reader stats."""
     from .geo import Datum
-    from .io.odometry_track import odometry_trajectory
     from .io.source import open_source
 
     src = open_source(bag)

@@ -13,8 +13,9 @@ import gtsam
 import numpy as np
 
 from .config import GraphlocConfig
-from .frontend.base import Frontend, FrontendContext
-from .frontend.registry import CORE_SENSORS, build_frontends
+from .frontend.base import Frontend, FrontendContext, Hints, WorldAnchor
+from .frontend.capabilities import wire
+from .frontend.registry import build_frontends, resolve_config
 from .geo import Datum
 from .graph.pose_graph import PoseGraph
 from .types import Stamped
@@ -23,24 +24,19 @@ __all__ = ["GraphBuilder"]
 
 
 class GraphBuilder:
-    """Frontends (by sensor name) feeding one PoseGraph, with the keyframe policy of the config."""
+    """Frontends (by sensor name) feeding one PoseGraph, with the keyframe policy of the config.
+
+    The frontends are wired by capability (frontend/capabilities.py); this class never names one.
+    ``hints`` is its own view of every offer: motion to seed and space keyframes, rotation and
+    orientation for the shared initialisation.
+    """
 
     def __init__(self, cfg: Optional[GraphlocConfig] = None, sensors: Optional[Sequence[str]] = None,
                  datum: Optional[Datum] = None) -> None:
-        self.cfg = (cfg or GraphlocConfig()).model_copy(deep=True)
-        sensors = tuple(sensors or CORE_SENSORS)
-        imu = self.cfg.sensors.imu
-        if imu.orientation == "auto":
-            imu.orientation = "attitude_relative_yaw" if "gnss" in sensors and self.cfg.sensors.gnss.enabled else "full"
+        cfg = cfg or GraphlocConfig()
+        sensors = tuple(sensors or cfg.sensors.default)
+        self.cfg = resolve_config(cfg, sensors)
         self.sensors = sensors
-        b = self.cfg.sensors.buildings
-        if "buildings" in sensors and b.extrinsic_xyz == (0.0, 0.0, 0.0) and b.extrinsic_rpy == (0.0, 0.0, 0.0):
-            # one LiDAR, one extrinsic: the building lines read the odometry's unless told otherwise
-            b.extrinsic_xyz = tuple(self.cfg.sensors.lidar.extrinsic.xyz)
-            b.extrinsic_rpy = tuple(self.cfg.sensors.lidar.extrinsic.rpy)
-        if "buildings" in sensors:
-            # re-matching lines needs a few optimise / associate rounds
-            self.cfg.smoother.gating_rounds = max(self.cfg.smoother.gating_rounds, 4)
         self.ctx = FrontendContext(datum=datum)
         self.frontends: dict[str, Frontend] = build_frontends(self.cfg, self.ctx, sensors)
         if not self.frontends:
@@ -49,22 +45,18 @@ class GraphBuilder:
         for fe in self.frontends.values():
             for kind in fe.consumed_kinds():
                 self._by_kind.setdefault(kind, []).append(fe)
-        if "lidar" in self.frontends and "odom" in self.frontends:
-            self.frontends["lidar"].motion_hint = self.frontends["odom"].predict  # type: ignore[attr-defined]
-        if "landmarks" in self.frontends and "odom" in self.frontends:
-            # where inside a keyframe step each detection was made (braking and accelerating)
-            self.frontends["landmarks"].motion_hint = self.frontends["odom"].predict_many  # type: ignore[attr-defined]
-        if "lidar" in self.frontends and "imu" in self.frontends:
-            self.frontends["lidar"].rotation_hint = self.frontends["imu"].gyro_rotation  # type: ignore[attr-defined]
-        if "odom" in self.frontends and "imu" in self.frontends:
-            # wheel slip follows the traction force the accelerometer sees (wheel calibration)
-            self.frontends["odom"].accel_hint = self.frontends["imu"].forward_accel  # type: ignore[attr-defined]
-        if "gnss" in self.frontends:
-            self.frontends["gnss"].motion_hint = self._motion  # type: ignore[attr-defined]
+        self.hints: Hints = wire(list(self.frontends.values()))
         self.trigger = self._trigger_kind()
         self.pg = PoseGraph()
         # called with a new keyframe's index once its pose is seeded, before any frontend's on_keyframe
         self.on_seeded: Optional[Callable[[int], None]] = None
+
+    def world_anchor(self) -> Optional[WorldAnchor]:
+        """The first frontend's absolute positions (GNSS), or None when nothing ties the run to the world."""
+        return next((a for a in (fe.world_anchor() for fe in self.frontends.values()) if a is not None), None)
+
+    def absolute_yaw(self) -> bool:
+        return any(fe.absolute_yaw() for fe in self.frontends.values())
 
     def push(self, msg: Stamped) -> Optional[int]:
         """Hand one message to its frontends; the index of the keyframe it made, if it made one."""
@@ -74,7 +66,7 @@ class GraphBuilder:
         for fe in fes:
             fe.push(msg)
         if msg.kind == self.trigger:
-            t_kf = self.frontends.get(msg.kind, fes[0]).keyframe_time(msg)
+            t_kf = next((t for t in (fe.keyframe_time(msg) for fe in fes) if t is not None), msg.t)
             if self._want_keyframe(t_kf):
                 return self._add_keyframe(t_kf)
             return None
@@ -100,17 +92,10 @@ class GraphBuilder:
         raise ValueError("no sensor can trigger keyframes")
 
     def _motion(self, t0: float, t1: float) -> Optional[gtsam.Pose3]:
-        for kind in ("lidar", "odom"):
-            fe = self.frontends.get(kind)
-            if fe is not None:
-                d = fe.predict(t0, t1)
-                if d is not None:
-                    return d
-        return None
+        return self.hints.motion(t0, t1) if self.hints.motion is not None else None
 
     def _orientation(self, t: float) -> Optional[np.ndarray]:
-        imu = self.frontends.get("imu")
-        return imu.initial_rotation(t) if imu is not None else None  # type: ignore[attr-defined]
+        return self.hints.orientation(t) if self.hints.orientation is not None else None
 
     def _want_keyframe(self, t: float) -> bool:
         kc = self.cfg.keyframes
@@ -128,7 +113,7 @@ class GraphBuilder:
             np.linalg.norm(gtsam.Rot3.Logmap(d.rotation())) >= kc.min_angle_rad > 0)
 
     def _nav_states(self) -> bool:
-        return any(getattr(fe, "needs_nav_states", False) for fe in self.frontends.values())
+        return any(fe.needs_nav_states for fe in self.frontends.values())
 
     def _add_keyframe(self, t: float) -> int:
         pg = self.pg

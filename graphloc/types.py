@@ -2,7 +2,7 @@
 
 Every source (KITTI raw, rosbag, CARMEN, NMEA, simulator, daemon socket) yields these and only
 these, so a frontend never knows which file format a measurement came from. Units are SI,
-angles radians, time float64 seconds on the source's one clock (DESIGN.md, Conventions).
+angles radians, time float64 seconds on the source's one clock (docs/architecture.md, Conventions).
 """
 
 from __future__ import annotations

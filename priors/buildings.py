@@ -29,8 +29,8 @@ from typing import Optional
 import numpy as np
 import shapely
 
+from graphloc.core.rejections import Rejections
 from graphloc.geo import Datum
-from graphloc.io.errors import Rejections
 
 from .heights import HEIGHT_SOURCES, tag_height
 from .osm_read import OsmExtract

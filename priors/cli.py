@@ -14,8 +14,8 @@ from typing import Optional
 import typer
 from rich.console import Console
 
+from graphloc.core.rejections import LogReadError
 from graphloc.geo import Datum
-from graphloc.io.errors import LogReadError
 
 from .prior_file import PriorWriteError
 
@@ -43,7 +43,8 @@ def _parse_floats(text: str, n: int, what: str) -> list[float]:
 def ingest(
     src: Optional[Path] = typer.Argument(None, help="OSM file: .osm, .osm.bz2 (osmnx) or .osm.pbf (pyosmium)"),
     output: Path = typer.Option(..., "-o", "--output", help="prior file to write"),
-    datum: Optional[str] = typer.Option(None, "--datum", help="LAT,LON[,ALT] of the local ENU origin (default: centre of the data's bbox, h=0)"),
+    datum: Optional[str] = typer.Option(
+        None, "--datum", help="LAT,LON[,ALT] of the local ENU origin (default: centre of the data's bbox, h=0)"),
     rdp_eps: float = typer.Option(0.3, "--rdp-eps", help="Douglas-Peucker tolerance for facade edges, m"),
     spacing: float = typer.Option(0.5, "--spacing", help="outline point spacing, m"),
     default_height: float = typer.Option(6.0, "--default-height", help="height where OSM has none, m"),

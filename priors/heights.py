@@ -11,7 +11,7 @@ from __future__ import annotations
 import re
 from typing import Optional
 
-from graphloc.io.errors import Rejections
+from graphloc.core.rejections import Rejections
 
 __all__ = ["HEIGHT_SOURCES", "parse_height", "parse_levels", "tag_height"]
 

@@ -12,8 +12,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
+from graphloc.core.rejections import LogReadError
 from graphloc.geo import Datum
-from graphloc.io.errors import LogReadError
 
 from .buildings import BuildingParams, build_buildings
 from .lines import densify_outlines, facade_edges

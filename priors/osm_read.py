@@ -24,7 +24,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from graphloc.io.errors import LogReadError, Rejections
+from graphloc.core.rejections import LogReadError, Rejections
 
 __all__ = ["OsmExtract", "read_osm_file", "read_osm_online", "source_kind", "sha256_of", "BUILDING_KEYS"]
 

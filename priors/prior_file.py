@@ -47,9 +47,9 @@ from typing import Any
 import numpy as np
 import shapely
 
+from graphloc.core.rejections import LogReadError
 from graphloc.geo import Datum
 from graphloc.io.atomic import atomic_output
-from graphloc.io.errors import LogReadError
 
 from .heights import HEIGHT_SOURCES
 

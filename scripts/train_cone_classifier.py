@@ -26,7 +26,7 @@ OUT = REPO / "data" / "models"
 
 
 def _scene(layout: str, seed: int):
-    from graphloc.sim.config import TrackSimConfig
+    from graphloc.config.sim import TrackSimConfig
     from graphloc.sim.track import build_track_scene
 
     cfg = TrackSimConfig(laps=1, seed=seed)
@@ -76,12 +76,12 @@ def camera_data(layout: str, frames: int, seed: int) -> tuple[np.ndarray, np.nda
 def lidar_data(layout: str, sweeps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     from scipy.spatial import cKDTree
 
-    from graphloc.frontend.landmarks_config import LandmarkConfig
-    from graphloc.io.errors import Rejections
+    from graphloc.config.landmarks import LandmarkConfig
+    from graphloc.config.sim import Extrinsic, lidar_preset
+    from graphloc.core.rejections import Rejections
     from graphloc.landmarks import CLASSES
     from graphloc.landmarks.colour import profile_features
     from graphloc.landmarks.detection import detect_3d
-    from graphloc.sim.config import Extrinsic, lidar_preset
     from graphloc.sim.lidar import LidarModel
     from graphloc.types import LidarScan
 

@@ -43,7 +43,7 @@ def make_drive(n: int = 400, seed: int = 0, dt: float = 0.1, speed: float = 8.0)
 
 def bavaria_drive(out: Path, length: float, columns: int = 450):
     """A short simulated drive (VLP-16 at ``columns``, 10 Hz; IMU 100 Hz; canyon GNSS 5 Hz) through data/sim/bavaria_small.osm."""
-    from graphloc.sim.config import ImuConfig, RouteConfig, UrbanSimConfig, lidar_preset
+    from graphloc.config.sim import ImuConfig, RouteConfig, UrbanSimConfig, lidar_preset
     from graphloc.sim.urban import simulate_urban
 
     cfg = UrbanSimConfig(route=RouteConfig(length=length), lidar=lidar_preset("vlp16", columns=columns),
@@ -56,7 +56,7 @@ SMALL_TRACK = REPO / "data" / "sim" / "small_track.csv"
 
 def track_laps(out: Path, laps: int):
     """Laps of the bundled small_track layout: the 2D RPLidar-class scanner and wheel odometry, no 3D LiDAR or camera."""
-    from graphloc.sim.config import CameraConfig, ImuConfig, TrackSimConfig
+    from graphloc.config.sim import CameraConfig, ImuConfig, TrackSimConfig
     from graphloc.sim.track import simulate_track
 
     cfg = TrackSimConfig(laps=laps, lidar_3d=None, camera=CameraConfig(enabled=False), imu=ImuConfig(rate_hz=50.0))

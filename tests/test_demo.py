@@ -1,7 +1,5 @@
 import json
 
-import numpy as np
-
 from graphloc.demo import run_demo
 
 

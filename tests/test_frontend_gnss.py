@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from graphloc.config import GraphlocConfig, GnssConfig
+from graphloc.config import GnssConfig, GraphlocConfig
 from graphloc.frontend.base import FrontendContext
 from graphloc.frontend.gnss import GnssFrontend
 from graphloc.geo import Datum

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from graphloc.core.rejections import LogReadError
 from graphloc.io.carmen import CarmenLog, CarmenScan, planar_pose, read_relations
-from graphloc.io.errors import LogReadError
 from graphloc.io.source import open_source
 from graphloc.types import WheelOdometry
 

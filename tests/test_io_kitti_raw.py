@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graphloc.io.errors import LogReadError
+from graphloc.core.rejections import LogReadError
 from graphloc.io.kitti_raw import KittiRawSource, parse_kitti_timestamp, sweep_fraction
 from graphloc.io.source import open_source
 from graphloc.types import GnssStatus

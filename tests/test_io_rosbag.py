@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graphloc.io.errors import LogReadError
+from graphloc.core.rejections import LogReadError
 from graphloc.io.pointcloud2 import (
     PointCloud2Error,
     PointField,
@@ -160,7 +160,8 @@ def _write_mcap(root: Path, extra_topic: bool = True) -> Path:
 
     def odom(ns: int, x: float):
         pose = T["geometry_msgs/msg/PoseWithCovariance"](
-            pose=T["geometry_msgs/msg/Pose"](position=P(x=x, y=2.0, z=0.0), orientation=Q(x=0.0, y=0.0, z=np.sin(np.pi / 4), w=np.cos(np.pi / 4))),
+            pose=T["geometry_msgs/msg/Pose"](position=P(x=x, y=2.0, z=0.0),
+                                             orientation=Q(x=0.0, y=0.0, z=np.sin(np.pi / 4), w=np.cos(np.pi / 4))),
             covariance=np.arange(36, dtype=np.float64),
         )
         twist = T["geometry_msgs/msg/TwistWithCovariance"](

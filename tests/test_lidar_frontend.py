@@ -1,7 +1,6 @@
 """LiDAR odometry frontend: KISS-ICP on real scans, and covariance from the registration geometry."""
 
 import numpy as np
-import pytest
 
 from graphloc.config import LidarConfig
 from graphloc.frontend.base import FrontendContext

@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graphloc.frontend.buildings_config import BuildingLinesConfig
+from graphloc.config.buildings import BuildingLinesConfig
 from graphloc.lines.segments import extract_segments, fit_lines
 from graphloc.lines.virtual_scan import ground_plane, virtual_scan
 

@@ -4,7 +4,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from graphloc.frontend.buildings_config import AssociationConfig
+from graphloc.config.buildings import AssociationConfig
 from graphloc.lines.association import associate
 from graphloc.lines.factor import LineMeasurements, line_error, line_factor, pose_correction, robust_residual
 
@@ -45,8 +45,10 @@ def test_jacobians_match_numerical_differences(robust):
         for j in range(3):
             d = np.zeros(3)
             d[j] = h
-            op = list(offs); op[a] = offs[a].retract(d)
-            om = list(offs); om[a] = offs[a].retract(-d)
+            op = list(offs)
+            op[a] = offs[a].retract(d)
+            om = list(offs)
+            om[a] = offs[a].retract(-d)
             numo[:, j] = (line_error(pose, op, centres, m, robust, 1.0) - line_error(pose, om, centres, m, robust, 1.0)) / (2 * h)
         np.testing.assert_allclose(Ho[a], numo, atol=1e-6)
 

@@ -6,9 +6,9 @@ import pytest
 import shapely
 from shapely import affinity
 
+from graphloc.config.buildings import BuildingLinesConfig
 from graphloc.frontend.base import FrontendContext
-from graphloc.frontend.buildings import O, BuildingLinesFrontend
-from graphloc.frontend.buildings_config import BuildingLinesConfig
+from graphloc.frontend.buildings import BuildingLinesFrontend, O
 from graphloc.geo import Datum
 from graphloc.graph.pose_graph import PoseGraph, X
 from graphloc.graph.smoother import BatchSmoother
@@ -47,7 +47,7 @@ def _run(use_lines: bool, shift=(1.5, -1.0), rot_deg=0.0, mode="point_to_line", 
     cfg = BuildingLinesConfig()
     cfg.factor.mode = mode
     cfg.association.track_corrections = track
-    ctx = FrontendContext(datum=DATUM, extras={"prior": prior_from_polygons(pub, DATUM)})
+    ctx = FrontendContext(datum=DATUM, prior=prior_from_polygons(pub, DATUM))
     fe = BuildingLinesFrontend(cfg, ctx)
     pg = PoseGraph()
     n = 60
@@ -139,7 +139,7 @@ def test_pose_correction_mode_runs_and_helps():
 def test_association_on_keyframe_when_the_world_is_anchored():
     blocks = _blocks()
     prior = prior_from_polygons(blocks, DATUM)
-    ctx = FrontendContext(datum=DATUM, extras={"prior": prior, "world_anchored": True})
+    ctx = FrontendContext(datum=DATUM, prior=prior, world_anchored=True)
     fe = BuildingLinesFrontend(BuildingLinesConfig(), ctx)
     pg = PoseGraph()
     pose = gtsam.Pose3(gtsam.Rot3(), gtsam.Point3(30.0, 0.0, 0.0))
@@ -163,7 +163,7 @@ def test_association_on_keyframe_when_the_world_is_anchored():
 
 def test_prior_datum_must_be_the_world_datum():
     prior = prior_from_polygons(_blocks(), DATUM)
-    fe = BuildingLinesFrontend(BuildingLinesConfig(), FrontendContext(datum=Datum(60.0, 24.0, 0.0), extras={"prior": prior}))
+    fe = BuildingLinesFrontend(BuildingLinesConfig(), FrontendContext(datum=Datum(60.0, 24.0, 0.0), prior=prior))
     with pytest.raises(ValueError, match="not the world datum"):
         _ = fe.prior
 
@@ -175,7 +175,9 @@ def test_sequential_matching_holds_an_outage_batch_matching_loses():
     base = _run(False, gnss_after=False, yaw_drift=0.015)[3][12:]
     batch = _run(True, gnss_after=False, yaw_drift=0.015, track=False)[3][12:]
     fe, pg, values, err, changed = _run(True, gnss_after=False, yaw_drift=0.015, track=True)
-    rms = lambda e: float(np.sqrt(np.mean(e ** 2)))
+    def rms(e):
+        return float(np.sqrt(np.mean(e ** 2)))
+
     assert rms(base) > 15.0
     assert rms(batch) > 3.0  # batch matching: metres off by the end
     assert rms(err[12:]) < 0.35 and np.abs(err[12:]).max() < 0.5

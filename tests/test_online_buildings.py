@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
+from conftest import bavaria_drive
 
-from conftest import REPO, bavaria_drive
 from graphloc.config import GraphlocConfig
+from graphloc.eval import metrics as M
 from graphloc.io.source import open_source
 from graphloc.io.trajectory_files import read_trajectory
-from graphloc.eval import metrics as M
 from graphloc.online.estimator import OnlineEstimator
 
 
@@ -36,7 +35,7 @@ def test_building_lines_enter_the_online_graph(drive):
 
     prior = load_prior(drive.files["map_published_prior"])
     est = _run(drive, prior, ["lidar", "imu", "gnss", "buildings"])
-    assert est.frame == "world" and est.builder.ctx.extras.get("world_anchored") is True
+    assert est.frame == "world" and est.builder.ctx.world_anchored is True
     s = est.frontends["buildings"].summary()
     # most keyframes after alignment see a facade of the Bavarian extract and get a line factor
     # before the estimator told the frontend it was anchored, no keyframe ever got one (0 of 210)

@@ -2,12 +2,13 @@
 
 import numpy as np
 import pytest
-
 from conftest import BUNDLED
+
 from graphloc.config import load_config
+from graphloc.config.online import OnlineConfig
+from graphloc.io.saved_map import SavedMap
 from graphloc.io.source import open_source
-from graphloc.online.config import OnlineConfig
-from graphloc.online.estimator import OnlineEstimator, SavedMap
+from graphloc.online.estimator import OnlineEstimator
 from graphloc.types import GnssFix, ImuSample
 
 BAG = BUNDLED / "bags" / "husky_test1.bag"

@@ -8,19 +8,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from conftest import bavaria_drive
 
 
 @pytest.fixture(scope="module")
 def mapped(tmp_path_factory):
-    from priors import load_prior
     from test_online_server import SIM_YAML
 
+    from graphloc.config.online import load_daemon_config
     from graphloc.io.source import open_source
-    from graphloc.online.config import load_daemon_config
     from graphloc.pipeline import OfflinePipeline
     from graphloc.run_outputs import write_run_outputs
+    from priors import load_prior
 
     d = tmp_path_factory.mktemp("maploc")
     bavaria_drive(d / "sim", 150.0, 450)
@@ -35,8 +34,9 @@ def mapped(tmp_path_factory):
 def _localize(d, msgs, use_map: bool):
     import gtsam
 
-    from graphloc.online.config import load_daemon_config
-    from graphloc.online.estimator import OnlineEstimator, load_saved_map
+    from graphloc.config.online import load_daemon_config
+    from graphloc.io.saved_map import load_saved_map
+    from graphloc.online.estimator import OnlineEstimator
 
     sm = load_saved_map(d / "map")
     assert sm.datum is not None and sm.points is not None  # summary.json's datum, and map.ply
@@ -68,8 +68,8 @@ def test_saved_map_holds_the_pose(mapped):
 
 
 def test_bad_map_files_fail_clearly(tmp_path):
-    from graphloc.frontend.map_matching import read_point_map
-    from graphloc.io.errors import LogReadError
+    from graphloc.core.rejections import LogReadError
+    from graphloc.io.map_files import read_point_map
 
     with pytest.raises(LogReadError, match="no such point-cloud map"):
         read_point_map(tmp_path / "missing.ply")

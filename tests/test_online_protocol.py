@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 
 from graphloc.online.journal import ACCEPTED, REJECTED, Journal
-from graphloc.online.metrics import LATENCY_BUCKETS, LatencyStats, histogram_quantile, parse_histogram, render_prometheus
+from graphloc.online.metrics import (
+    LATENCY_BUCKETS,
+    LatencyStats,
+    histogram_quantile,
+    parse_histogram,
+    render_prometheus,
+)
 from graphloc.online.protocol import PREFIX, FrameError, decode, encode
 from graphloc.types import GnssFix, GnssStatus, ImuSample, LidarScan, LocalPositionFix, WheelOdometry
 
@@ -19,7 +25,8 @@ def test_round_trip_every_kind():
         LidarScan(t=10.0, points=pts, point_times=10.0 + np.linspace(0, 0.1, 500), intensity=rng.uniform(0, 255, 500).astype(np.float32),
                   ring=np.arange(500, dtype=np.uint16) % 16, frame_id="lidar", origin="x#1"),
         ImuSample(t=10.01, accel=np.array([0.1, 0.2, 9.8]), gyro=np.array([0.0, 0.01, -0.02]), orientation_xyzw=np.array([0, 0, 0, 1.0])),
-        GnssFix(t=10.2, lat=48.1, lon=11.5, alt=520.0, status=GnssStatus.RTK_FIXED, covariance_enu=np.diag([1.0, 2.0, 3.0]), num_satellites=9),
+        GnssFix(t=10.2, lat=48.1, lon=11.5, alt=520.0, status=GnssStatus.RTK_FIXED,
+                covariance_enu=np.diag([1.0, 2.0, 3.0]), num_satellites=9),
         WheelOdometry(t=10.3, twist=np.array([1.0, 0, 0, 0, 0, 0.1]), pose=np.eye(4)),
         LocalPositionFix(t=10.4, position=np.array([1.0, 2.0, 3.0]), covariance=np.eye(3)),
     ]

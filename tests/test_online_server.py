@@ -3,7 +3,6 @@
 import asyncio
 import json
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -13,17 +12,15 @@ import time
 from pathlib import Path
 
 import httpx
-import numpy as np
 import pytest
-
 from conftest import BUNDLED, REPO, bavaria_drive
+
 from graphloc.io.source import open_source
 from graphloc.online.client import DaemonClient
 from graphloc.online.journal import Journal
 from graphloc.online.protocol import encode
 from graphloc.online.replay import replay_messages
 from graphloc.online.server import DaemonSettings
-from graphloc.types import ImuSample
 
 BAG = BUNDLED / "bags" / "husky_test1.bag"
 CFG = BUNDLED / "configs" / "husky.yaml"

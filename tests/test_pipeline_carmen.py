@@ -5,9 +5,9 @@ import json
 
 import numpy as np
 import yaml
+from conftest import BUNDLED
 from typer.testing import CliRunner
 
-from conftest import BUNDLED
 from graphloc.cli import app
 from graphloc.config import load_config
 from graphloc.eval.evaluate import evaluate_relations

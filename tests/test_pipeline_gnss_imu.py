@@ -6,8 +6,8 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import REPO, bavaria_drive
+
 from graphloc.config import load_config
 from graphloc.eval import metrics as M
 from graphloc.io.source import open_source

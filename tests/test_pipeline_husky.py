@@ -4,9 +4,9 @@ import json
 
 import numpy as np
 import pytest
+from conftest import BUNDLED
 from typer.testing import CliRunner
 
-from conftest import BUNDLED
 from graphloc.cli import app
 from graphloc.config import load_config
 from graphloc.io.source import open_source

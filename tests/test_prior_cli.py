@@ -112,7 +112,8 @@ def test_error_unknown_file_type(tmp_path):
     src = tmp_path / "area.shp"
     src.write_text("x")
     _one_line_error(runner.invoke(app, ["ingest", str(src), "-o", str(tmp_path / "x.prior")]), "area.shp", "unknown file type")
-    _one_line_error(runner.invoke(app, ["ingest", str(tmp_path / "missing.osm"), "-o", str(tmp_path / "x.prior")]), "missing.osm", "no such file")
+    res = runner.invoke(app, ["ingest", str(tmp_path / "missing.osm"), "-o", str(tmp_path / "x.prior")])
+    _one_line_error(res, "missing.osm", "no such file")
 
 
 def test_error_unwritable_output(tmp_path):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from graphloc.sim.config import GnssConfig
+from graphloc.config.sim import GnssConfig
 from graphloc.sim.gnss import simulate_gnss, sky_view_factor
 from graphloc.sim.meshes import Mesh, box, material
 from graphloc.sim.world import World

@@ -4,7 +4,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from graphloc.sim.config import ImuConfig, RouteConfig, TerrainConfig, WheelConfig
+from graphloc.config.sim import ImuConfig, RouteConfig, TerrainConfig, WheelConfig
 from graphloc.sim.imu import simulate_imu
 from graphloc.sim.route import Drive, PlannedPath
 from graphloc.sim.terrain import Terrain

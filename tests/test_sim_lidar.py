@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from graphloc.sim.config import RouteConfig, TerrainConfig, lidar_preset
+from graphloc.config.sim import RouteConfig, TerrainConfig, lidar_preset
 from graphloc.sim.lidar import LidarModel
 from graphloc.sim.meshes import Mesh, box, material
 from graphloc.sim.route import Drive, PlannedPath

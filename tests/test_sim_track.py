@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graphloc.io.errors import LogReadError
+from graphloc.config.sim import ImuConfig, TrackSimConfig, lidar_preset
+from graphloc.core.rejections import LogReadError
 from graphloc.sim.cones import CONE_MODELS, centre_line, read_layout
-from graphloc.sim.config import ImuConfig, TrackSimConfig, lidar_preset
 from graphloc.sim.lidar import LidarModel
 from graphloc.sim.meshes import material
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graphloc.sim.config import ImuConfig, RouteConfig, UrbanSimConfig, lidar_preset
+from graphloc.config.sim import ImuConfig, RouteConfig, UrbanSimConfig, lidar_preset
 from graphloc.sim.urban import simulate_urban
 
 REPO = Path(__file__).resolve().parents[1]
@@ -125,7 +125,7 @@ def test_imports_stay_light():
     import subprocess
     import sys
 
-    code = ("import sys, graphloc.sim, graphloc.sim.config, graphloc.sim.cli; "
+    code = ("import sys, graphloc.sim, graphloc.config.sim, graphloc.sim.cli; "
             "print(sorted(m for m in ('open3d', 'osmnx', 'rosbags', 'torch', 'gtsam') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == "[]"
@@ -134,7 +134,7 @@ def test_imports_stay_light():
 def test_config_validation():
     from pydantic import ValidationError
 
-    from graphloc.sim.config import FurnitureConfig, LidarConfig, parse_length
+    from graphloc.config.sim import FurnitureConfig, LidarConfig, parse_length
 
     assert parse_length("3km") == 3000.0 and parse_length("500m") == 500.0 and parse_length("2.5 km") == 2500.0
     with pytest.raises(ValueError):

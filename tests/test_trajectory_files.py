@@ -2,10 +2,10 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import make_drive
+
+from graphloc.core.rejections import LogReadError
 from graphloc.geo import Datum
-from graphloc.io.errors import LogReadError
 from graphloc.io.trajectory_files import detect_format, read_trajectory, write_trajectory
 from graphloc.types import Trajectory
 

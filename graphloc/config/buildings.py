@@ -1,7 +1,7 @@
 """Config of the OSM building-line frontend (virtual 2D scan, RDP lines, matching, factors).
 
 Defaults work on the simulator's VLP-16 / OS1-64 drives through real OSM geometry and on the real
-Ouster / fast_gicp scans in ../shared/data (see tests/test_lines_*.py and bench/bench_lines_*.py).
+Ouster / fast_gicp scans the tests and benches read (see tests/test_lines_*.py and bench/bench_lines_*.py).
 Every threshold that decides whether a measurement is used lives here, never in the code.
 """
 
@@ -10,6 +10,8 @@ from __future__ import annotations
 from typing import Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from .extrinsic import Extrinsic
 
 __all__ = ["BuildingLinesConfig", "VirtualScanConfig", "SegmentConfig", "AssociationConfig", "LineFactorConfig",
            "OffsetConfig"]
@@ -121,9 +123,10 @@ class BuildingLinesConfig(_Model):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
     enabled: bool = True
-    prior_path: Optional[str] = Field(None, description="prior file (priors.load_prior); context.extras['prior'] wins")
-    extrinsic_xyz: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="body_T_lidar translation, m")
-    extrinsic_rpy: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="body_T_lidar roll/pitch/yaw, rad")
+    prior_path: Optional[str] = Field(None, description="prior file (priors.load_prior); a prior the driver gives "
+                                      "(FrontendContext.prior) wins")
+    extrinsic: Optional[Extrinsic] = Field(None, description="body_T_lidar of the sweeps the lines are cut from; "
+                                           "None: the LiDAR odometry's (one LiDAR, one mount)")
     scan_time_tol_s: float = Field(1e-4, ge=0.0, description="keyframe time must equal the scan time (or lie "
                                                              "within its sweep) this closely")
     deskew: bool = Field(True, description="move each sweep's points to the keyframe time with the predicted "
@@ -132,7 +135,8 @@ class BuildingLinesConfig(_Model):
                                                             "(its motion says little about this sweep)")
     associate_on_keyframe: Literal["auto", "always", "never"] = Field(
         "auto", description="associate as each keyframe arrives (online daemon): 'auto' does it when "
-                            "context.extras['world_anchored'] is true; batch runs associate in after_optimise")
+                            "the driver says the graph is tied to the world (FrontendContext.world_anchored); "
+                            "batch runs associate in after_optimise")
     reassociate: bool = Field(True, description="after each batch optimisation, redo every keyframe's matches")
     scan: VirtualScanConfig = Field(default_factory=VirtualScanConfig)
     segments: SegmentConfig = Field(default_factory=SegmentConfig)

@@ -23,3 +23,10 @@ class Extrinsic(BaseModel):
         T[:3, :3] = Rotation.from_euler("xyz", self.rpy).as_matrix()
         T[:3, 3] = self.xyz
         return T
+
+    def pose3(self):
+        """body_T_sensor as a gtsam.Pose3 (the same R = Rz Ry Rx as ``matrix``)."""
+        import gtsam
+
+        r, p, y = (float(v) for v in self.rpy)
+        return gtsam.Pose3(gtsam.Rot3.Ypr(y, p, r), gtsam.Point3(*(float(v) for v in self.xyz)))

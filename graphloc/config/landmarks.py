@@ -1,6 +1,6 @@
 """Config of the landmark frontend (cones, trees): detection, colour, association, SLAM or localization.
 
-Every number that decides what becomes a landmark lives here (DESIGN.md: numbers that matter live
+Every number that decides what becomes a landmark lives here (docs/architecture.md: numbers that matter live
 in config). Defaults are tuned on the simulated Formula Student track (RPLidar-A2-like 2D scanner at
 0.18 m, VLP-16 at 1.2 m) with FSG cone sizes; Victoria Park trees use ``data/configs``-style overrides
 (``inputs: [landmark]``, wider gates).
@@ -12,17 +12,13 @@ from typing import Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ..extrinsic import Extrinsic
+from .extrinsic import Extrinsic
 
-__all__ = ["LandmarkConfig", "DetectionConfig", "AssociationConfig", "ColourConfig", "ConeGeometry",
-           "SensorMount"]
+__all__ = ["LandmarkConfig", "DetectionConfig", "AssociationConfig", "ColourConfig", "ConeGeometry"]
 
 
 class _M(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
-
-
-SensorMount = Extrinsic  # body_T_sensor of the LiDAR that sees the cones
 
 
 class ConeGeometry(_M):
@@ -137,8 +133,8 @@ class LandmarkConfig(_M):
     inputs: list[Literal["lidar", "landmark"]] = Field(
         default_factory=lambda: ["lidar"], description="message kinds consumed: lidar scans (detected here) and/or "
         "landmark observations (detected upstream: Victoria Park trees, another detector)")
-    mount: SensorMount = Field(default_factory=lambda: SensorMount(xyz=(1.5, 0.0, 0.18)))
-    observation_mount: SensorMount = Field(default_factory=SensorMount,
+    mount: Extrinsic = Field(default_factory=lambda: Extrinsic(xyz=(1.5, 0.0, 0.18)))
+    observation_mount: Extrinsic = Field(default_factory=Extrinsic,
                                            description="body_T_sensor of LandmarkObservation positions (identity: body frame)")
     cone: ConeGeometry = Field(default_factory=ConeGeometry)
     big_cone: Optional[ConeGeometry] = Field(

@@ -19,7 +19,7 @@ class MapMatchingConfig(BaseModel):
 
     enabled: bool = True
     map_path: Optional[str] = Field(None, description="PLY map (graphloc optimise's map.ply); "
-                                                       "context.extras['point_map'] wins")
+                                                       "a map the driver gives (FrontendContext.point_map) wins")
     every: int = Field(1, ge=1, description="match every N-th LiDAR keyframe (odometry carries the ones between)")
     max_points: int = Field(1500, ge=50, description="sweep points registered (a stride through the sweep)")
     min_range: float = Field(1.5, ge=0.0, description="nearer returns are the vehicle itself")

@@ -12,7 +12,9 @@ from typing import Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..config import ConfigError, GraphlocConfig, read_yaml_mapping, validate_section
+from .graphloc import GraphlocConfig, SensorName
+from .lidar_profiles import LidarProfileName
+from .loading import read_yaml_mapping, validate_section
 
 __all__ = ["OnlineConfig", "load_daemon_config"]
 
@@ -20,6 +22,10 @@ __all__ = ["OnlineConfig", "load_daemon_config"]
 class OnlineConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
+    sensors: list[SensorName] = Field(
+        default_factory=lambda: ["lidar", "imu", "gnss"],
+        description="sensors the daemon fuses when `serve --sensors` names none; building lines are opt-in online "
+        "(their factors cost tens of ms a keyframe in iSAM2 relinearisation on 2 cores)")
     lag_s: float = Field(10.0, gt=0.0, description="fixed-lag window: variables older than this are marginalised")
     relinearize_threshold: float = Field(0.05, gt=0.0)
     relinearize_skip: int = Field(1, ge=1)
@@ -28,16 +34,9 @@ class OnlineConfig(BaseModel):
         "there), Cholesky otherwise (3x faster with a cone map's dense landmark marginals)")
     keep_map_variables: bool = Field(True, description="landmarks and map offsets never leave the window (a cone seen a "
                                      "lap later closes the loop); they are a map's worth of variables, not a trajectory's")
-    lidar_max_points_per_voxel: Optional[int] = Field(
-        5, ge=1, description="KISS-ICP's local-map density for the daemon (None: sensors.lidar's, 20 by default): its "
-        "nearest-neighbour search visits 27 voxels x this many points per source point, so the registration costs "
-        "~1.5x less at 5 (a 1 m voxel of a 16-beam sweep holds a few returns); 600 m Bavarian sim, batch fused ATE "
-        "6.58 -> 6.41 m, LiDAR + IMU SE3-aligned 2.83 -> 1.89 m")
-    lidar_max_iterations: Optional[int] = Field(
-        10, ge=1, description="KISS-ICP's ICP iteration cap for the daemon (None: sensors.lidar's, 500 by default): the "
-        "scans that iterate longest are the latency tail, and with the gyro and wheel motion prior most converge in fewer; "
-        "600 m Bavarian sim (estimator alone), odometry pose p99 38 -> 18 ms, causal ATE 7.44 -> 7.49 m (SE3 1.99 -> "
-        "1.83 m); LiDAR + GNSS only 9.84 -> 9.75 m")
+    lidar_profile: LidarProfileName = Field(
+        "realtime", description="the KISS-ICP settings the daemon registers with (graphloc.config.lidar_profiles): "
+        "realtime bounds the cost of a sweep so the daemon keeps sensor rate; batch keeps sensors.lidar's as they are")
     covariance_every: int = Field(1, ge=1, description="marginal covariance of the newest pose every N keyframes")
     align_timeout_s: float = Field(30.0, gt=0.0, description="start unrotated if no GNSS course by then")
     gate_probability: Optional[float] = Field(0.999, gt=0.5, lt=1.0, description="online chi-square gate on fixes; None: off")

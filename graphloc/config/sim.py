@@ -12,7 +12,7 @@ from typing import Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from ..extrinsic import Extrinsic
+from .extrinsic import Extrinsic
 
 __all__ = [
     "LidarConfig",

@@ -1,7 +1,7 @@
-"""Errors and rejection counts shared by every reader.
+"""Errors and rejection counts shared by every reader, frontend and driver.
 
 A bad file must say which file, which record and which field; a bad record must be counted
-with its reason and never silently dropped (DESIGN.md, Conventions).
+with its reason and never silently dropped (docs/architecture.md, Conventions).
 """
 
 from __future__ import annotations

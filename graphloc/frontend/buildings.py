@@ -11,10 +11,10 @@ scan whose time equals the keyframe's. Association needs the pose in the world f
   optimisation (``seed_from_tracking``). Every round re-matches every keyframe (``reassociate``) and
   swaps the factors whose matches changed;
 - online (the daemon): with ``associate_on_keyframe="always"``, or ``"auto"`` while the driver
-  sets ``context.extras["world_anchored"] = True`` (GNSS has tied the graph to the world), the new
+  sets ``context.world_anchored = True`` (GNSS has tied the graph to the world), the new
   keyframe is matched at once against its predicted pose ``pg.values[X(i)]``.
 
-The prior is ``context.extras["prior"]`` (a :class:`priors.BuildingPrior`, set by the CLI's
+The prior is ``context.prior`` (a :class:`priors.BuildingPrior`, set by the CLI's
 ``--prior``) or else ``cfg.prior_path``; its datum must be the world datum. The published map's
 offset from the true world is one Pose2 variable per area (``cfg.offset``) with a prior, so a map
 drawn a few metres off moves the offset, not the trajectory.
@@ -22,14 +22,19 @@ drawn a few metres off moves the offset, not the trajectory.
 
 from __future__ import annotations
 
+import json
 import time
 from collections import Counter
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Optional
 
 import gtsam
 import numpy as np
 
+from ..config.buildings import BuildingLinesConfig
+from ..config.extrinsic import Extrinsic
+from ..geo import Datum
 from ..graph import noise
 from ..graph.pose_graph import PoseGraph, V, X
 from ..lines.association import AssociationResult, associate
@@ -38,9 +43,7 @@ from ..lines.segments import Segments, extract_segments
 from ..lines.tracking import LineTracker
 from ..lines.virtual_scan import deskew_points, virtual_scan
 from ..types import LidarScan, Stamped
-from .base import Frontend, FrontendContext
-from .buildings_config import BuildingLinesConfig
-from .imu import extrinsic_pose
+from .base import Export, Frontend, FrontendContext
 from .sweep import scan_at, sensor_twist
 
 __all__ = ["BuildingLinesFrontend", "KeyframeLines", "O"]
@@ -64,10 +67,11 @@ class BuildingLinesFrontend(Frontend):
     tag = "buildings"
     is_absolute = True
 
-    def __init__(self, cfg: BuildingLinesConfig, context: FrontendContext) -> None:
+    def __init__(self, cfg: BuildingLinesConfig, context: FrontendContext, mount: Optional[Extrinsic] = None) -> None:
+        """``mount``: body_T_lidar when the section names none (the registry passes the LiDAR odometry's)."""
         super().__init__(context)
         self.cfg = cfg
-        self.body_T_sensor = extrinsic_pose(cfg.extrinsic_xyz, cfg.extrinsic_rpy)
+        self.body_T_sensor = (cfg.extrinsic or mount or Extrinsic()).pose3()
         self._Tbs = self.body_T_sensor.matrix()
         self._last: Optional[LidarScan] = None
         self.keyframes: dict[int, KeyframeLines] = {}
@@ -85,9 +89,9 @@ class BuildingLinesFrontend(Frontend):
 
     @property
     def prior(self):
-        """The building prior (context.extras['prior'] first, then cfg.prior_path), loaded once, datum checked."""
+        """The building prior (context.prior first, then cfg.prior_path), loaded once, datum checked."""
         if self._prior is None:
-            p = self.context.extras.get("prior")
+            p = self.context.prior
             if p is None and self.cfg.prior_path:
                 from priors import load_prior
 
@@ -136,7 +140,7 @@ class BuildingLinesFrontend(Frontend):
         self.accepted += 1
         self._last = None
         mode = self.cfg.associate_on_keyframe
-        if mode == "always" or (mode == "auto" and self.context.extras.get("world_anchored")):
+        if mode == "always" or (mode == "auto" and self.context.world_anchored):
             self._match_keyframe(pg, i, pg.values, insert_into=None)
 
     def after_optimise(self, pg: PoseGraph, values: gtsam.Values, covariances) -> bool:
@@ -369,6 +373,17 @@ class BuildingLinesFrontend(Frontend):
             out.append({"area": a, "centre_enu": [float(v) for v in self._area_centre[a]],
                         "offset_m": [D.x(), D.y()], "rotation_deg": float(np.degrees(D.theta())),
                         "covariance_xy_theta": cov})
+        return out
+
+    def export(self, pg: PoseGraph, values: gtsam.Values, out_dir: Path, datum: Optional[Datum]) -> Export:
+        """The area offsets into the summary; the matched lines as GeoJSON when the run has a datum."""
+        out = Export(summary={"building_offsets": self.offsets(values, pg)})
+        if datum is not None:
+            from ..lines.export import matched_lines_geojson
+
+            p = Path(out_dir) / "building_matches.geojson"
+            p.write_text(json.dumps(matched_lines_geojson(self, values, datum)))
+            out.files["building_matches_geojson"] = str(p)
         return out
 
     def summary(self) -> dict[str, Any]:

@@ -10,18 +10,20 @@ vertical channel keeps it from dragging z.
 from __future__ import annotations
 
 import math
-from typing import Optional
+from pathlib import Path
+from typing import Callable, Optional
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
 
 from ..config import GnssConfig
+from ..core.ordering import DUPLICATE_STAMP, TIME_BACKWARDS, StampOrder
 from ..geo import Datum, haversine_bearing
 from ..graph import noise
+from ..graph.gating import chi2_threshold, mahalanobis2
 from ..graph.pose_graph import PoseGraph, X
 from ..types import GnssFix, GnssStatus, LocalPositionFix, Stamped
-from .base import Frontend, FrontendContext
+from .base import Export, Frontend, FrontendContext
 
 __all__ = ["GnssFrontend"]
 
@@ -40,17 +42,18 @@ class GnssFrontend(Frontend):
     kind = "gnss"
     tag = "gnss"
     is_absolute = True
+    consumes = ("motion",)  # to place a fix between keyframes
 
     def __init__(self, cfg: GnssConfig, context: FrontendContext) -> None:
         super().__init__(context)
         self.cfg = cfg
         self.fixes: list[_Fix] = []  # accepted, in time order
         self._pending: list[_Fix] = []
-        self._last_t: Optional[float] = None
+        self._order = StampOrder()  # checked before the far-past and covariance tests, recorded once accepted
         self._t_first_msg: Optional[float] = None
         self.lever = np.asarray(cfg.lever_arm, dtype=np.float64)
-        # set by the driver: body(t0)_T_body(t1) from the best motion source, to place fixes between keyframes
-        self.motion_hint = None
+        self.course_min_distance_m = cfg.course_min_distance_m
+        self.vertical = cfg.vertical
 
     # -- input -------------------------------------------------------------------------------
 
@@ -106,13 +109,10 @@ class GnssFrontend(Frontend):
         if reported is not None and not np.all(np.isfinite(np.asarray(reported, dtype=np.float64))):
             self.rejections.add("covariance_not_finite", msg.origin)
             return
-        if self._last_t is not None:
-            if msg.t == self._last_t:
-                self.rejections.add("duplicate_stamp", msg.origin)
-                return
-            if msg.t < self._last_t:
-                self.rejections.add("time_backwards", msg.origin)
-                return
+        last = self._order.last()
+        if last is not None and msg.t <= last:
+            self.rejections.add(DUPLICATE_STAMP if msg.t == last else TIME_BACKWARDS, msg.origin)
+            return
         if self._t_first_msg is not None and msg.t < self._t_first_msg - self.cfg.max_age_s:
             self.rejections.add("far_past", msg.origin)
             return
@@ -122,7 +122,7 @@ class GnssFrontend(Frontend):
         except (ValueError, np.linalg.LinAlgError):
             self.rejections.add("covariance_not_positive", msg.origin)
             return
-        self._last_t = msg.t
+        self._order.check(msg.t)
         fx = _Fix(msg.t, enu, cov, msg.origin, latlon)
         self.fixes.append(fx)
         self._pending.append(fx)
@@ -147,9 +147,10 @@ class GnssFrontend(Frontend):
         lever = self.lever
         if abs(dt) > self.cfg.max_keyframe_dt_s:
             delta = None
-            if self.motion_hint is not None and abs(dt) <= self.cfg.max_motion_dt_s:
+            motion = self.hints.motion
+            if motion is not None and abs(dt) <= self.cfg.max_motion_dt_s:
                 tk = pg.times[k]
-                d = self.motion_hint(tk, fx.t) if dt > 0 else self.motion_hint(fx.t, tk)
+                d = motion(tk, fx.t) if dt > 0 else motion(fx.t, tk)
                 if d is not None:
                     delta = d if dt > 0 else d.inverse()
             if delta is None:
@@ -255,31 +256,83 @@ class GnssFrontend(Frontend):
         z = float(np.asarray(T0.translation())[2])
         return gtsam.Pose3(gtsam.Rot3.Yaw(yaw), gtsam.Point3(float(tr[0]), float(tr[1]), z))
 
-    # -- gating ------------------------------------------------------------------------------
+    # -- gating (one rule for both drivers) ---------------------------------------------------
 
-    def after_optimise(self, pg: PoseGraph, values: gtsam.Values, covariances) -> bool:
-        dof = 3 if self.cfg.vertical == "full" else 2
-        thr = float(chi2.ppf(self.cfg.gate_probability, dof))
-        changed = False
-        for fx in self.attached():
-            pose = values.atPose3(X(fx.key_index))
-            pred = pose.transformFrom(fx.lever)
-            r = pred - fx.enu
-            S = fx.cov.copy()
-            if covariances is not None:
+    def _gate_dof(self) -> int:
+        return 3 if self.cfg.vertical == "full" else 2
+
+    def gate(self, pg: PoseGraph, values: Optional[gtsam.Values], pose_cov: Callable[[int], Optional[np.ndarray]],
+             probability: float, since_factor: int = 0, reason: str = "gated_chi2") -> int:
+        """Remove attached fixes whose innovation fails the chi-square gate; how many went.
+
+        The innovation is the antenna predicted by the estimate (``values``, or the graph's current
+        values) minus the fix, with covariance the fix's plus the pose's position marginal
+        (``pose_cov(k)``, 6x6 in GTSAM's rotation-first order, or None: the fix's alone). Only fixes
+        whose factor index is at least ``since_factor`` are looked at (the daemon gates the new ones).
+        """
+        dof = self._gate_dof()
+        thr = chi2_threshold(probability, dof)
+        gated = 0
+        for fx in reversed(self.fixes):
+            if fx.factor is None:
+                continue  # not attached (pending, too far from a keyframe) or already gated
+            if fx.factor < since_factor:
+                break
+            pose = values.atPose3(X(fx.key_index)) if values is not None else pg.pose(fx.key_index)
+            r = pose.transformFrom(fx.lever) - fx.enu
+            S = fx.cov
+            P = pose_cov(fx.key_index)
+            if P is not None:
                 Rm = pose.rotation().matrix()
-                S = S + Rm @ covariances[fx.key_index][3:, 3:] @ Rm.T
-            if dof == 2:
-                d2 = float(r[:2] @ np.linalg.solve(S[:2, :2], r[:2]))
-            else:
-                d2 = float(r @ np.linalg.solve(S, r))
-            if d2 > thr:
+                S = S + Rm @ P[3:, 3:] @ Rm.T
+            if mahalanobis2(r, S, dof) > thr:
                 pg.remove(fx.factor)
                 fx.factor = None
-                self.rejections.add("gated_chi2", fx.origin)
+                self.rejections.add(reason, fx.origin)
                 self.accepted -= 1
-                changed = True
-        return changed
+                gated += 1
+        return gated
+
+    def after_optimise(self, pg: PoseGraph, values: gtsam.Values, covariances) -> bool:
+        cov = (lambda k: covariances[k]) if covariances is not None else (lambda k: None)
+        return self.gate(pg, values, cov, self.cfg.gate_probability) > 0
+
+    # -- what the shared initialisation and the report read ---------------------------------
+
+    def world_anchor(self) -> "GnssFrontend":
+        return self
+
+    def position_of(self, msg: Stamped, datum: Optional[Datum]) -> Optional[tuple[np.ndarray, float]]:
+        """A fix message's ENU position and horizontal sigma (this frontend's noise rules), or None if unusable."""
+        if isinstance(msg, GnssFix):
+            if datum is None or not (math.isfinite(msg.lat) and math.isfinite(msg.lon)):
+                return None
+            enu = datum.to_enu(msg.lat, msg.lon, msg.alt if math.isfinite(msg.alt) else 0.0)
+            reported = msg.covariance_enu
+        elif isinstance(msg, LocalPositionFix):
+            enu = np.asarray(msg.position, float)
+            reported = msg.covariance
+        else:
+            return None
+        if not np.all(np.isfinite(enu)):
+            return None
+        return enu, float(np.sqrt(self._covariance(reported)[0, 0]))
+
+    def forget_before(self, t: float, i_keep: int) -> int:
+        pending = set(id(f) for f in self._pending)
+        keep = [f for f in self.fixes if f.t >= t or id(f) in pending]
+        n = len(self.fixes) - len(keep)
+        self.fixes = keep
+        return n
+
+    def export(self, pg: PoseGraph, values: gtsam.Values, out_dir: Path, datum: Optional[Datum]) -> Export:
+        """The fixes for the report's map, and how far the estimate passes from them."""
+        fx = self.attached()
+        if not fx:
+            return Export()
+        r = self.residuals(values)
+        return Export(summary={"gnss_residual_horizontal_rms_m": float(np.sqrt(np.mean(np.sum(r[:, :2] ** 2, axis=1))))},
+                      report={"fixes": np.stack([f.enu for f in fx])})
 
     def residuals(self, values: gtsam.Values) -> np.ndarray:
         """Per attached fix: east, north, up residual (estimate - fix) in metres."""

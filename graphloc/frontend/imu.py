@@ -20,27 +20,22 @@ from ..graph import noise
 from ..graph.pose_graph import B, PoseGraph, V, X
 from ..rotations import exp_so3, matrix_from_xyzw
 from ..types import ImuSample, Stamped
-from .base import Frontend, FrontendContext
+from .base import Frontend, FrontendContext, Hints
 
-__all__ = ["ImuFrontend", "extrinsic_pose"]
+__all__ = ["ImuFrontend"]
 
 _HUGE = 1e4  # sigma for what a factor leaves unconstrained
-
-
-def extrinsic_pose(xyz, rpy) -> gtsam.Pose3:
-    """body_T_sensor from translation and roll/pitch/yaw (ROS static_transform convention: R = Rz Ry Rx)."""
-    return gtsam.Pose3(gtsam.Rot3.Ypr(float(rpy[2]), float(rpy[1]), float(rpy[0])), gtsam.Point3(*map(float, xyz)))
 
 
 class ImuFrontend(Frontend):
     kind = "imu"
     tag = "imu"
-    is_motion_source = True
+    hint_rank = 20
 
     def __init__(self, cfg: ImuConfig, context: FrontendContext) -> None:
         super().__init__(context)
         self.cfg = cfg
-        self.body_T_imu = extrinsic_pose(cfg.extrinsic.xyz, cfg.extrinsic.rpy)
+        self.body_T_imu = cfg.extrinsic.pose3()
         self.R_bi = self.body_T_imu.rotation().matrix()
         self.times: list[float] = []
         self.acc: list[np.ndarray] = []
@@ -165,10 +160,15 @@ class ImuFrontend(Frontend):
             return not self.cfg.preintegration and self.cfg.orientation in ("none", "attitude")
         return g == "on"
 
-    def predict(self, t0: float, t1: float) -> Optional[gtsam.Pose3]:
-        # rotation only: an IMU alone predicts translation badly; the driver uses this when nothing else moves
-        R = self.gyro_rotation(t0, t1)
-        return None if R is None else gtsam.Pose3(R, gtsam.Point3(0, 0, 0))
+    def offers(self) -> Hints:
+        # no motion: an IMU alone predicts translation badly; its rotation and attitude go to others
+        return Hints(rotation=self.gyro_rotation, forward_accel=self.forward_accel, orientation=self.initial_rotation)
+
+    def forget_before(self, t: float, i_keep: int) -> int:
+        n = max(0, bisect.bisect_left(self.times, t) - 1)  # the sample before t still holds at t
+        for lst in (self.times, self.acc, self.gyro, self.orient, self.orient_sigma):
+            del lst[:n]
+        return n
 
     def absolute_yaw(self) -> bool:
         return self.cfg.orientation == "full" and any(o is not None for o in self.orient)
@@ -177,6 +177,9 @@ class ImuFrontend(Frontend):
         """world_R_body at t from the AHRS, for seeding the first pose."""
         got = self._orientation_at(t)
         return None if got is None else got[0]
+
+    def _bias_prior_sigmas(self) -> list[float]:
+        return [self.cfg.bias_prior_sigma_accel] * 3 + [self.cfg.bias_prior_sigma_gyro] * 3
 
     def _make_params(self):
         c = self.cfg
@@ -240,7 +243,7 @@ class ImuFrontend(Frontend):
         if i == 0:
             if self.cfg.preintegration:
                 pg.add(gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(),
-                                                     noise.from_sigmas([self.cfg.bias_prior_sigma_accel] * 3 + [self.cfg.bias_prior_sigma_gyro] * 3)),
+                                                     noise.from_sigmas(self._bias_prior_sigmas())),
                        "imu_prior")
             return
         t0 = pg.times[i - 1]
@@ -259,7 +262,7 @@ class ImuFrontend(Frontend):
                 self.rejections.add("imu_gap_over_interval", f"keyframes {i - 1}->{i}")
                 # keep the bias chain connected so the system stays determined
                 pg.add(gtsam.BetweenFactorConstantBias(B(i - 1), B(i), gtsam.imuBias.ConstantBias(),
-                                                       noise.from_sigmas([self.cfg.bias_prior_sigma_accel] * 3 + [self.cfg.bias_prior_sigma_gyro] * 3)),
+                                                       noise.from_sigmas(self._bias_prior_sigmas())),
                        "imu_bias")
                 pg.add(gtsam.PriorFactorVector(V(i), pg.values.atVector(V(i)), noise.from_sigmas([10.0] * 3)), "imu_prior")
                 return

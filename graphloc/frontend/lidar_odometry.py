@@ -11,18 +11,19 @@ from __future__ import annotations
 
 import bisect
 import functools
-from typing import Callable, Optional
+from pathlib import Path
+from typing import Optional
 
 import gtsam
 import numpy as np
 from scipy.spatial import cKDTree
 
 from ..config import LidarConfig
+from ..geo import Datum
 from ..graph import noise
 from ..graph.pose_graph import PoseGraph, X
 from ..types import LidarScan, Stamped
-from .base import Frontend, FrontendContext
-from .imu import extrinsic_pose
+from .base import Export, Frontend, FrontendContext, Hints
 from .registration_covariance import point_to_plane_information
 
 __all__ = ["LidarOdometryFrontend", "first_point_per_voxel"]
@@ -69,7 +70,8 @@ def _kiss_keeping_frame():
 class LidarOdometryFrontend(Frontend):
     kind = "lidar"
     tag = "lidar"
-    is_motion_source = True
+    consumes = ("motion", "rotation")  # wheel motion and gyro rotation: KISS-ICP's deskew and initial guess
+    hint_rank = 0  # scan registration is the best motion a run has
 
     def __init__(self, cfg: LidarConfig, context: FrontendContext) -> None:
         super().__init__(context)
@@ -88,15 +90,12 @@ class LidarOdometryFrontend(Frontend):
         self.kiss_config = kc
         self.odom = _kiss_keeping_frame()(kc)
         self._map_cache: Optional[tuple] = None
-        self.body_T_lidar = extrinsic_pose(cfg.extrinsic.xyz, cfg.extrinsic.rpy)
+        self.body_T_lidar = cfg.extrinsic.pose3()
         self._T_bl = self.body_T_lidar.matrix()
         self._T_lb = np.linalg.inv(self._T_bl)
         self.times: list[float] = []
         self.poses: list[np.ndarray] = []  # KISS-ICP world_T_lidar per registered scan
         self.keyframe_points: dict[int, np.ndarray] = {}  # keyframe index -> keypoints (sensor frame, float32)
-        # set by the driver: body motion from wheel odometry, and body rotation from the gyro
-        self.motion_hint: Optional[Callable[[float, float], Optional[gtsam.Pose3]]] = None
-        self.rotation_hint: Optional[Callable[[float, float], Optional[gtsam.Rot3]]] = None
         self._last_msg: Optional[LidarScan] = None
         self._last_source: Optional[np.ndarray] = None
         self._planar: Optional[bool] = None
@@ -107,7 +106,7 @@ class LidarOdometryFrontend(Frontend):
 
     def _use_odometry_prior(self) -> bool:
         mp = self.cfg.motion_prior
-        return mp == "odometry" or (mp == "auto" and (self.motion_hint is not None or self.rotation_hint is not None))
+        return mp == "odometry" or (mp == "auto" and (self.hints.motion is not None or self.hints.rotation is not None))
 
     def _prior_delta(self, msg: LidarScan, t1: float) -> Optional[np.ndarray]:
         """Motion since the last scan, in the lidar frame, for KISS-ICP's deskew and initial guess.
@@ -124,10 +123,10 @@ class LidarOdometryFrontend(Frontend):
         cur_odom = getattr(msg, "odom_pose", None)
         if prev_odom is not None and cur_odom is not None:
             d_body = np.linalg.inv(prev_odom) @ cur_odom
-        elif self.motion_hint is not None:
-            d = self.motion_hint(t0, t1)
+        elif self.hints.motion is not None:
+            d = self.hints.motion(t0, t1)
             d_body = None if d is None else d.matrix()
-        R = self.rotation_hint(t0, t1) if self.rotation_hint is not None else None
+        R = self.hints.rotation(t0, t1) if self.hints.rotation is not None else None
         if d_body is None and R is None:
             return None
         if d_body is None:
@@ -196,10 +195,13 @@ class LidarOdometryFrontend(Frontend):
         pt = point_times if point_times is not None else self._point_times(msg, finite)
         return msg.t if pt is None else float(pt.max())
 
-    def keyframe_time(self, msg: Stamped) -> float:
+    def keyframe_time(self, msg: Stamped) -> Optional[float]:
         if isinstance(msg, LidarScan) and self.times and self._last_msg is msg:
             return self.times[-1]
-        return msg.t
+        return None
+
+    def offers(self) -> Hints:
+        return Hints(motion=self.predict)
 
     # -- motion and factors ------------------------------------------------------------------
 
@@ -298,6 +300,35 @@ class LidarOdometryFrontend(Frontend):
     def world_T_sensor(self, values: gtsam.Values) -> dict[int, np.ndarray]:
         """Optimised sensor poses of the keyframes that hold a scan."""
         return {k: values.atPose3(X(k)).matrix() @ self._T_bl for k in self.keyframe_points}
+
+    def forget_before(self, t: float, i_keep: int) -> int:
+        """Scan poses before ``t`` and keyframe clouds before ``i_keep`` (the newest keyframe's stays: the
+        next between factor starts there)."""
+        n = max(0, bisect.bisect_left(self.times, t) - 1)
+        ks = getattr(self, "_keyframe_scan", {})  # keyframe -> scan index: it shifts with the trimmed pose list
+        latest = max(ks) if ks else None
+        for k in [k for k in ks if k < i_keep and k != latest]:
+            del ks[k]
+        if ks:
+            n = min(n, min(ks.values()))
+        del self.times[:n]
+        del self.poses[:n]
+        for k in ks:
+            ks[k] -= n
+        for k in [k for k in self.keyframe_points if k < i_keep and k != latest]:
+            del self.keyframe_points[k]
+        return n
+
+    def export(self, pg: PoseGraph, values: gtsam.Values, out_dir: Path, datum: Optional[Datum]) -> Export:
+        """The point-cloud map and occupancy grid from the keyframe scans at their optimised poses."""
+        if not self.keyframe_points:
+            return Export()
+        from ..io.map_files import write_keyframe_maps
+
+        poses = self.world_T_sensor(values)
+        files = write_keyframe_maps(self.keyframe_points, poses, Path(out_dir), datum, planar=bool(self._planar),
+                                    voxel=0.5 * float(self.kiss_config.mapping.voxel_size))
+        return Export(files=files)
 
     def summary(self) -> dict:
         s = super().summary()

@@ -6,7 +6,7 @@ is in that frame, without GNSS, and pulls a rough relocalization (a fix, a pose 
 the map within a few keyframes (what hdl_localization does with NDT).
 
 Per keyframe whose own sweep this is (``sweep.scan_at``), once the graph is tied to the world
-(``context.extras["world_anchored"]``):
+(``context.world_anchored``):
 
 1. a stride of ``max_points`` sweep points, deskewed to the keyframe time with the predicted motion;
 2. open3d point-to-plane ICP (Tukey kernel) against the map around the predicted pose
@@ -26,38 +26,18 @@ import gtsam
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..config.extrinsic import Extrinsic
+from ..config.map_matching import MapMatchingConfig
 from ..graph import noise
 from ..graph.pose_graph import PoseGraph, X
-from ..types import LidarScan, Stamped
+from ..io.map_files import read_point_map
 from ..lines.virtual_scan import deskew_points
+from ..types import LidarScan, Stamped
 from .base import Frontend, FrontendContext
-from .imu import extrinsic_pose
-from .map_matching_config import MapMatchingConfig
 from .registration_covariance import point_to_plane_information
 from .sweep import scan_at, sensor_twist
 
-__all__ = ["MapMatchingFrontend", "read_point_map"]
-
-
-def read_point_map(path) -> np.ndarray:
-    """Points (N, 3) of a PLY/PCD map through open3d; a clear error for a missing or empty file."""
-    from pathlib import Path
-
-    import open3d as o3d
-
-    from ..io.errors import LogReadError
-
-    p = Path(path)
-    if not p.is_file():
-        raise LogReadError(p, "no such point-cloud map")
-    pc = o3d.t.io.read_point_cloud(str(p))
-    if "positions" not in pc.point or len(pc.point.positions) == 0:
-        raise LogReadError(p, "point-cloud map has no points (not a PLY/PCD open3d can read?)")
-    pts = pc.point.positions.numpy().astype(np.float64)
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
-    if len(pts) < 100:
-        raise LogReadError(p, f"point-cloud map has {len(pts)} finite points; need at least 100")
-    return pts
+__all__ = ["MapMatchingFrontend"]
 
 
 class MapMatchingFrontend(Frontend):
@@ -65,11 +45,11 @@ class MapMatchingFrontend(Frontend):
     tag = "map"
     is_absolute = True
 
-    def __init__(self, cfg: MapMatchingConfig, context: FrontendContext, extrinsic_xyz=(0.0, 0.0, 0.0),
-                 extrinsic_rpy=(0.0, 0.0, 0.0)) -> None:
+    def __init__(self, cfg: MapMatchingConfig, context: FrontendContext, mount: Optional[Extrinsic] = None) -> None:
+        """``mount``: body_T_lidar of the sweeps (the registry passes the LiDAR odometry's)."""
         super().__init__(context)
         self.cfg = cfg
-        self.body_T_sensor = extrinsic_pose(extrinsic_xyz, extrinsic_rpy)
+        self.body_T_sensor = (mount or Extrinsic()).pose3()
         self._last: Optional[LidarScan] = None
         self._map: Optional[tuple[np.ndarray, np.ndarray, cKDTree, bool]] = None
         self._kf_seen = 0
@@ -82,7 +62,7 @@ class MapMatchingFrontend(Frontend):
     def _load(self):
         """Map normals (what the point-to-plane ICP needs) and a KD-tree (crop, inliers, covariance), built once."""
         if self._map is None:
-            pts = self.context.extras.get("point_map")
+            pts = self.context.point_map
             if pts is None:
                 if self.cfg.map_path is None:
                     return None
@@ -148,7 +128,7 @@ class MapMatchingFrontend(Frontend):
         if s is None:
             return  # keyframe made by another sensor
         self._last = None
-        if not self.context.extras.get("world_anchored"):
+        if not self.context.world_anchored:
             self.rejections.add("not_in_map_frame_yet", f"keyframe {i}")
             return
         self._kf_seen += 1

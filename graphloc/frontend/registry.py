@@ -5,12 +5,12 @@ Adding a sensor is one new frontend file and one line in ``_FACTORIES``.
 
 from __future__ import annotations
 
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Sequence
 
 from ..config import GraphlocConfig
 from .base import Frontend, FrontendContext
 
-__all__ = ["build_frontends", "SENSOR_NAMES"]
+__all__ = ["build_frontends", "resolve_config", "with_map_matching", "SENSOR_NAMES", "SENSOR_KINDS"]
 
 
 def _lidar(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
@@ -40,7 +40,8 @@ def _gnss(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
 def _buildings(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
     from .buildings import BuildingLinesFrontend
 
-    return BuildingLinesFrontend(cfg.sensors.buildings, ctx)
+    # one LiDAR, one mount: the lines read the odometry's unless their section names its own
+    return BuildingLinesFrontend(cfg.sensors.buildings, ctx, mount=cfg.sensors.lidar.extrinsic)
 
 
 def _landmarks(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
@@ -52,8 +53,8 @@ def _landmarks(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
 def _map(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
     from .map_matching import MapMatchingFrontend
 
-    ex = cfg.sensors.lidar.extrinsic  # the same sweeps as the LiDAR odometry, so the same mount
-    return MapMatchingFrontend(cfg.sensors.map, ctx, ex.xyz, ex.rpy)
+    # the same sweeps as the LiDAR odometry, so the same mount
+    return MapMatchingFrontend(cfg.sensors.map, ctx, mount=cfg.sensors.lidar.extrinsic)
 
 
 _FACTORIES: dict[str, Callable[[GraphlocConfig, FrontendContext], Frontend]] = {
@@ -70,7 +71,30 @@ SENSOR_NAMES = tuple(_FACTORIES)
 SENSOR_KINDS: dict[str, tuple[str, ...]] = {"lidar": ("lidar",), "odom": ("odom",), "imu": ("imu",), "gnss": ("gnss",),
                                             "buildings": ("lidar",), "landmarks": ("lidar", "landmark"),
                                             "map": ("lidar",)}
-CORE_SENSORS = ("lidar", "odom", "imu", "gnss")
+
+
+def resolve_config(cfg: GraphlocConfig, sensors: Sequence[str]) -> GraphlocConfig:
+    """A copy of ``cfg`` with the choices that depend on which sensors run together made explicit.
+
+    * ``sensors.imu.orientation: auto``: an AHRS's yaw reference is rarely ENU north, so with GNSS
+      only its roll, pitch and yaw change are used; without GNSS, all of it.
+    * building lines re-match after each optimisation: at least four optimise / associate rounds.
+    """
+    out = cfg.model_copy(deep=True)
+    imu = out.sensors.imu
+    if imu.orientation == "auto":
+        imu.orientation = "attitude_relative_yaw" if "gnss" in sensors and out.sensors.gnss.enabled else "full"
+    if "buildings" in sensors:
+        out.smoother.gating_rounds = max(out.smoother.gating_rounds, 4)
+    return out
+
+
+def with_map_matching(sensors: Sequence[str]) -> list[str]:
+    """Localizing in a saved point map means registering each LiDAR sweep against it as well."""
+    out = list(sensors)
+    if "lidar" in out and "map" not in out:
+        out.append("map")
+    return out
 
 
 def build_frontends(cfg: GraphlocConfig, ctx: FrontendContext, sensors: Iterable[str]) -> dict[str, Frontend]:

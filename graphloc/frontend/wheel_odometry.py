@@ -11,7 +11,7 @@ are states and the steps only carry the encoders' white noise (graphloc.frontend
 from __future__ import annotations
 
 import bisect
-from typing import Callable, Optional, Sequence
+from typing import Optional, Sequence
 
 import gtsam
 import numpy as np
@@ -20,7 +20,7 @@ from ..config import WheelOdometryConfig
 from ..graph import noise
 from ..graph.pose_graph import PoseGraph, X
 from ..types import Stamped, WheelOdometry
-from .base import Frontend, FrontendContext
+from .base import Frontend, FrontendContext, Hints
 from .wheel_calibration import S, calibrated_odometry_factor
 from .wheel_spin import SpinDetector
 
@@ -75,7 +75,8 @@ def integrate_twist(times: list[float], twists: list[np.ndarray], t0: float, t1:
 class WheelOdometryFrontend(Frontend):
     kind = "odom"
     tag = "odom"
-    is_motion_source = True
+    consumes = ("forward_accel",)  # wheel slip follows the traction force the accelerometer sees (calibration)
+    hint_rank = 10  # after the LiDAR's registration, before anything else
 
     def __init__(self, cfg: WheelOdometryConfig, context: FrontendContext) -> None:
         super().__init__(context)
@@ -90,7 +91,6 @@ class WheelOdometryFrontend(Frontend):
         self._seg_m: dict[int, float] = {}  # metres driven per calibration segment
         # mean forward acceleration over [t0, t1] from an accelerometer (the IMU frontend's forward_accel):
         # what makes the tyres slip; without it the step's acceleration comes from the speeds
-        self.accel_hint: Optional[Callable[[float, float], Optional[float]]] = None
         # wheel spin against the accelerometer (calibrated steps only: loose steps absorb a spin anyway)
         self.spin = SpinDetector(cfg.speed_noise_sigma, cfg.spin_accel_sigma, cfg.spin_gate_sigmas,
                                  cfg.spin_max_spell_s) if cfg.calibration and cfg.spin_detection else None
@@ -162,6 +162,20 @@ class WheelOdometryFrontend(Frontend):
             out.append(None if a is None or b is None else a.between(b))
         return out
 
+    def offers(self) -> Hints:
+        return Hints(motion=self.predict, motion_many=self.predict_many)
+
+    def forget_before(self, t: float, i_keep: int) -> int:
+        n = max(0, bisect.bisect_left(self.times, t) - 1)  # the sample before t still holds at t
+        del self.times[:n]
+        if self.twists:
+            del self.twists[:n]
+        if self.poses:
+            del self.poses[:n]
+        if self.spin is not None:
+            self.spin.samples_dropped(n)
+        return n
+
     def _noise(self, delta: gtsam.Pose3) -> gtsam.noiseModel.Base:
         c = self.cfg
         dist = float(np.linalg.norm(delta.translation()))
@@ -219,10 +233,10 @@ class WheelOdometryFrontend(Frontend):
 
         From the accelerometer when there is one (it sees a change of traction at once); else
         d(v^2/2) from the end speeds, which a jump of slip inside the step corrupts."""
-        if self.accel_hint is not None:
+        if self.hints.forward_accel is not None:
             q = 0.0
             for k, a, b in self._held(t0, t1):
-                acc = self.accel_hint(a, b)
+                acc = self.hints.forward_accel(a, b)
                 if acc is None:
                     break
                 q += float(self.twists[k][0]) * acc * (b - a)
@@ -254,9 +268,9 @@ class WheelOdometryFrontend(Frontend):
     def _spin_distance(self, t0: float, t1: float) -> float:
         """Metres the wheels over- or under-read within [t0, t1] by the accelerometer (0: none flagged):
         the step's forward sigma, so that the other sensors place the keyframe."""
-        if self.spin is None or self.accel_hint is None:
+        if self.spin is None or self.hints.forward_accel is None:
             return 0.0
-        self.spin.feed(self.times, lambda k: self.twists[k][0], self.accel_hint, t1)
+        self.spin.feed(self.times, lambda k: self.twists[k][0], self.hints.forward_accel, t1)
         n, d = self.spin.excess_distance(t0, t1)
         self.spin.forget_before(t0)
         if n:

@@ -16,7 +16,7 @@ from typing import Iterable, Optional
 import gtsam
 import numpy as np
 
-from ..io.errors import Rejections
+from ..core.rejections import Rejections
 from .pose_graph import PoseGraph, X
 
 __all__ = ["IncrementalSmoother", "SyncResult"]

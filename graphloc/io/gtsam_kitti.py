@@ -13,8 +13,8 @@ from typing import Iterator
 
 import numpy as np
 
+from ..core.rejections import LogReadError
 from ..types import ImuSample, LocalPositionFix, Stamped
-from .errors import LogReadError
 from .source import LogSource, register_source
 
 __all__ = ["GtsamKittiSource", "read_imu_metadata"]

@@ -40,8 +40,9 @@ from typing import Iterator, Optional
 
 import numpy as np
 
+from ..core.ordering import StampOrder
+from ..core.rejections import LogReadError
 from ..types import GnssFix, GnssStatus, ImuSample, LidarScan, Stamped
-from .errors import LogReadError
 from .source import LogSource, register_source
 
 __all__ = ["KittiRawSource", "OXTS_FIELDS", "parse_kitti_timestamp", "read_kitti_calib", "sweep_fraction"]
@@ -208,7 +209,7 @@ class KittiRawSource(LogSource):
                 files[int(f.stem)] = f
         for i in sorted(k for k in files if k >= len(stamps)):
             self.rejections.add("no_timestamp", f"{self._rel(files[i])}:{i}")
-        last = None
+        order = StampOrder()
         for i, ns in enumerate(stamps):
             if ns is None:
                 continue
@@ -216,13 +217,10 @@ class KittiRawSource(LogSource):
                 self.rejections.add("missing_frame", f"{self._rel(stream_dir / 'data')}/{i:010d}{suffix}:{i}")
                 continue
             where = f"{self._rel(files[i])}:{i}"
-            if last is not None and ns < last:
-                self.rejections.add("time_backwards", where)
+            why = order.check(ns)
+            if why is not None:
+                self.rejections.add(why, where)
                 continue
-            if last is not None and ns == last:
-                self.rejections.add("duplicate_stamp", where)
-                continue
-            last = ns
             yield i, ns, files[i]
 
     # -- velodyne ------------------------------------------------------------------------------

@@ -11,7 +11,9 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-__all__ = ["world_points", "write_ply_map", "write_occupancy_grid"]
+from ..core.rejections import LogReadError
+
+__all__ = ["world_points", "write_ply_map", "write_occupancy_grid", "write_keyframe_maps", "read_point_map"]
 
 
 def world_points(keyframe_points: dict[int, np.ndarray], world_T_sensor: dict[int, np.ndarray],
@@ -91,3 +93,46 @@ def write_occupancy_grid(scans: Sequence[tuple[np.ndarray, np.ndarray]], path_pn
         meta["graphloc_datum"] = datum  # map_server ignores unknown keys
     path_png.with_suffix(".yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
     return path_png
+
+
+def read_point_map(path) -> np.ndarray:
+    """Points (N, 3) of a PLY/PCD map through open3d; a clear error for a missing or empty file."""
+    import open3d as o3d
+
+    p = Path(path)
+    if not p.is_file():
+        raise LogReadError(p, "no such point-cloud map")
+    pc = o3d.t.io.read_point_cloud(str(p))
+    if "positions" not in pc.point or len(pc.point.positions) == 0:
+        raise LogReadError(p, "point-cloud map has no points (not a PLY/PCD open3d can read?)")
+    pts = pc.point.positions.numpy().astype(np.float64)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) < 100:
+        raise LogReadError(p, f"point-cloud map has {len(pts)} finite points; need at least 100")
+    return pts
+
+
+def write_keyframe_maps(keyframe_points: dict[int, np.ndarray], world_T_sensor: dict[int, np.ndarray], out: Path,
+                        datum=None, planar: bool = False, voxel: float = 0.5) -> dict[str, str]:
+    """PLY point cloud (with its datum beside it) and occupancy grid from keyframe scans at their poses.
+
+    ``keyframe_points`` are sensor-frame clouds; a planar (2D laser) run gets a 5 cm grid of every
+    return, a 3D run a 20 cm grid of the returns within 1 m of the sensor's height.
+    """
+    import json
+
+    files = {"map_ply": str(write_ply_map(world_points(keyframe_points, world_T_sensor, voxel), out / "map.ply"))}
+    if datum is not None:  # local coordinates always travel with their datum
+        (out / "map.ply.datum.json").write_text(json.dumps(datum.to_dict(), indent=2) + "\n")
+    poses = world_T_sensor
+    scans = [(poses[k][:3, 3], p.astype(np.float64) @ poses[k][:3, :3].T + poses[k][:3, 3])
+             for k, p in keyframe_points.items()]
+    res = 0.05 if planar else 0.2
+    try:
+        files["occupancy_png"] = str(write_occupancy_grid(scans, out / "occupancy.png", resolution=res,
+                                                         band=None if planar else (-1.0, 1.0),
+                                                         datum=datum.to_dict() if datum is not None else None))
+        files["occupancy_yaml"] = str(out / "occupancy.yaml")
+    except ValueError as exc:  # an empty or huge grid is reported, not fatal
+        files["occupancy_error"] = str(exc)
+    return files

@@ -66,8 +66,9 @@ from typing import Iterator, Literal, Optional, Union
 
 import numpy as np
 
+from ..core.ordering import StampOrder
+from ..core.rejections import LogReadError, Rejections
 from ..types import GnssFix, GnssStatus, Stamped
-from .errors import LogReadError, Rejections
 from .source import LogSource, register_source
 
 __all__ = ["NmeaLog", "NmeaFix", "nmea_checksum", "GGA_QUALITY"]
@@ -446,23 +447,19 @@ class NmeaLog(LogSource):
         lines = self._lines()
         anchor = self._first_anchor(lines)
         self.date_known = anchor is not None
-        last_t: Optional[float] = None
+        order = StampOrder()
         ep = _Epoch()
 
         def flush(e: _Epoch) -> Iterator[NmeaFix]:
-            nonlocal last_t
             if e.gga is None:
                 if not e.gga_seen and e.tod is not None:
                     self.rejections.add("epoch_without_gga", e.first_origin)
                 return
             fix = self._fix(e, anchor)
-            if last_t is not None and fix.t < last_t:
-                self.rejections.add("time_backwards", fix.origin)
+            why = order.check(fix.t)
+            if why is not None:
+                self.rejections.add(why, fix.origin)
                 return
-            if last_t is not None and fix.t == last_t:
-                self.rejections.add("duplicate_stamp", fix.origin)
-                return
-            last_t = fix.t
             yield fix
 
         for lineno, stype, f, host_ms in self._sentences(lines):

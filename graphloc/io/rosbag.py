@@ -36,8 +36,9 @@ from typing import Any, Iterator, Optional
 
 import numpy as np
 
+from ..core.ordering import StampOrder
+from ..core.rejections import LogReadError
 from ..types import GnssFix, GnssStatus, ImuSample, LidarScan, Stamped, WheelOdometry
-from .errors import LogReadError
 from .pointcloud2 import PointCloud2Error, decode_pointcloud2_msg
 from .source import LogSource, register_source
 
@@ -234,7 +235,7 @@ class RosbagSource(LogSource):
     def _messages(self) -> Iterator[Stamped]:
         kind_of = {topic: kind for kind, topic in self.topics_used.items()}
         window_ns = int(round(self.reorder_window_s * 1e9))
-        last_ns: dict[str, int] = {}
+        order = StampOrder()  # per topic
         heap: list[tuple[int, int, Stamped]] = []
         newest = None
         last_emitted = None
@@ -257,14 +258,10 @@ class RosbagSource(LogSource):
                 if ns == 0:
                     ns = int(recv_ns)
                     self.stamp_fallbacks[topic] += 1
-                prev = last_ns.get(topic)
-                if prev is not None and ns < prev:
-                    self.rejections.add("time_backwards", origin)
+                why = order.check(ns, topic)
+                if why is not None:
+                    self.rejections.add(why, origin)
                     continue
-                if prev is not None and ns == prev:
-                    self.rejections.add("duplicate_stamp", origin)
-                    continue
-                last_ns[topic] = ns
                 try:
                     out = self._convert(kind_of[topic], msg, ns / 1_000_000_000, origin)
                 except _Reject as rej:

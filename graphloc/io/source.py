@@ -11,8 +11,9 @@ from collections import Counter
 from pathlib import Path
 from typing import Callable, Iterator, Optional, Type
 
+from ..core.ordering import StampOrder
+from ..core.rejections import LogReadError, Rejections
 from ..types import Stamped
-from .errors import LogReadError, Rejections
 
 __all__ = ["LogSource", "register_source", "open_source", "available_sources", "TimeOrderGuard"]
 
@@ -108,7 +109,7 @@ class TimeOrderGuard:
     def __init__(self, rejections: Rejections, window_s: float = 0.0) -> None:
         self.rejections = rejections
         self.window_s = float(window_s)
-        self._last_emitted: dict[str, float] = {}
+        self._order = StampOrder()  # per message kind
         self._buffer: list[Stamped] = []
 
     def _emit_ready(self, horizon: float) -> Iterator[Stamped]:
@@ -117,15 +118,10 @@ class TimeOrderGuard:
             yield from self._check(self._buffer.pop(0))
 
     def _check(self, msg: Stamped) -> Iterator[Stamped]:
-        last = self._last_emitted.get(msg.kind)
-        if last is not None:
-            if msg.t < last:
-                self.rejections.add("time_backwards", msg.origin)
-                return
-            if msg.t == last:
-                self.rejections.add("duplicate_stamp", msg.origin)
-                return
-        self._last_emitted[msg.kind] = msg.t
+        why = self._order.check(msg.t, msg.kind)
+        if why is not None:
+            self.rejections.add(why, msg.origin)
+            return
         yield msg
 
     def feed(self, msg: Stamped) -> Iterator[Stamped]:

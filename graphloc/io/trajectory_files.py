@@ -1,6 +1,6 @@
 """Trajectory files: TUM, KITTI, CSV and GeoJSON, read and written through one pair of calls.
 
-Formats (DESIGN.md): TUM is ``t x y z qx qy qz qw``; KITTI is 3x4 row-major world_T_body with
+Formats (docs/architecture.md): TUM is ``t x y z qx qy qz qw``; KITTI is 3x4 row-major world_T_body with
 no time (a ``<name>.times.txt`` sidecar carries it, as KITTI's own ``times.txt`` does); CSV has a
 header row and optional covariance columns; GeoJSON is always WGS84 lon/lat.
 
@@ -18,10 +18,10 @@ from typing import Optional
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..core.rejections import LogReadError
 from ..geo import Datum
 from ..types import Trajectory
 from .atomic import atomic_output
-from .errors import LogReadError
 
 __all__ = ["read_trajectory", "write_trajectory", "detect_format", "FORMATS"]
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..frontend.buildings_config import AssociationConfig
+from ..config.buildings import AssociationConfig
 
 __all__ = ["AssociationResult", "associate", "REASONS"]
 

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from ..frontend.buildings_config import BuildingLinesConfig
+from ..config.buildings import BuildingLinesConfig
 from .segments import Segments, extract_segments
 from .virtual_scan import virtual_scan
 

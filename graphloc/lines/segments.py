@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import shapely
 
-from ..frontend.buildings_config import SegmentConfig
+from ..config.buildings import SegmentConfig
 from .virtual_scan import VirtualScan
 
 __all__ = ["Segments", "extract_segments", "fit_lines"]

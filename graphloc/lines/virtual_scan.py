@@ -15,7 +15,7 @@ from typing import Optional
 
 import numpy as np
 
-from ..frontend.buildings_config import VirtualScanConfig
+from ..config.buildings import VirtualScanConfig
 
 __all__ = ["VirtualScan", "virtual_scan", "ground_plane", "is_planar", "deskew_points"]
 

@@ -1,4 +1,4 @@
-"""The online daemon (DESIGN.md ``online/``): incremental estimator, wire protocol, server, client, replay.
+"""The online daemon (docs/architecture.md ``online/``): incremental estimator, wire protocol, server, client, replay.
 
 Import-light: ``import graphloc.online`` loads nothing heavy; pick the module you need
 (estimator, protocol, server, client, replay, journal).

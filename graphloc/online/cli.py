@@ -26,15 +26,16 @@ def serve_cmd(
     prior: Optional[Path] = typer.Option(None, "--prior", help="building prior (graphloc-prior ingest): datum, page"),
     map_dir: Optional[Path] = typer.Option(None, "--map", help="saved map (graphloc optimise output): localization mode"),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="graphloc YAML, with an optional online: section"),
-    sensors: str = typer.Option("lidar,imu,gnss", help="comma list of sensors to fuse"),
+    sensors: Optional[str] = typer.Option(
+        None, help="comma list of sensors to fuse (default: the config's online.sensors, lidar,imu,gnss)"),
     state_dir: Path = typer.Option(Path("out/daemon"), "--state", help="journal folder (resume after a restart)"),
     token: Optional[str] = typer.Option(None, "--token", envvar="GRAPHLOC_TOKEN", help="shared secret (>= 16 chars)"),
     log_level: str = typer.Option("warning", help="uvicorn log level"),
 ) -> None:
     """Serve sensor fusion: WebSocket /ws for frames, /health /pose /metrics /map and the live page at /."""
     from ..config import ConfigError
-    from ..io.errors import LogReadError
-    from .config import load_daemon_config
+    from ..config.online import load_daemon_config
+    from ..core.rejections import LogReadError
     from .server import DaemonSettings, run_server
 
     for p, what in ((prior, "prior"), (map_dir, "map"), (config, "config")):
@@ -46,7 +47,7 @@ def serve_cmd(
         _fail(str(exc))
     s = DaemonSettings(host=host, port=port, token=token, config=str(config) if config else None,
                        prior=str(prior) if prior else None, map=str(map_dir) if map_dir else None,
-                       state_dir=str(state_dir), sensors=[x.strip() for x in sensors.split(",") if x.strip()])
+                       state_dir=str(state_dir), sensors=[x.strip() for x in sensors.split(",") if x.strip()] if sensors else None)
     try:
         s.check()
     except ValueError as exc:
@@ -72,7 +73,7 @@ def replay_cmd(
     token: Optional[str] = typer.Option(None, "--token", envvar="GRAPHLOC_TOKEN"),
 ) -> None:
     """Stream a log to a daemon in (scaled) real time and record the poses it answers with."""
-    from ..io.errors import LogReadError
+    from ..core.rejections import LogReadError
     from .replay import replay
 
     try:

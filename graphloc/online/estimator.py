@@ -17,92 +17,30 @@ its marginal covariance. What the batch pipeline does after the whole log, this 
 
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import dataclass
-from functools import lru_cache
 from typing import Callable, Optional, Sequence
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
 
+from ..anchoring import add_gauge_prior, apply_world_transform, gauge_prior_sigmas
 from ..config import GraphlocConfig
+from ..config.lidar_profiles import apply_lidar_profile
+from ..config.online import OnlineConfig
+from ..core.rejections import Rejections
 from ..estimator import GraphBuilder
-from ..frontend.registry import CORE_SENSORS
+from ..frontend.registry import with_map_matching
 from ..geo import Datum
 from ..graph import noise
 from ..graph.incremental import IncrementalSmoother
 from ..graph.pose_graph import B, V, X
-from ..io.errors import Rejections
+from ..io.saved_map import SavedMap
 from ..types import GnssFix, ImuSample, LocalPositionFix, Stamped, Trajectory
-from .config import OnlineConfig
 from .propagator import ImuPropagator
 from .retention import prune_history
 from .state import PoseOut, TrajectoryLog
 
-__all__ = ["OnlineEstimator", "SavedMap", "load_saved_map"]
-
-
-@lru_cache(maxsize=16)
-def _chi2_gate(probability: float, dof: int) -> float:
-    """The gate's threshold, computed once: scipy's ppf costs 80-500 us, and the gate runs every keyframe."""
-    return float(chi2.ppf(probability, dof))
-
-
-@dataclass
-class SavedMap:
-    """A map for localization mode: the trajectory and datum ``graphloc optimise`` wrote."""
-
-    trajectory: Trajectory
-    datum: Optional[Datum]
-    source: str = ""
-    points: Optional[np.ndarray] = None  # map.ply in the map's world frame: scan-to-map matching
-
-    def heading_near(self, xy: np.ndarray) -> tuple[float, float]:
-        """Yaw of the map trajectory's nearest pose to ``xy`` and the distance to it."""
-        p = self.trajectory.positions[:, :2]
-        k = int(np.argmin(np.linalg.norm(p - xy[None, :2], axis=1)))
-        R = self.trajectory.rotations[k]
-        return float(math.atan2(R[1, 0], R[0, 0])), float(np.linalg.norm(p[k] - xy[:2]))
-
-
-def load_saved_map(folder, points: bool = True) -> SavedMap:
-    """Read an optimise output folder (trajectory.tum + summary.json's datum) or a daemon /map export.
-
-    ``points``: also read map.ply (tens of MB through open3d): the estimator's matcher needs it, the
-    server, which only wants the datum, does not."""
-    import json
-    from pathlib import Path
-
-    from ..io.errors import LogReadError
-    from ..io.trajectory_files import read_trajectory
-
-    d = Path(folder)
-    tum = d / "trajectory.tum"
-    if not tum.is_file():
-        raise LogReadError(d, "no trajectory.tum: not a graphloc optimise output folder", field="trajectory.tum")
-    traj = read_trajectory(tum)
-    if len(traj) < 2:
-        raise LogReadError(tum, f"map trajectory has {len(traj)} poses; need at least 2")
-    datum = None
-    s = d / "summary.json"
-    if s.is_file():
-        try:
-            dd = json.loads(s.read_text()).get("datum")
-        except json.JSONDecodeError as exc:
-            raise LogReadError(s, f"not valid JSON ({exc})") from None
-        if dd:
-            try:  # optimise's summary.json and the daemon's /map/export both write Datum.to_dict
-                datum = Datum.from_dict(dd)
-            except (KeyError, TypeError, ValueError) as exc:
-                raise LogReadError(s, f"datum {dd!r} unreadable ({exc})") from None
-    cloud = None
-    if points and (d / "map.ply").is_file():
-        from ..frontend.map_matching import read_point_map
-
-        cloud = read_point_map(d / "map.ply")
-    return SavedMap(traj, datum, str(d), cloud)
+__all__ = ["OnlineEstimator"]
 
 
 class OnlineEstimator:
@@ -121,21 +59,15 @@ class OnlineEstimator:
         self.saved_map = saved_map
         if datum is None and saved_map is not None:
             datum = saved_map.datum
-        sensors = list(sensors) if sensors is not None else list(CORE_SENSORS)  # GraphBuilder's default
-        if mode == "localization" and saved_map.points is not None and "lidar" in sensors and "map" not in sensors:
-            sensors.append("map")  # localizing in a saved map means registering each sweep against it
-        # the daemon's KISS-ICP settings (None: the sensors section's own)
-        lidar = {k: v for k, v in (("max_points_per_voxel", self.online.lidar_max_points_per_voxel),
-                                   ("max_iterations", self.online.lidar_max_iterations)) if v is not None}
-        if lidar:
-            cfg = (cfg or GraphlocConfig()).model_copy(deep=True)
-            for k, v in lidar.items():
-                setattr(cfg.sensors.lidar, k, v)
+        cfg = cfg or GraphlocConfig()
+        sensors = list(sensors) if sensors is not None else list(cfg.sensors.default)
+        if mode == "localization" and saved_map.points is not None:
+            sensors = with_map_matching(sensors)
+        cfg = apply_lidar_profile(cfg, self.online.lidar_profile)
         self.builder = GraphBuilder(cfg, sensors, datum)
-        if prior is not None:
-            self.builder.ctx.extras["prior"] = prior
-        if saved_map is not None and saved_map.points is not None:
-            self.builder.ctx.extras["point_map"] = saved_map.points
+        self.builder.ctx.prior = prior
+        if saved_map is not None:
+            self.builder.ctx.point_map = saved_map.points
         self.cfg = self.builder.cfg
         self.pg = self.builder.pg
         self.frontends = self.builder.frontends
@@ -152,8 +84,8 @@ class OnlineEstimator:
         self._prune_f = 0
         self._kf_since_prune = 0
         self.keyframe_s: list[float] = []
-        imu = self.frontends.get("imu")
-        self.propagator = ImuPropagator(self.cfg.sensors.imu) if (predict and imu is not None) else None
+        fuses_imu = any("imu" in fe.consumed_kinds() for fe in self.frontends.values())
+        self.propagator = ImuPropagator(self.cfg.sensors.imu) if (predict and fuses_imu) else None
         self.messages = 0
 
     def _new_smoother(self) -> IncrementalSmoother:
@@ -203,22 +135,16 @@ class OnlineEstimator:
         self._reloc = (gtsam.Pose3(P), np.asarray(sigmas, float))
 
     def _relocalize_from_fix(self, msg: Stamped) -> None:
-        gnss = self.frontends.get("gnss")
-        datum = self.builder.ctx.datum
-        if isinstance(msg, GnssFix):
-            if datum is None or not (math.isfinite(msg.lat) and math.isfinite(msg.lon)):
-                return
-            enu = datum.to_enu(msg.lat, msg.lon, msg.alt if math.isfinite(msg.alt) else 0.0)
-        else:
-            enu = np.asarray(msg.position, float)
-        if gnss is None or not np.all(np.isfinite(enu)):
+        anchor = self.builder.world_anchor()
+        got = anchor.position_of(msg, self.builder.ctx.datum) if anchor is not None else None
+        if got is None:
             return
+        enu, sig = got
         yaw, dist = self.saved_map.heading_near(enu)
         if dist > 30.0:
             self.rejections.add("relocalization_fix_off_map", f"{msg.origin} {dist:.1f} m from the map trajectory")
             return
         P = gtsam.Pose3(gtsam.Rot3.Yaw(yaw), gtsam.Point3(*enu)).matrix()
-        sig = float(np.sqrt(gnss._covariance(msg.covariance_enu if isinstance(msg, GnssFix) else msg.covariance)[0, 0]))
         self.relocalize(P, (0.05, 0.05, 0.3, sig, sig, 3 * sig))
 
     # -- keyframes ---------------------------------------------------------------------------
@@ -286,12 +212,11 @@ class OnlineEstimator:
 
     # -- alignment ---------------------------------------------------------------------------
 
-    def _absolute_yaw(self) -> bool:
-        return any(fe.absolute_yaw() for fe in self.frontends.values())
-
     def _try_align(self, i: int) -> bool:
-        pg, sc = self.pg, self.cfg.smoother
-        gnss = self.frontends.get("gnss")
+        """Tie the graph to the world once the anchor can give a heading (anchoring.py, shared with batch)."""
+        pg = self.pg
+        anchor = self.builder.world_anchor()
+        absolute_yaw = self.builder.absolute_yaw()
         T: Optional[gtsam.Pose3] = None
         anchored = False
         if self.mode == "localization":
@@ -300,53 +225,37 @@ class OnlineEstimator:
             P, sig = self._reloc
             self._reloc = None
             T = P.compose(pg.pose(i).inverse())
-            prior_key, prior_pose, prior_sig = X(i), P, list(sig)
+            prior_i, prior_pose, prior_sig = i, P, list(sig)
             anchored = True
         else:
-            has_relative = any(k in self.frontends for k in ("lidar", "odom"))
-            if gnss is not None:
-                fx = gnss.attached()
+            if anchor is not None:
+                fx = anchor.attached()
                 ready = False
                 if len(fx) >= 2:
                     f0 = fx[0]
-                    ready = any(np.linalg.norm(f.enu[:2] - f0.enu[:2]) >= gnss.cfg.course_min_distance_m for f in fx[1:])
+                    ready = any(np.linalg.norm(f.enu[:2] - f0.enu[:2]) >= anchor.course_min_distance_m for f in fx[1:])
                 timed_out = pg.times[i] - pg.times[0] >= self.online.align_timeout_s
                 if not (ready or timed_out):
                     return False
-                if len(fx) >= 1 and has_relative:
+                if len(fx) >= 1 and self.builder.hints.motion is not None:
                     if len(fx) < 2:
                         T = gtsam.Pose3(gtsam.Rot3(), gtsam.Point3(*(fx[0].enu - pg.pose(fx[0].key_index).translation())))
                     else:
-                        T = gnss.initial_alignment(pg, rotate=ready and not self._absolute_yaw())
+                        T = anchor.initial_alignment(pg, rotate=ready and not absolute_yaw)
                     anchored = T is not None
                 if timed_out and not ready:
                     self.rejections.add("aligned_without_gnss_course", f"keyframe {i} after {self.online.align_timeout_s:g} s")
-            absolute_yaw = self._absolute_yaw()
-            prior_key = X(0)
-            if anchored:
-                prior_sig = [0.5, 0.5, np.pi if not absolute_yaw else 0.5, 100.0, 100.0, 100.0]
-            else:
-                prior_sig = [sc.prior_sigma_rot] * 3 + [sc.prior_sigma_trans] * 3
-                if "imu" in self.frontends and self.builder._orientation(pg.times[0]) is not None:
-                    prior_sig[:3] = [0.5, 0.5, 0.5 if absolute_yaw else sc.prior_sigma_rot]
-            prior_pose = None
+            ahrs = self.builder._orientation(pg.times[0]) is not None
+            prior_i, prior_pose = 0, None
+            prior_sig = gauge_prior_sigmas(self.cfg, anchored, absolute_yaw, ahrs,
+                                           anchor.vertical if anchor is not None else "full")
         if T is not None:
-            for k in range(len(pg)):
-                if pg.values.exists(X(k)):
-                    pg.values.update(X(k), T.compose(pg.pose(k)))
-                if pg.has_nav_states and pg.values.exists(V(k)):
-                    pg.values.update(V(k), T.rotation().rotate(pg.values.atVector(V(k))))
-        if prior_pose is None:
-            prior_pose = pg.values.atPose3(prior_key)
-        pg.add(gtsam.PriorFactorPose3(prior_key, prior_pose, noise.from_sigmas(prior_sig)), "prior")
-        if pg.has_nav_states:
-            k = 0 if prior_key == X(0) else i
-            pg.add(gtsam.PriorFactorVector(V(k), pg.values.atVector(V(k)),
-                                           noise.from_sigmas([self.cfg.sensors.imu.velocity_prior_sigma] * 3)), "prior")
+            apply_world_transform(pg, T)
+        add_gauge_prior(pg, self.cfg, prior_i, prior_pose if prior_pose is not None else pg.pose(prior_i), prior_sig)
         self.aligned = True
-        self.frame = "world" if (anchored or gnss is None) else "odom"
+        self.frame = "world" if (anchored or anchor is None) else "odom"
         # frontends that match against world-frame maps (building lines) start once the graph is tied to the world
-        self.builder.ctx.extras["world_anchored"] = bool(anchored)
+        self.builder.ctx.world_anchored = bool(anchored)
         self._batch_initialise()
         return True
 
@@ -366,27 +275,13 @@ class OnlineEstimator:
     # -- gating, restart, pruning ------------------------------------------------------------
 
     def _gate_new_fixes(self) -> None:
-        gnss = self.frontends.get("gnss")
-        if gnss is None or self.online.gate_probability is None or self._cov is None:
+        """The new fixes against the predicted pose and the newest marginal: the batch gate's rule, causally."""
+        anchor = self.builder.world_anchor()
+        if anchor is None or self.online.gate_probability is None or self._cov is None:
             return
-        start = self.smoother.next_factor
-        dof = 3 if gnss.cfg.vertical == "full" else 2
-        thr = _chi2_gate(self.online.gate_probability, dof)
-        for fx in reversed(gnss.fixes):
-            if fx.factor is None:
-                continue  # not attached (pending, too far from a keyframe) or already gated
-            if fx.factor < start:
-                break
-            pose = self.pg.pose(fx.key_index)
-            r = pose.transformFrom(gnss.lever) - fx.enu
-            Rm = pose.rotation().matrix()
-            S = fx.cov + Rm @ self._cov[3:, 3:] @ Rm.T
-            d2 = float(r[:dof] @ np.linalg.solve(S[:dof, :dof], r[:dof]))
-            if d2 > thr:
-                self.pg.remove(fx.factor)
-                fx.factor = None
-                gnss.rejections.add("gated_chi2_online", fx.origin)
-                gnss.accepted -= 1
+        cov = self._cov
+        anchor.gate(self.pg, None, lambda k: cov, self.online.gate_probability, since_factor=self.smoother.next_factor,
+                    reason="gated_chi2_online")
 
     def _restart_smoother(self, i: int) -> None:
         """A fresh smoother anchored at the newest estimate; older factors are not re-sent."""

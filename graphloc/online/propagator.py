@@ -16,7 +16,6 @@ import gtsam
 import numpy as np
 
 from ..config import ImuConfig
-from ..frontend.imu import extrinsic_pose
 from ..types import ImuSample
 from .state import PoseOut
 
@@ -29,7 +28,7 @@ def imu_params(cfg: ImuConfig) -> gtsam.PreintegrationParams:
     p.setAccelerometerCovariance(np.eye(3) * cfg.accel_noise_density**2)
     p.setGyroscopeCovariance(np.eye(3) * cfg.gyro_noise_density**2)
     p.setIntegrationCovariance(np.eye(3) * max(cfg.integration_sigma, 1e-9) ** 2)
-    bTi = extrinsic_pose(cfg.extrinsic.xyz, cfg.extrinsic.rpy)
+    bTi = cfg.extrinsic.pose3()
     if not bTi.equals(gtsam.Pose3(), 1e-12):
         p.setBodyPSensor(bTi)
     return p

@@ -30,8 +30,16 @@ from typing import Any, Optional, Type
 
 import numpy as np
 
-from ..types import (GnssFix, GnssStatus, ImuSample, LandmarkObservation, LidarScan, LocalPositionFix, Stamped,
-                     WheelOdometry)
+from ..types import (
+    GnssFix,
+    GnssStatus,
+    ImuSample,
+    LandmarkObservation,
+    LidarScan,
+    LocalPositionFix,
+    Stamped,
+    WheelOdometry,
+)
 
 __all__ = ["encode", "decode", "peek", "FrameError", "Frame", "MAGIC", "TYPES", "PREFIX"]
 

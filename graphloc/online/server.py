@@ -24,7 +24,7 @@ import multiprocessing as mp
 import os
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
@@ -32,9 +32,9 @@ import numpy as np
 from fastapi import FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
 
-from ..io.errors import Rejections
+from ..config.online import load_daemon_config
+from ..core.rejections import Rejections
 from ..io.source import TimeOrderGuard
-from .config import load_daemon_config
 from .gcstats import GcPauses
 from .journal import ACCEPTED, REJECTED, Journal
 from .metrics import LatencyStats, render_prometheus
@@ -63,7 +63,7 @@ class DaemonSettings:
     prior: Optional[str] = None
     map: Optional[str] = None
     state_dir: str = "out/daemon"
-    sensors: list[str] = field(default_factory=lambda: ["lidar", "imu", "gnss"])
+    sensors: Optional[list[str]] = None  # None: the config's online.sensors
 
     def check(self) -> None:
         if not is_loopback(self.host) and not self.token:
@@ -72,7 +72,7 @@ class DaemonSettings:
             raise ValueError("token must be at least 16 characters")
 
     def spec(self) -> dict[str, Any]:
-        return {"config": self.config, "prior": self.prior, "map": self.map, "sensors": list(self.sensors)}
+        return {"config": self.config, "prior": self.prior, "map": self.map, "sensors": list(self.sensors) if self.sensors else None}
 
 
 class _Client:
@@ -97,7 +97,9 @@ class Daemon:
         self.rejections = Rejections()  # server-side: frame errors, ordering, shedding
         self.guard_rej = Rejections()
         self.guard = TimeOrderGuard(self.guard_rej, 0.0)
-        self.propagator = ImuPropagator(self.cfg.sensors.imu) if "imu" in settings.sensors else None
+        self.sensors = list(settings.sensors or self.online.sensors)
+        # the IMU-rate answer: whoever fuses IMU messages gets poses between keyframes
+        self.propagator = ImuPropagator(self.cfg.sensors.imu) if "imu" in self.sensors else None
         self.latency = LatencyStats(self.online.latency_window)
         # where a message's latency goes: waiting for the estimator, in it, and its result's way back
         self.stages = LatencyStats(self.online.latency_window, histogram=False)
@@ -139,7 +141,7 @@ class Daemon:
             self.datum = pr.datum.to_dict()
             self.prior_rings = [np.round(r, 2).tolist() for r in pr.outline_rings()]
         elif self.settings.map:
-            from .estimator import load_saved_map
+            from ..io.saved_map import load_saved_map
 
             sm = load_saved_map(self.settings.map, points=False)  # the datum only
             self.datum = sm.datum.to_dict() if sm.datum is not None else None

@@ -24,8 +24,9 @@ __all__ = ["worker_main", "build_estimator"]
 
 def build_estimator(spec: dict[str, Any], predict: bool = False, record_trajectory: bool = True):
     """The estimator a daemon spec describes (config file, sensors, mode, saved map, prior)."""
-    from .config import load_daemon_config
-    from .estimator import OnlineEstimator, load_saved_map
+    from ..config.online import load_daemon_config
+    from ..io.saved_map import load_saved_map
+    from .estimator import OnlineEstimator
 
     cfg, online = load_daemon_config(spec.get("config"))
     prior = None
@@ -36,9 +37,7 @@ def build_estimator(spec: dict[str, Any], predict: bool = False, record_trajecto
         prior = load_prior(spec["prior"])
         datum = prior.datum
     saved = load_saved_map(spec["map"]) if spec.get("map") else None
-    sensors = list(spec.get("sensors") or ["lidar", "imu", "gnss"])
-    # building lines online are opt-in (``--sensors lidar,imu,gnss,buildings``): their Python factors cost
-    # ~20 ms a scan in iSAM2 relinearisation on 2 cores (bench/bench_online_latency.py)
+    sensors = list(spec.get("sensors") or online.sensors)
     mode = "localization" if saved is not None else "mapping"
     return OnlineEstimator(cfg, sensors, datum=datum, online=online, mode=mode, saved_map=saved, predict=predict,
                            prior=prior, record_trajectory=record_trajectory)

@@ -1,4 +1,4 @@
-"""Simulated drives and cone tracks with ground truth (DESIGN.md: ``sim/``).
+"""Simulated drives and cone tracks with ground truth (docs/architecture.md: ``sim/``).
 
 Import-light on purpose: nothing heavy (open3d, osmnx, rosbags) loads until a simulation runs.
 
@@ -21,7 +21,7 @@ def __getattr__(name: str):
 
         return simulate_track
     if name in ("UrbanSimConfig", "TrackSimConfig"):
-        from . import config
+        from ..config import sim as config
 
         return getattr(config, name)
     raise AttributeError(f"module 'graphloc.sim' has no attribute {name!r}")

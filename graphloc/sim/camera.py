@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import CameraConfig
+from ..config.sim import CameraConfig
 
 __all__ = ["ConeCamera"]
 

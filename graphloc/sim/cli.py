@@ -13,7 +13,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from .config import LIDAR_PRESETS, TrackSimConfig, UrbanSimConfig, lidar_preset, parse_length
+from ..config.sim import LIDAR_PRESETS, TrackSimConfig, UrbanSimConfig, lidar_preset, parse_length
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Simulated drives with ground truth: an urban drive through real OSM data, or laps of a cone track.")

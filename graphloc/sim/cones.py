@@ -24,7 +24,7 @@ import shapely
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
-from ..io.errors import LogReadError, Rejections
+from ..core.rejections import LogReadError, Rejections
 from .meshes import Mesh, banded_frustum, box, material
 
 __all__ = ["ConeLayout", "CONE_MODELS", "read_layout", "cone_meshes", "centre_line"]

@@ -14,7 +14,7 @@ import numpy as np
 import shapely
 from shapely import affinity
 
-from .config import DiscrepancyConfig
+from ..config.sim import DiscrepancyConfig
 
 __all__ = ["Building", "MapPair", "make_map_pair"]
 

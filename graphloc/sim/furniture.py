@@ -16,7 +16,7 @@ import shapely
 import shapely.prepared
 from scipy.spatial import cKDTree
 
-from .config import FurnitureConfig
+from ..config.sim import FurnitureConfig
 
 __all__ = ["Furniture", "place_furniture"]
 

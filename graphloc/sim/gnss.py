@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import GnssConfig
+from ..config.sim import GnssConfig
 
 __all__ = ["GnssData", "Sky", "simulate_gnss", "sky_view_factor"]
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .config import ImuConfig
+from ..config.sim import ImuConfig
 
 __all__ = ["ImuData", "simulate_imu"]
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import LidarConfig
+from ..config.sim import LidarConfig
 
 __all__ = ["LidarSweep", "LidarModel"]
 

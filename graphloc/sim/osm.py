@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 from typing import Optional
 
-from ..io.errors import LogReadError, Rejections
+from ..core.rejections import LogReadError, Rejections
 
 __all__ = ["DRIVABLE", "clean_osm_xml", "load_drive_graph"]
 

@@ -39,7 +39,7 @@ def _polygon_lonlat(poly, datum: Datum) -> dict:
 
 
 def buildings_geojson(buildings: Iterable, datum: Datum, role: str, extra: dict[str, str] | None = None) -> dict:
-    """A FeatureCollection in WGS84 lon/lat (DESIGN.md: GeoJSON is always WGS84) with the datum."""
+    """A FeatureCollection in WGS84 lon/lat (docs/architecture.md: GeoJSON is always WGS84) with the datum."""
     feats = []
     for b in buildings:
         props = {"osm_id": b.osm_id, "height": round(float(b.height), 3), "height_source": b.height_source,

@@ -23,7 +23,7 @@ from scipy.interpolate import CubicSpline
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation
 
-from .config import RouteConfig
+from ..config.sim import RouteConfig
 
 __all__ = ["PlannedPath", "plan_street_route", "Drive"]
 

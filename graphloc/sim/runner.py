@@ -18,6 +18,7 @@ import numpy as np
 from .bagwriter import SimBagWriter, to_ns
 from .lidar import LidarModel
 from .outputs import bag_sha256, write_ground_truth
+from .streams import rng_for
 
 __all__ = ["run_sensors"]
 
@@ -30,7 +31,6 @@ def run_sensors(cfg, sc, out: Path, outage: Optional[tuple[float, float, float]]
     ``camera(t, world_T_camera) -> (rgb, labels)`` renders a frame (the cone track's patches)."""
     from .gnss import simulate_gnss
     from .imu import simulate_imu
-    from .urban import rng_for
     from .wheel import simulate_wheel
 
     drive, world, datum = sc.drive, sc.world, sc.datum

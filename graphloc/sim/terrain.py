@@ -15,7 +15,7 @@ from typing import Optional
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .config import TerrainConfig
+from ..config.sim import TerrainConfig
 from .meshes import Mesh, material
 
 __all__ = ["Terrain"]

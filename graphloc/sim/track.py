@@ -15,15 +15,16 @@ from typing import Optional
 
 import numpy as np
 
+from ..config.sim import TrackSimConfig
 from ..geo import Datum
-from .config import TrackSimConfig
-from .urban import SimResult, UrbanScene, _noop, rng_for
+from .streams import rng_for
+from .urban import SimResult, UrbanScene, _noop
 
 __all__ = ["simulate_track", "build_track_scene"]
 
 
 def build_track_scene(layout_path: Path, cfg: TrackSimConfig):
-    from ..io.errors import Rejections
+    from ..core.rejections import Rejections
     from .cones import CONE_MODELS, centre_line, cone_meshes, read_layout
     from .meshes import Mesh, material
     from .route import Drive, PlannedPath

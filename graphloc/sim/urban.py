@@ -18,23 +18,15 @@ from typing import Callable, Optional
 import numpy as np
 import shapely
 
+from ..config.sim import UrbanSimConfig
+from ..core.rejections import LogReadError, Rejections
 from ..geo import Datum
-from ..io.errors import LogReadError, Rejections
-from .config import UrbanSimConfig
 from .discrepancy import Building, MapPair, make_map_pair
+from .streams import rng_for
 
-__all__ = ["simulate_urban", "SimResult", "UrbanScene", "build_urban_scene", "rng_for"]
+__all__ = ["simulate_urban", "SimResult", "UrbanScene", "build_urban_scene"]
 
 Progress = Callable[[str, float, float], None]  # (task, done, total)
-
-_STREAMS = {"discrepancy": 1, "route": 2, "furniture": 3, "imu": 4, "wheel": 5, "gnss": 6, "lidar": 7,
-            "lidar2d": 8, "camera": 9, "terrain": 10}
-
-
-def rng_for(seed: int, stream: str) -> np.random.Generator:
-    """An independent generator per component (numpy SeedSequence with a fixed stream key)."""
-    return np.random.default_rng([int(seed), _STREAMS[stream]])
-
 
 def _noop(task: str, done: float, total: float) -> None:
     pass
@@ -92,12 +84,12 @@ def build_urban_scene(cfg: UrbanSimConfig, osm: Optional[Path] = None, prior: Op
                       streets_osm: Optional[Path] = None, progress: Progress = _noop) -> UrbanScene:
     """Maps, streets, terrain, route and the world mesh (no sensors yet)."""
     from .furniture import place_furniture
+    from .meshes import Mesh
     from .osm import load_drive_graph
     from .route import Drive, plan_street_route
     from .streets import StreetNetwork
     from .terrain import Terrain
     from .world import World, building_meshes, furniture_meshes
-    from .meshes import Mesh
 
     if (osm is None) == (prior is None):
         raise ValueError("give exactly one of osm= or prior=")

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import WheelConfig
+from ..config.sim import WheelConfig
 
 __all__ = ["WheelData", "simulate_wheel"]
 
