@@ -1,9 +1,9 @@
 import json
 
 import numpy as np
+from conftest import make_drive
 from typer.testing import CliRunner
 
-from conftest import make_drive
 from graphloc.cli import app
 from graphloc.io.trajectory_files import write_trajectory
 
@@ -49,3 +49,47 @@ def test_info_counts_and_rejections(shared_data):
     r = runner.invoke(app, ["info", str(shared_data / "gnss_nmea_gpsd_testlogs" / "triton400.log")])
     assert r.exit_code == 0, r.output
     assert "bad_checksum" in r.output
+
+
+def test_eval_figures_are_evos_on_the_same_files(tmp_path):
+    """`graphloc eval` prints what evo_ape -as / evo_rpe --delta_unit m compute on the same two files."""
+    from evo.core import metrics as em
+    from evo.core import sync
+    from evo.tools import file_interface
+
+    gt, est = make_drive(1500, seed=8)
+    est = est.subset(np.arange(0, len(est), 2))
+    write_trajectory(gt, tmp_path / "gt.tum")
+    write_trajectory(est, tmp_path / "est.tum")
+    r = runner.invoke(app, ["eval", str(tmp_path / "est.tum"), str(tmp_path / "gt.tum"), "--align", "sim3",
+                            "--rpe-delta", "25", "--rpe-unit", "m", "--json", str(tmp_path / "r.json")])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "r.json").read_text())
+
+    def pair():
+        ref = file_interface.read_tum_trajectory_file(str(tmp_path / "gt.tum"))
+        e = file_interface.read_tum_trajectory_file(str(tmp_path / "est.tum"))
+        return sync.associate_trajectories(ref, e, max_diff=0.01)
+
+    ref, e = pair()
+    e.align(ref, correct_scale=True)
+    ape = em.APE(em.PoseRelation.translation_part)
+    ape.process_data((ref, e))
+    assert res["n_matched"] == len(ape.error) == 750
+    for stat in ("rmse", "mean", "median", "std", "min", "max"):
+        assert abs(res["ate_m"][stat] - ape.get_statistic(em.StatisticsType[stat])) < 1e-6
+    ref, e = pair()
+    for rel, key in ((em.PoseRelation.translation_part, "translation_m"), (em.PoseRelation.rotation_angle_deg, "rotation_deg")):
+        rpe = em.RPE(rel, delta=25.0, delta_unit=em.Unit.meters, pairs_from_reference=True)
+        rpe.process_data((ref, e))
+        assert res["rpe"][key]["n"] == len(rpe.error)
+        assert abs(res["rpe"][key]["rmse"] - rpe.get_statistic(em.StatisticsType.rmse)) < 1e-6
+    assert res["rpe"]["unit"] == "m" and res["rpe"]["delta"] == 25.0
+
+
+def test_eval_fractional_frame_delta_is_one_line(tmp_path):
+    gt, est = make_drive(100)
+    write_trajectory(gt, tmp_path / "gt.tum")
+    write_trajectory(est, tmp_path / "est.tum")
+    r = runner.invoke(app, ["eval", str(tmp_path / "est.tum"), str(tmp_path / "gt.tum"), "--rpe-delta", "2.5"])
+    assert r.exit_code == 2 and "whole number" in r.output

@@ -164,12 +164,12 @@ class LandmarkConfig(_M):
     isam_window_keyframes: int = Field(
         300, ge=0, description="every this many keyframes the frontend's own iSAM2 starts afresh from the newest pose, "
         "its calibration states and every landmark, held by priors at their estimates and marginals (iSAM2's update "
-        "has a part linear in the variables it holds: FSDS_Training 1.1 -> 10.8 ms p50 over ten laps without); 0: never")
+        "has a part linear in the variables it holds; figures in docs/config_notes.md); 0: never")
     isam_relinearize_threshold: float = Field(0.05, gt=0.0)
     isam_relinearize_skip: int = Field(10, ge=1, description="relinearize every this many updates: latency")
     isam_factorization: Literal["QR", "CHOLESKY"] = Field(
-        "CHOLESKY", description="iSAM2's factorization: Cholesky halves the update time (small_track p50 13 -> 6.7 ms, "
-        "Victoria Park 5.8 -> 4.0 ms, same associations); QR for graphs with near-degenerate steps")
+        "CHOLESKY", description="the frontend iSAM2's factorization: Cholesky, about twice as fast with the same "
+        "associations (docs/config_notes.md); QR for graphs with near-degenerate steps")
     datum: Optional[tuple[float, float, float]] = Field(
         None, description="lat, lon, h of the world origin for the GeoJSON map when the run has no datum")
 

@@ -53,14 +53,17 @@ def _aligned_all(est: Trajectory, res: M.AteResult) -> np.ndarray:
 
 
 def evaluate_relations(est: Trajectory, relations_path: str | Path, max_dt: float = 1e-3) -> dict[str, Any]:
-    rel = M.read_relations(relations_path)
+    """The Kuemmerle relation error against a ``.relations`` file: read by ``io``, scored by ``metrics``."""
+    from ..io.relations import read_relations
+
+    rel = read_relations(relations_path)
     res = M.relation_error(est, rel, max_dt=max_dt)
     return {"relations": str(relations_path), **res.to_dict()}
 
 
 def load_estimate(path: str | Path, fmt: Optional[str] = None) -> Trajectory:
     """A trajectory file, or a sensor log whose odometry track is taken as the estimate."""
-    from ..io.errors import LogReadError
+    from ..core.rejections import LogReadError
     from ..io.trajectory_files import read_trajectory
 
     p = Path(path)

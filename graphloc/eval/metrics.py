@@ -1,42 +1,66 @@
-"""Trajectory error metrics used in this field, each a plain function on ``Trajectory`` objects.
+"""Trajectory error metrics on ``Trajectory`` objects: evo's ATE and RPE, and what evo lacks.
 
-- ATE and RPE as evo computes them (a test checks agreement with evo to 1e-6);
-- the KITTI odometry devkit relative error (segments of 100..800 m, % and deg/m);
-- the same over the 100..3000 m segments of the RIT shuttle study;
-- the RIT one-to-one ordered nearest-neighbour distance, for estimates and references that do
-  not share timestamps (laser odometry against a GNSS track);
-- the Kuemmerle et al. (2009) relation error for logs with a ``.relations`` file.
+- ATE and RPE are evo's own (``evo.core.metrics.APE`` / ``RPE``, Umeyama alignment by
+  ``PoseTrajectory3D.align``, association by ``evo.core.sync.matching_time_indices``, RPE rotation
+  angles from evo's per-pair error poses by evo's SO(3) log, over the stack at once), wrapped so
+  that a caller gets a typed result (:class:`AteResult`, :class:`RpeResult`) with graphloc
+  trajectories in it; a figure here is the figure ``evo_ape`` / ``evo_rpe`` prints for the same
+  poses and options (tests check agreement with evo called directly to 1e-6).
+- graphloc's own, because evo has no counterpart: the KITTI odometry devkit relative error
+  (segments of 100..800 m, % and deg/m) and the same over the 100..3000 m segments of the RIT
+  shuttle study (``segment_relative_error``); the RIT one-to-one ordered nearest-neighbour distance,
+  for estimates and references that do not share timestamps (``ordered_nn_distance``); the
+  Kuemmerle et al. (2009) relation error against a ``.relations`` file's relations
+  (``relation_error``; the file is read by ``graphloc.io.relations.read_relations``: metrics
+  read no files).
+
+Where graphloc's conventions differ from evo's defaults, the wrapper passes evo the option that
+keeps graphloc's figures as they were (see ``associate`` and ``rpe``).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Optional, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..io.relations import Relations
 from ..types import Trajectory
+from .evo_bridge import from_evo, on_so3, to_evo
+
+if TYPE_CHECKING:  # evo is imported when a metric runs, not with every module that imports this one
+    from evo.core.metrics import PE, RPE, Unit
+    from evo.core.trajectory import PoseTrajectory3D
 
 __all__ = [
-    "ErrorStats",
-    "associate",
-    "ate",
-    "rpe",
-    "segment_relative_error",
+    "ALIGN_MODES",
     "KITTI_SEGMENTS_M",
     "RIT_SEGMENTS_M",
+    "RPE_UNITS",
+    "AteResult",
+    "ErrorStats",
+    "RelationErrorResult",
+    "RpeResult",
+    "SegmentErrorResult",
+    "associate",
+    "ate",
     "ordered_nn_distance",
     "relation_error",
-    "read_relations",
+    "rpe",
+    "segment_relative_error",
 ]
 
 KITTI_SEGMENTS_M: tuple[float, ...] = (100, 200, 300, 400, 500, 600, 700, 800)
 RIT_SEGMENTS_M: tuple[float, ...] = tuple(float(x) for x in range(100, 3001, 100))
+ALIGN_MODES: tuple[str, ...] = ("se3", "sim3", "none")
+RPE_UNITS: tuple[str, ...] = ("frames", "m")
 
 
 @dataclass
 class ErrorStats:
-    """The statistics evo reports for an error sequence, under the same names."""
+    """The statistics evo reports for an error sequence, under the same names (evo's ``sse`` aside)."""
 
     rmse: float
     mean: float
@@ -47,7 +71,8 @@ class ErrorStats:
     n: int
 
     @classmethod
-    def of(cls, errors: np.ndarray) -> "ErrorStats":
+    def of(cls, errors: np.ndarray) -> ErrorStats:
+        """Statistics of an error array (evo's formulas: RMSE, mean, median, population std, min, max)."""
         e = np.asarray(errors, dtype=np.float64).reshape(-1)
         if e.size == 0:
             nan = float("nan")
@@ -55,39 +80,220 @@ class ErrorStats:
         return cls(float(np.sqrt(np.mean(e**2))), float(np.mean(e)), float(np.median(e)), float(np.std(e)),
                    float(np.min(e)), float(np.max(e)), int(e.size))
 
+    @classmethod
+    def from_evo(cls, metric: PE) -> ErrorStats:
+        """The statistics of a processed evo metric, as evo computes them (``get_all_statistics``)."""
+        s = metric.get_all_statistics()
+        return cls(float(s["rmse"]), float(s["mean"]), float(s["median"]), float(s["std"]), float(s["min"]),
+                   float(s["max"]), len(metric.error))
+
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 def associate(est: Trajectory, ref: Trajectory, max_dt: float = 0.01) -> tuple[Trajectory, Trajectory]:
-    """Pair poses by nearest timestamp within ``max_dt`` (evo's matching, so figures agree with evo)."""
+    """Pair each estimate pose with the reference pose nearest in time, within ``max_dt``.
+
+    The pairing is evo's ``sync.matching_time_indices`` (nearest stamp by binary search, a tie
+    going to the earlier reference pose), called with the estimate's stamps first. Why not
+    ``sync.associate_trajectories``: that one starts from whichever trajectory has fewer poses.
+    For an estimate no denser than the reference (graphloc's keyframes against a ground truth,
+    the usual case) the two agree pose for pose; for an estimate denser than its reference,
+    evo's keeps each reference pose once and drops the other estimate poses, where graphloc's
+    rule (kept so that figures stay as they were) compares every estimate pose within ``max_dt``
+    of a reference pose, a reference pose possibly more than once.
+    """
     from evo.core.sync import matching_time_indices
 
     i_est, i_ref = matching_time_indices(est.timestamps, ref.timestamps, max_diff=max_dt)
     if len(i_est) < 2:
         raise ValueError(
             f"only {len(i_est)} poses match in time within {max_dt} s (estimate "
-            f"{est.timestamps[0]:.3f}..{est.timestamps[-1]:.3f}, reference {ref.timestamps[0]:.3f}..{ref.timestamps[-1]:.3f})"
+            f"{_span(est)}, reference {_span(ref)})"
         )
     return est.subset(np.asarray(i_est)), ref.subset(np.asarray(i_ref))
 
 
+def _span(traj: Trajectory) -> str:
+    """The time span for an error message (an empty trajectory has none)."""
+    if len(traj) == 0:
+        return "empty"
+    return f"{traj.timestamps[0]:.3f}..{traj.timestamps[-1]:.3f}"
+
+
+def _matched(est: Trajectory, ref: Trajectory, max_dt: float, matched: bool) -> tuple[Trajectory, Trajectory]:
+    """Associated pairs, or the pair as given when the caller has matched them already."""
+    if not matched:
+        return associate(est, ref, max_dt)
+    if len(est) != len(ref):
+        raise ValueError(f"matched trajectories must have equal length, got {len(est)} and {len(ref)}")
+    return est, ref
+
+
 @dataclass
 class AteResult:
+    """evo's APE of positions (``PoseRelation.translation_part``) after the chosen alignment.
+
+    ``aligned`` is the matched estimate under the alignment, ``reference`` the matched reference,
+    ``errors[k]`` the distance between their k-th positions; ``transform`` (4x4) and ``scale`` map
+    estimate positions p to ``scale * R p + t``, what evo applies (``Trajectory.transformed``
+    applies it to any other poses of the same estimate).
+    """
+
     stats: ErrorStats
     errors: np.ndarray = field(repr=False)
     aligned: Trajectory = field(repr=False)
     reference: Trajectory = field(repr=False)
     transform: np.ndarray = field(repr=False)
     scale: float = 1.0
+    align: str = "se3"
+
+
+def _check_align(align: str) -> None:
+    if align not in ALIGN_MODES:
+        raise ValueError(f"unknown alignment {align!r}: use {', '.join(ALIGN_MODES)}")
+
+
+def _align(est: PoseTrajectory3D, ref: PoseTrajectory3D, align: str) -> tuple[np.ndarray, float]:
+    """Align ``est`` onto ``ref`` in place with evo's Umeyama (``with_scale`` for sim3).
+
+    evo's ``align(correct_scale=True)`` scales the estimate's positions by s, then applies (R, t);
+    so the returned 4x4 transform and scale act as ``s * R p + t``. A degenerate geometry (all
+    positions on a line) is a ``ValueError``, so the CLI reports it as one line.
+    """
+    from evo.core.geometry import GeometryException
+
+    if align == "none":
+        return np.eye(4), 1.0
+    try:
+        r, t, s = est.align(ref, correct_scale=(align == "sim3"))
+    except GeometryException as exc:
+        raise ValueError(f"{align} alignment is not possible: {exc}") from exc
+    T = np.eye(4)
+    T[:3, :3] = r
+    T[:3, 3] = t
+    return T, float(s)
 
 
 def ate(est: Trajectory, ref: Trajectory, align: str = "se3", max_dt: float = 0.01, matched: bool = False) -> AteResult:
-    """Absolute trajectory error of positions after Umeyama alignment ('se3', 'sim3' or 'none')."""
-    e, r = (est, ref) if matched else associate(est, ref, max_dt)
-    aligned, T, s = e.align_to(r, align)
-    err = np.linalg.norm(aligned.positions - r.positions, axis=1)
-    return AteResult(ErrorStats.of(err), err, aligned, r, T, s)
+    """Absolute trajectory error of positions, evo's APE after Umeyama alignment ('se3', 'sim3' or 'none').
+
+    The same as ``evo_ape`` with ``--pose_relation trans_part`` and ``-a`` (se3) / ``-as`` (sim3)
+    or neither (none), on the poses ``associate`` pairs within ``max_dt`` (or on ``est``/``ref``
+    as given with ``matched=True``).
+    """
+    from evo.core.metrics import APE, PoseRelation
+
+    _check_align(align)
+    e, r = _matched(est, ref, max_dt, matched)
+    ref_evo, est_evo = to_evo(r, "reference"), to_evo(e, "estimate")
+    transform, scale = _align(est_evo, ref_evo, align)
+    ape = APE(PoseRelation.translation_part)
+    ape.process_data((ref_evo, est_evo))
+    aligned = e if align == "none" else from_evo(est_evo, like=e)
+    return AteResult(ErrorStats.from_evo(ape), np.asarray(ape.error, dtype=np.float64), aligned, r, transform, scale,
+                     align)
+
+
+@dataclass
+class RpeResult:
+    """evo's RPE over consecutive pose pairs ``delta`` frames (or metres of reference path) apart.
+
+    ``pairs`` (k x 2) are the matched-pose indices compared; ``translation_errors`` (m) and
+    ``rotation_errors_deg`` the per-pair errors, of which ``translation`` / ``rotation_deg`` are
+    the statistics.
+    """
+
+    translation: ErrorStats
+    rotation_deg: ErrorStats
+    delta: float
+    unit: str
+    pairs: np.ndarray = field(repr=False)
+    translation_errors: np.ndarray = field(repr=False)
+    rotation_errors_deg: np.ndarray = field(repr=False)
+
+
+def _rpe_delta(delta: float, unit: str) -> float:
+    """The delta evo is given: a whole number of frames >= 1, or a positive distance in metres.
+
+    evo refuses a fractional frame delta; a zero distance would pair every pose with the next.
+    """
+    if unit == "frames":
+        if float(delta) != int(delta) or int(delta) < 1:
+            raise ValueError(f"RPE delta in frames must be a whole number >= 1, not {delta}")
+        return int(delta)
+    if unit == "m":
+        if not float(delta) > 0:
+            raise ValueError(f"RPE delta in metres must be > 0, not {delta}")
+        return float(delta)
+    raise ValueError(f"unknown RPE unit {unit!r}: use {' or '.join(RPE_UNITS)}")
+
+
+def _evo_unit(unit: str) -> Unit:
+    """evo's name for a graphloc RPE unit ('frames' or 'm')."""
+    from evo.core.metrics import Unit
+
+    return Unit.frames if unit == "frames" else Unit.meters
+
+
+def _rpe_pairs(ref: PoseTrajectory3D, delta: float, unit: str) -> np.ndarray:
+    """The index pairs evo's RPE compares (its ``id_pairs_from_delta``, consecutive, along the reference)."""
+    from evo.core.filters import FilterException
+    from evo.core.metrics import id_pairs_from_delta
+
+    try:
+        pairs = id_pairs_from_delta(ref.poses_se3, delta, _evo_unit(unit), all_pairs=False)
+    except FilterException as exc:
+        raise ValueError(f"trajectory too short for one RPE pair ({exc})") from exc
+    return np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+
+
+def _rpe_translation(ref: PoseTrajectory3D, est: PoseTrajectory3D, delta: float, unit: str) -> RPE:
+    """evo's RPE of the translation part, processed: its ``E`` holds the per-pair error poses."""
+    from evo.core.metrics import RPE, PoseRelation
+
+    metric = RPE(PoseRelation.translation_part, delta=delta, delta_unit=_evo_unit(unit), all_pairs=False,
+                 pairs_from_reference=True)
+    metric.process_data((ref, est))
+    return metric
+
+
+def _rotation_angles_deg(E: list[np.ndarray]) -> np.ndarray:
+    """|log R| in degrees of each error pose, as evo's ``PoseRelation.rotation_angle_deg`` computes it.
+
+    evo's RPE for that relation recomputes every E and then calls ``lie.so3_log_angle`` one matrix
+    at a time (an ``is_so3`` check and a scipy ``Rotation`` each, ~0.2 ms a pair: seconds on a
+    dense log, where graphloc's RPE took milliseconds). This takes the E of the translation pass and the same scipy conversion evo's
+    ``lie.sst_rotation_from_matrix`` makes, over the whole stack at once; ``on_so3`` has already
+    put the rotations where evo's check would pass them. A test checks it against evo's own.
+    """
+    from evo.core.lie_algebra import sst_rotation_from_matrix
+
+    rot = np.stack(E)[:, :3, :3]
+    return np.degrees(np.linalg.norm(sst_rotation_from_matrix(rot).as_rotvec(), axis=1))
+
+
+def rpe(est: Trajectory, ref: Trajectory, delta: float = 1, unit: str = "frames", max_dt: float = 0.01,
+        matched: bool = False) -> RpeResult:
+    """Relative pose error, evo's RPE: per pair E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j), Q reference, P estimate.
+
+    Consecutive pairs (0, d), (d, 2d), ... for frames (``evo_rpe --delta d --delta_unit f``); for
+    metres, the next pair starts where the last ended, at the first pose whose path distance from
+    it reaches ``delta``. That distance is measured along the **reference** (evo's
+    ``pairs_from_reference=True``; evo's default measures along the estimate): graphloc has always
+    measured it on the reference, as the KITTI devkit does, so an estimate's scale error cannot
+    change which poses are compared. Rotations are put on SO(3) first (``evo_bridge.on_so3``:
+    evo's rotation angle refuses matrices more than 1e-6 off orthonormal). A fractional frame
+    delta is a ``ValueError``, as it is in evo.
+    """
+    d = _rpe_delta(delta, unit)
+    e, r = _matched(est, ref, max_dt, matched)
+    ref_evo, est_evo = to_evo(on_so3(r), "reference"), to_evo(on_so3(e), "estimate")
+    pairs = _rpe_pairs(ref_evo, d, unit)
+    trans = _rpe_translation(ref_evo, est_evo, d, unit)
+    rot_deg = _rotation_angles_deg(trans.E)
+    return RpeResult(ErrorStats.from_evo(trans), ErrorStats.of(rot_deg), float(delta), unit, pairs,
+                     np.asarray(trans.error, dtype=np.float64), rot_deg)
 
 
 def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -100,51 +306,9 @@ def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _rotation_angle(T: np.ndarray) -> np.ndarray:
+    """Rotation angle (rad) of stacks of 4x4 transforms, from the trace (the devkit's formula)."""
     tr = T[:, 0, 0] + T[:, 1, 1] + T[:, 2, 2]
     return np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))
-
-
-@dataclass
-class RpeResult:
-    translation: ErrorStats
-    rotation_deg: ErrorStats
-    delta: float
-    unit: str
-
-
-def rpe(est: Trajectory, ref: Trajectory, delta: float = 1, unit: str = "frames", max_dt: float = 0.01,
-        matched: bool = False) -> RpeResult:
-    """Relative pose error over pose pairs ``delta`` frames (or metres of reference path) apart.
-
-    Per pair: E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j), Q the reference, P the estimate, as evo does;
-    consecutive pairs (0, d), (d, 2d), ... for frames.
-    """
-    e, r = (est, ref) if matched else associate(est, ref, max_dt)
-    n = len(r)
-    if unit == "frames":
-        d = int(delta)
-        if d < 1:
-            raise ValueError("RPE delta in frames must be >= 1")
-        ids = np.arange(0, n, d)
-        i, j = ids[:-1], ids[1:]
-    elif unit == "m":
-        dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(r.positions, axis=0), axis=1))])
-        i_list, j_list, k = [], [], 0
-        while k < n:
-            j_k = int(np.searchsorted(dist, dist[k] + delta, side="left"))
-            if j_k >= n:
-                break
-            i_list.append(k)
-            j_list.append(j_k)
-            k = j_k
-        i, j = np.asarray(i_list, int), np.asarray(j_list, int)
-    else:
-        raise ValueError(f"unknown RPE unit {unit!r}: use frames or m")
-    if len(i) == 0:
-        raise ValueError("trajectory too short for one RPE pair")
-    E = _relative(_relative(r.poses[i], r.poses[j]), _relative(e.poses[i], e.poses[j]))
-    return RpeResult(ErrorStats.of(np.linalg.norm(E[:, :3, 3], axis=1)), ErrorStats.of(np.degrees(_rotation_angle(E))),
-                     float(delta), unit)
 
 
 @dataclass
@@ -176,7 +340,7 @@ def segment_relative_error(est: Trajectory, ref: Trajectory, lengths: Sequence[f
     (P_f^-1 P_l)^-1 (Q_f^-1 Q_l), its translation norm and rotation angle divided by L.
     Lengths longer than the route give no segments and are left out of the mean.
     """
-    e, r = (est, ref) if matched else associate(est, ref, max_dt)
+    e, r = _matched(est, ref, max_dt, matched)
     n = len(r)
     dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(r.positions, axis=0), axis=1))])
     firsts = np.arange(0, n, step)
@@ -240,28 +404,6 @@ def ordered_nn_distance(est_xyz: np.ndarray, ref_xyz: np.ndarray, planar: bool =
     return ErrorStats.of(d), match
 
 
-def read_relations(path) -> np.ndarray:
-    """Kuemmerle ``.relations`` file: rows ``t1 t2 dx dy dz droll dpitch dyaw``."""
-    from ..io.errors import LogReadError
-
-    rows = []
-    with open(path, "r") as fh:
-        for lineno, line in enumerate(fh, 1):
-            s = line.strip()
-            if not s or s.startswith("#"):
-                continue
-            parts = s.split()
-            if len(parts) != 8:
-                raise LogReadError(path, f"expected 8 columns, found {len(parts)}", record=f"line {lineno}")
-            try:
-                rows.append([float(x) for x in parts])
-            except ValueError as exc:
-                raise LogReadError(path, f"not a number ({exc})", record=f"line {lineno}") from exc
-    if not rows:
-        raise LogReadError(path, "no relations in file")
-    return np.asarray(rows)
-
-
 @dataclass
 class RelationErrorResult:
     """Kuemmerle et al. 2009: errors of relative motions against manually verified relations.
@@ -281,35 +423,47 @@ class RelationErrorResult:
         return {k: (v.to_dict() if isinstance(v, ErrorStats) else v) for k, v in self.__dict__.items()}
 
 
-def _se3_from_rel(row: np.ndarray) -> np.ndarray:
+def _se3_from_deltas(delta: np.ndarray) -> np.ndarray:
+    """4x4 transforms of relation rows ``dx dy dz droll dpitch dyaw`` (fixed-axis roll, pitch, yaw)."""
     from scipy.spatial.transform import Rotation
 
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("xyz", row[5:8]).as_matrix()  # droll dpitch dyaw
-    T[:3, 3] = row[2:5]
+    T = np.tile(np.eye(4), (len(delta), 1, 1))
+    T[:, :3, :3] = Rotation.from_euler("xyz", delta[:, 3:6]).as_matrix()
+    T[:, :3, 3] = delta[:, :3]
     return T
 
 
-def relation_error(est: Trajectory, relations: np.ndarray, max_dt: float = 1e-3) -> RelationErrorResult:
-    """Relation error of ``est`` at the relation stamps (matched within ``max_dt``; misses counted)."""
-    ts = est.timestamps
+def _nearest_within(ts: np.ndarray, t: np.ndarray, max_dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """For each of ``t``, the index of the nearest of ``ts`` (any order) and whether it is within ``max_dt``."""
     order = np.argsort(ts)
     ts_sorted = ts[order]
-
-    def lookup(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    if len(ts_sorted) == 1:
+        k = np.zeros(len(t), dtype=np.int64)
+    else:
         k = np.clip(np.searchsorted(ts_sorted, t), 1, len(ts_sorted) - 1)
         left, right = ts_sorted[k - 1], ts_sorted[k]
         k = np.where(np.abs(t - left) <= np.abs(right - t), k - 1, k)
-        return order[k], np.abs(ts_sorted[k] - t) <= max_dt
+    return order[k], np.abs(ts_sorted[k] - t) <= max_dt
 
-    i1, ok1 = lookup(relations[:, 0])
-    i2, ok2 = lookup(relations[:, 1])
+
+def relation_error(est: Trajectory, relations: Relations | np.ndarray, max_dt: float = 1e-3) -> RelationErrorResult:
+    """Relation error of ``est`` at the relation stamps (matched within ``max_dt``; misses counted).
+
+    ``relations`` is what ``graphloc.io.relations.read_relations`` returns (or its Nx8 rows).
+    Per relation, error = delta_gt^-1 (P_t1^-1 P_t2); a stamp with no estimate pose within
+    ``max_dt`` leaves its relation out and counts it in ``n_missing`` rather than comparing
+    against a pose from another time.
+    """
+    rel = relations if isinstance(relations, Relations) else Relations.from_rows(relations)
+    if len(rel) == 0 or len(est) == 0:
+        raise ValueError("no relations or no estimate poses to compare")
+    i1, ok1 = _nearest_within(est.timestamps, rel.t1, max_dt)
+    i2, ok2 = _nearest_within(est.timestamps, rel.t2, max_dt)
     ok = ok1 & ok2
     if not np.any(ok):
         raise ValueError("no relation timestamps match the estimate")
     rel_est = _relative(est.poses[i1[ok]], est.poses[i2[ok]])
-    rel_gt = np.stack([_se3_from_rel(r) for r in relations[ok]])
-    err = _relative(rel_gt, rel_est)
+    err = _relative(_se3_from_deltas(rel.delta[ok]), rel_est)
     t_err = np.linalg.norm(err[:, :3, 3], axis=1)
     r_err = np.degrees(_rotation_angle(err))
     return RelationErrorResult(ErrorStats.of(t_err), ErrorStats.of(r_err), ErrorStats.of(t_err**2), ErrorStats.of(r_err**2),

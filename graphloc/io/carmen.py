@@ -57,8 +57,9 @@ from typing import Iterator, Literal, Optional, Union
 
 import numpy as np
 
+from ..core.rejections import LogReadError, Rejections
 from ..types import LidarScan, Stamped, WheelOdometry
-from .errors import LogReadError, Rejections
+from .relations import Relations, read_relations  # re-exported: the one reader is in io.relations
 from .source import LogSource, TimeOrderGuard, register_source
 
 __all__ = ["CarmenLog", "CarmenScan", "Relations", "read_relations", "planar_pose", "carmen_angle_increment"]
@@ -77,54 +78,6 @@ class CarmenScan(LidarScan):
 
     odom_pose: Optional[np.ndarray] = None
     laser_pose: Optional[np.ndarray] = None
-
-
-@dataclass(frozen=True)
-class Relations:
-    """Kuemmerle et al. (2009) benchmark relations: ``delta[i]`` is the motion from ``t1[i]`` to ``t2[i]``.
-
-    ``delta`` columns are ``dx dy dz droll dpitch dyaw`` (metres, radians), in the frame of the pose
-    at ``t1``; ``t1``/``t2`` are scan ``ipc_timestamp`` values of the log they belong to.
-    """
-
-    t1: np.ndarray
-    t2: np.ndarray
-    delta: np.ndarray
-
-    def __len__(self) -> int:
-        return int(len(self.t1))
-
-
-def read_relations(path: Union[str, Path]) -> Relations:
-    """Read a ``.relations`` file (``t1 t2 dx dy dz droll dpitch dyaw`` per line).
-
-    A bad line is a ``LogReadError`` naming the line and field: a ground-truth file with a broken
-    row is not something to evaluate against with a row silently missing.
-    """
-    p = Path(path)
-    if not p.exists():
-        raise LogReadError(p, "no such file or directory")
-    names = ("t1", "t2", "dx", "dy", "dz", "droll", "dpitch", "dyaw")
-    rows: list[list[float]] = []
-    with open(p, "r", encoding="ascii", errors="replace") as fh:
-        for lineno, line in enumerate(fh, start=1):
-            tok = line.split()
-            if not tok or tok[0].startswith("#"):
-                continue
-            if len(tok) != len(names):
-                raise LogReadError(p, f"expected {len(names)} fields, got {len(tok)}", record=f"line {lineno}")
-            row = []
-            for name, v in zip(names, tok):
-                try:
-                    x = float(v)
-                except ValueError:
-                    raise LogReadError(p, f"not a number: {v!r}", record=f"line {lineno}", field=name) from None
-                if not math.isfinite(x):
-                    raise LogReadError(p, f"not finite: {v!r}", record=f"line {lineno}", field=name)
-                row.append(x)
-            rows.append(row)
-    arr = np.asarray(rows, dtype=np.float64).reshape(-1, len(names))
-    return Relations(t1=arr[:, 0].copy(), t2=arr[:, 1].copy(), delta=arr[:, 2:].copy())
 
 
 def planar_pose(x: float, y: float, theta: float) -> np.ndarray:
