@@ -153,6 +153,21 @@ class WheelOdometry(Stamped):
 
 
 @dataclass(frozen=True)
+class ScanOdometry(Stamped):
+    """The robot's odometry pose that a laser scan record carries, at the scan's own stamp.
+
+    CARMEN FLASER / ROBOTLASER1 lines log it with every scan; the LiDAR frontend takes the step
+    between two scans' poses as the registration's initial guess (on logs with irregular timing and
+    turns on the spot, KISS-ICP's constant velocity misses). A message of its own, so no frontend
+    asks a scan for a field only one format has. ``pose`` is 4x4 odom_T_body.
+    """
+
+    pose: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    kind: ClassVar[str] = "scan_odom"
+
+
+@dataclass(frozen=True)
 class LandmarkObservation(Stamped):
     """A landmark seen from the body: position in the sensor frame, class and its confidence.
 

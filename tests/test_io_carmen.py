@@ -121,8 +121,10 @@ def test_intel_reject_mode_counts_time_backwards():
     msgs = src.read_all()
     # a message older than the last kept one of its kind is dropped, and every drop is counted
     assert src.rejections["time_backwards"] >= 631
-    assert len(msgs) + src.rejections.total() == 13631 + 26915
-    for kind in ("lidar", "odom"):
+    # each scan's odometry pose is a message of its own (ScanOdometry), ordered and counted like its scan
+    assert len(msgs) + src.rejections.total() == 2 * 13631 + 26915
+    assert src.counts["scan_odom"] == src.counts["lidar"]
+    for kind in ("lidar", "odom", "scan_odom"):
         st = np.array([m.t for m in msgs if m.kind == kind])
         assert np.all(np.diff(st) > 0)
 
@@ -198,12 +200,13 @@ def test_malformed_lines_are_counted(tmp_path):
     src = open_source(p)
     msgs = src.read_all()
     assert isinstance(src, CarmenLog)
-    assert [m.kind for m in msgs] == ["odom", "lidar", "lidar"]
+    assert [m.kind for m in msgs] == ["odom", "scan_odom", "lidar", "scan_odom", "lidar"]
     assert src.rejections.counts == {
         "wrong_field_count": 2, "non_numeric": 1, "non_finite": 1, "unsupported_message": 1,
     }
     assert src.max_range == 30.0 and src.max_range_source == "param"
-    assert msgs[1].origin == "small.clf:4" and msgs[1].n_points == 180
+    assert msgs[2].origin == "small.clf:4" and msgs[2].n_points == 180
+    assert msgs[1].origin == "small.clf:4" and msgs[1].t == msgs[2].t  # the scan record's odometry pose
     np.testing.assert_array_equal(msgs[0].twist, [0.1, 0, 0, 0, 0, -0.2])
     np.testing.assert_allclose(msgs[0].pose, planar_pose(1.0, 2.0, 0.5))
 

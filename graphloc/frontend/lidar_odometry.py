@@ -22,7 +22,7 @@ from ..config import LidarConfig
 from ..geo import Datum
 from ..graph import noise
 from ..graph.pose_graph import PoseGraph, X
-from ..types import LidarScan, Stamped
+from ..types import LidarScan, ScanOdometry, Stamped
 from .base import Export, Frontend, FrontendContext, Hints
 from .registration_covariance import point_to_plane_information
 
@@ -69,6 +69,7 @@ def _kiss_keeping_frame():
 
 class LidarOdometryFrontend(Frontend):
     kind = "lidar"
+    kinds = ("lidar", "scan_odom")  # a scan record's own odometry pose (CARMEN) seeds its registration
     tag = "lidar"
     consumes = ("motion", "rotation")  # wheel motion and gyro rotation: KISS-ICP's deskew and initial guess
     hint_rank = 0  # scan registration is the best motion a run has
@@ -97,6 +98,8 @@ class LidarOdometryFrontend(Frontend):
         self.poses: list[np.ndarray] = []  # KISS-ICP world_T_lidar per registered scan
         self.keyframe_points: dict[int, np.ndarray] = {}  # keyframe index -> keypoints (sensor frame, float32)
         self._last_msg: Optional[LidarScan] = None
+        self._scan_odom: Optional[tuple[float, np.ndarray]] = None  # the newest ScanOdometry (t, pose)
+        self._last_odom: Optional[np.ndarray] = None  # the one of the last registered scan
         self._last_source: Optional[np.ndarray] = None
         self._planar: Optional[bool] = None
         self.register_s = 0.0
@@ -119,8 +122,7 @@ class LidarOdometryFrontend(Frontend):
             return None
         t0 = self.times[-1]
         d_body = None
-        prev_odom = getattr(self._last_msg, "odom_pose", None)
-        cur_odom = getattr(msg, "odom_pose", None)
+        prev_odom, cur_odom = self._last_odom, self._odom_of(msg)
         if prev_odom is not None and cur_odom is not None:
             d_body = np.linalg.inv(prev_odom) @ cur_odom
         elif self.hints.motion is not None:
@@ -140,6 +142,9 @@ class LidarOdometryFrontend(Frontend):
     def push(self, msg: Stamped) -> None:
         import time
 
+        if isinstance(msg, ScanOdometry):
+            self._scan_odom = (msg.t, msg.pose)
+            return
         if not isinstance(msg, LidarScan):
             return
         pts = msg.points
@@ -176,9 +181,16 @@ class LidarOdometryFrontend(Frontend):
         self.times.append(t_pose)
         self.poses.append(self.odom.last_pose.copy())
         self._last_msg = msg
+        self._last_odom = self._odom_of(msg)
         self._last_source = np.asarray(source)
         self._last_dense = np.asarray(dense)
         self.accepted += 1
+
+    def _odom_of(self, scan: LidarScan) -> Optional[np.ndarray]:
+        """The odometry pose the log recorded with this scan (a ScanOdometry at its stamp), if any."""
+        if self._scan_odom is not None and self._scan_odom[0] == scan.t:
+            return self._scan_odom[1]
+        return None
 
     def _point_times(self, msg: LidarScan, finite: Optional[np.ndarray] = None) -> Optional[np.ndarray]:
         """The kept points' times when the sweep is deskewed, else None."""

@@ -24,7 +24,8 @@ Why these choices:
   ``time_order="reject"`` to drop them instead (counted rejections ``time_backwards`` /
   ``duplicate_stamp`` through :class:`~graphloc.io.source.TimeOrderGuard`).
 - The odometry pose logged with each scan is what a scan matcher needs as its motion prior, at
-  exactly the scan time, so it rides on the scan (``CarmenScan.odom_pose``). It is also yielded as a
+  exactly the scan time: it is yielded as a ``ScanOdometry`` message just before its scan (and kept on
+  the record as ``CarmenScan.odom_pose``). It is also yielded as a
   ``WheelOdometry`` just before the scan when ``scan_odometry`` says so: ``"auto"`` (default) does
   that only for logs without ODOM lines (fr-clinic), so the wheel-odometry stream of ACES/Intel is the
   ODOM lines alone and stays in order; ``"always"`` / ``"never"`` force it.
@@ -58,7 +59,7 @@ from typing import Iterator, Literal, Optional, Union
 import numpy as np
 
 from ..core.rejections import LogReadError, Rejections
-from ..types import LidarScan, Stamped, WheelOdometry
+from ..types import LidarScan, ScanOdometry, Stamped, WheelOdometry
 from .relations import Relations, read_relations  # re-exported: the one reader is in io.relations
 from .source import LogSource, TimeOrderGuard, register_source
 
@@ -357,6 +358,7 @@ class CarmenLog(LogSource):
             max_range = float(self.max_range_option) if self.max_range_option is not None else float(line_max)
         if yield_scan_odom:
             yield WheelOdometry(t=rec.t, frame_id="odom", origin=origin, pose=odom, twist=twist, child_frame_id="base_link")
+        yield ScanOdometry(t=rec.t, frame_id="odom", origin=origin, pose=odom)
         yield self._scan(rec, ranges, angles, max_range, odom, laser, rem)
 
     def _messages(self) -> Iterator[Stamped]:

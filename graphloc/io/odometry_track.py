@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..types import Trajectory, WheelOdometry
+from ..types import ScanOdometry, Trajectory, WheelOdometry
 from .source import LogSource
 
 __all__ = ["odometry_trajectory"]
@@ -22,8 +22,8 @@ def odometry_trajectory(source: LogSource, frame: str = "odom") -> Trajectory:
     for msg in source:
         if isinstance(msg, WheelOdometry) and msg.pose is not None:
             which, pose = "odom", msg.pose
-        elif getattr(msg, "odom_pose", None) is not None:
-            which, pose = "scan", msg.odom_pose  # type: ignore[attr-defined]
+        elif isinstance(msg, ScanOdometry):
+            which, pose = "scan", msg.pose
         else:
             continue
         ts, poses = tracks[which]
