@@ -182,7 +182,7 @@ def optimise_cmd(
     """Batch fusion of a whole log into one optimised trajectory, with report and rejections."""
     from .config import ConfigError, load_config
     from .core.rejections import LogReadError
-    from .frontend.registry import SENSOR_KINDS, SENSOR_NAMES
+    from .frontend.registry import SENSOR_KINDS, SENSOR_NAMES, with_prior_lines
     from .io.trajectory_files import read_trajectory
     from .pipeline import OfflinePipeline
     from .run_outputs import write_run_outputs
@@ -214,8 +214,8 @@ def optimise_cmd(
         except Exception as exc:  # a bad prior file is a clear error, not a traceback
             _fail(f"{prior}: cannot load prior ({exc})")
     try:
-        if prior is not None and "buildings" not in use and cfg.sensors.buildings.enabled and "lidar" in use:
-            use.append("buildings")
+        if prior is not None:
+            use = with_prior_lines(use, cfg)
         pipe = OfflinePipeline(cfg, use, datum=datum)
         if prior is not None:
             pipe.ctx.prior = pr

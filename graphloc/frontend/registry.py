@@ -10,7 +10,7 @@ from typing import Callable, Iterable, Sequence
 from ..config import GraphlocConfig
 from .base import Frontend, FrontendContext
 
-__all__ = ["build_frontends", "resolve_config", "with_map_matching", "SENSOR_NAMES", "SENSOR_KINDS"]
+__all__ = ["build_frontends", "resolve_config", "with_map_matching", "with_prior_lines", "reads_kind", "SENSOR_NAMES", "SENSOR_KINDS"]
 
 
 def _lidar(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
@@ -87,6 +87,19 @@ def resolve_config(cfg: GraphlocConfig, sensors: Sequence[str]) -> GraphlocConfi
     if "buildings" in sensors:
         out.smoother.gating_rounds = max(out.smoother.gating_rounds, 4)
     return out
+
+
+def with_prior_lines(sensors: Sequence[str], cfg: GraphlocConfig) -> list[str]:
+    """A building prior given on the command line is used: the lines join wherever LiDAR sweeps are fused."""
+    out = list(sensors)
+    if "buildings" not in out and cfg.sensors.buildings.enabled and "lidar" in out:
+        out.append("buildings")
+    return out
+
+
+def reads_kind(sensors: Sequence[str], kind: str) -> bool:
+    """Whether any of these sensors' frontends reads messages of ``kind`` (e.g. the daemon's IMU-rate answer)."""
+    return any(kind in SENSOR_KINDS.get(s, ()) for s in sensors)
 
 
 def with_map_matching(sensors: Sequence[str]) -> list[str]:

@@ -1,4 +1,4 @@
-"""``graphloc serve`` and ``graphloc replay``: thin wrappers over server.run_server and replay.replay."""
+"""``graphloc serve`` and ``graphloc replay``: thin wrappers over app.run_server and replay.replay."""
 
 from __future__ import annotations
 
@@ -36,7 +36,8 @@ def serve_cmd(
     from ..config import ConfigError
     from ..config.online import load_daemon_config
     from ..core.rejections import LogReadError
-    from .server import DaemonSettings, run_server
+    from .app import run_server
+    from .server import DaemonSettings
 
     for p, what in ((prior, "prior"), (map_dir, "map"), (config, "config")):
         if p is not None and not p.exists():

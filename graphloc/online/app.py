@@ -1,0 +1,191 @@
+"""The daemon's FastAPI app: WebSocket /ws for sensor frames; HTTP for health, pose, metrics, map, page.
+
+Every route reads or drives the one ``Daemon`` (server.py) held as ``app.state.daemon``; a token,
+when set, guards them all.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import json
+import time
+
+import numpy as np
+from fastapi import FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
+
+from .server import Daemon, DaemonSettings, _Client
+
+__all__ = ["create_app", "run_server"]
+
+
+def create_app(settings: DaemonSettings):
+    """The FastAPI app for one daemon (the Daemon object is ``app.state.daemon``)."""
+    from contextlib import asynccontextmanager
+
+    daemon = Daemon(settings)
+
+    @asynccontextmanager
+    async def lifespan(app):
+        await daemon.start()
+        yield
+        await daemon.stop()
+
+    app = FastAPI(title="graphloc daemon", lifespan=lifespan)
+    app.state.daemon = daemon
+
+    def authorised(headers, query) -> bool:
+        if not settings.token:
+            return True
+        got = query.get("token") or ""
+        auth = headers.get("authorization", "")
+        if auth.lower().startswith("bearer "):
+            got = auth[7:]
+        return hmac.compare_digest(got.encode(), settings.token.encode())
+
+    def guard(request: Request) -> None:
+        if not authorised(request.headers, request.query_params):
+            raise HTTPException(401, "missing or wrong token")
+
+    @app.get("/health")
+    def health(request: Request):
+        guard(request)
+        return daemon.health()
+
+    @app.get("/pose")
+    def pose(request: Request):
+        guard(request)
+        if daemon.last_pose is None:
+            return JSONResponse({"detail": "no pose yet", "health": daemon.health()["status"]}, status_code=503)
+        return daemon.last_pose.to_json()
+
+    @app.get("/metrics")
+    def metrics(request: Request):
+        guard(request)
+        return PlainTextResponse(daemon.metrics_text(), media_type="text/plain; version=0.0.4")
+
+    @app.get("/map")
+    def map_(request: Request, step: int = 1, format: str = "json"):
+        guard(request)
+        if format == "tum":
+            a = daemon.trajectory.array()
+            lines = [" ".join(f"{v:.9f}" if j == 0 else f"{v:.6f}" for j, v in enumerate(r)) for r in a]
+            return PlainTextResponse("\n".join(lines) + ("\n" if lines else ""))
+        if format != "json":
+            raise HTTPException(400, "format must be json or tum")
+        return daemon.map_json(step)
+
+    @app.post("/map/export")
+    def map_export(request: Request):
+        guard(request)
+        try:
+            return {"folder": str(daemon.export_map())}
+        except ValueError as exc:
+            raise HTTPException(409, str(exc)) from None
+
+    @app.get("/live")
+    def live(request: Request, since: int = 0):
+        guard(request)
+        return daemon.live_json(since)
+
+    @app.post("/relocalize")
+    async def relocalize(request: Request):
+        guard(request)
+        try:
+            body = await request.json()
+            pose = np.asarray(body["pose"], float).reshape(4, 4)
+            if not np.all(np.isfinite(pose)):
+                raise ValueError("pose not finite")
+            sig = body.get("sigmas")
+            if sig is not None and (len(sig) != 6 or min(float(s) for s in sig) <= 0):
+                raise ValueError("sigmas must be 6 positive numbers [rot x3 rad, trans x3 m]")
+        except (KeyError, ValueError, TypeError) as exc:
+            raise HTTPException(422, f"body must be {{'pose': 16 numbers (4x4 world_T_body), 'sigmas'?: 6}}: {exc}") from None
+        daemon.relocalize(pose.reshape(-1).tolist(), sig)
+        return {"status": "queued"}
+
+    @app.get("/", response_class=HTMLResponse)
+    def page(request: Request):
+        guard(request)
+        from .page import live_page_html
+
+        return live_page_html(token=request.query_params.get("token"))
+
+    @app.websocket("/ws")
+    async def ws_endpoint(ws: WebSocket):
+        if not authorised(ws.headers, ws.query_params):
+            await ws.close(code=1008, reason="missing or wrong token")
+            return
+        await ws.accept()
+        client = _Client(ws, producer=ws.query_params.get("role", "producer") == "producer")
+        daemon.clients.add(client)
+        sender = asyncio.create_task(_sender(daemon, client))
+        try:
+            await daemon.ready.wait()
+            daemon._reply(client, {"type": "welcome", "last_seq": daemon.journal.last_seq, "status": daemon.state,
+                                   "max_message_bytes": daemon.online.max_message_bytes})
+            while True:
+                msg = await ws.receive()
+                if msg["type"] == "websocket.disconnect":
+                    break
+                if msg.get("bytes") is not None:
+                    if not client.producer:
+                        daemon._reject(client, None, "not_a_producer", journal=False)
+                        continue
+                    await daemon.space.wait()
+                    await daemon.on_frame(client, msg["bytes"])
+                elif msg.get("text") is not None:
+                    await _on_text(daemon, client, msg["text"])
+        except WebSocketDisconnect:
+            pass
+        finally:
+            daemon.clients.discard(client)
+            sender.cancel()
+
+    return app
+
+
+async def _on_text(daemon: Daemon, client: _Client, text: str) -> None:
+    try:
+        obj = json.loads(text)
+        op = obj["type"]
+    except (ValueError, KeyError, TypeError):
+        daemon._reject(client, None, "bad_control_message", text[:60], journal=False)
+        return
+    if op == "hello":
+        daemon._reply(client, {"type": "welcome", "last_seq": daemon.journal.last_seq, "status": daemon.state})
+    elif op == "flush":
+        # answered once the estimator has processed everything sent so far
+        while daemon.in_flight > 0 and daemon._proc is not None and daemon._proc.is_alive():
+            await asyncio.sleep(0.01)
+        daemon._reply(client, {"type": "flushed", "last_seq": daemon.journal.last_seq})
+    else:
+        daemon._reject(client, None, "unknown_control_message", str(op)[:40], journal=False)
+
+
+async def _sender(daemon: Daemon, client: _Client) -> None:
+    from starlette.websockets import WebSocketState
+
+    try:
+        while True:
+            text, rec = await client.outbox.get()
+            if rec is not None and client.producer:
+                daemon.latency.add(rec[1], time.perf_counter() - rec[0])
+            if client.ws.client_state != WebSocketState.CONNECTED:
+                return
+            await client.ws.send_text(text)
+    except (asyncio.CancelledError, RuntimeError):
+        return
+    except Exception:  # noqa: BLE001 - a peer gone mid-send ends only its sender
+        return
+
+
+def run_server(settings: DaemonSettings, log_level: str = "warning") -> None:
+    """Serve until interrupted (uvicorn; frames over twice max_message_bytes close the connection)."""
+    import uvicorn
+
+    app = create_app(settings)
+    hard = 2 * app.state.daemon.online.max_message_bytes
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=log_level, ws_max_size=hard,
+                ws="websockets-sansio", lifespan="on")
