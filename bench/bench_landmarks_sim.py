@@ -25,7 +25,7 @@ LAYOUTS = REPO.parent / "shared" / "data" / "fs_cone_tracks_eufs" / "csv"
 
 
 def simulate(layout: str, laps: int, out: Path) -> Path:
-    from graphloc.sim.config import CameraConfig, TrackSimConfig
+    from graphloc.config.sim import CameraConfig, TrackSimConfig
     from graphloc.sim.track import simulate_track
 
     d = out / f"{layout}_{laps}laps"
@@ -61,7 +61,7 @@ def run(d: Path, layout: str, lidar: str, method: str, odom: tuple[float, float]
     if wheel_calibration:
         # the accelerometer sees the traction force that makes the tyres slip (slip per acceleration);
         # only that: no gyro factors (its bias is not estimated without preintegration)
-        from graphloc.sim.config import TrackSimConfig
+        from graphloc.config.sim import TrackSimConfig
 
         topics["imu"], sensors = "/imu/data", ["odom", "imu", "landmarks"]
         cfg.sensors.imu.extrinsic.xyz = tuple(TrackSimConfig().imu.mount.xyz)

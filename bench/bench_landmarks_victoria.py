@@ -24,20 +24,19 @@ import argparse
 import dataclasses
 import time
 from collections import Counter
+from typing import Optional
 
 import gtsam
 import numpy as np
-
-from graphloc.frontend.base import FrontendContext
-from graphloc.frontend.landmarks import LandmarkFrontend
-from graphloc.frontend.landmarks_config import LandmarkConfig
-from graphloc.graph import noise
-from graphloc.graph.pose_graph import PoseGraph, X
-from typing import Optional
-
 from gtsam.symbol_shorthand import L
 
-from graphloc.landmarks.victoria_park import DriftModel, read_victoria_park
+from graphloc.config.landmarks import LandmarkConfig
+from graphloc.frontend.base import FrontendContext
+from graphloc.frontend.landmarks import LandmarkFrontend
+from graphloc.graph import noise
+from graphloc.graph.pose_graph import PoseGraph, X
+from graphloc.io.victoria_park import read_victoria_park
+from graphloc.landmarks.victoria_park import DriftModel
 
 
 def vp_config(method: str, gate: float = 0.999) -> LandmarkConfig:

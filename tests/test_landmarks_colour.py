@@ -39,9 +39,9 @@ def test_shipped_weights_metadata(name):
 
 
 def test_camera_cnn_on_fresh_patches():
+    from graphloc.config.sim import TrackSimConfig
     from graphloc.landmarks.camera_classifier import CAMERA_CLASSES, CameraConeClassifier
     from graphloc.sim.camera import ConeCamera
-    from graphloc.sim.config import TrackSimConfig
     from graphloc.sim.track import build_track_scene
 
     cfg = TrackSimConfig(laps=1, seed=7)

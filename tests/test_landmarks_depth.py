@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graphloc.frontend.landmarks_config import ConeGeometry, DetectionConfig
-from graphloc.io.errors import Rejections
+from graphloc.config.landmarks import ConeGeometry, DetectionConfig
+from graphloc.core.rejections import Rejections
 from graphloc.landmarks.detection import detect_planar, expected_depth
 from graphloc.types import LidarScan
 

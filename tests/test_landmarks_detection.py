@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graphloc.frontend.landmarks_config import ConeGeometry, DetectionConfig, LandmarkConfig
-from graphloc.io.errors import Rejections
+from graphloc.config.landmarks import ConeGeometry, DetectionConfig, LandmarkConfig
+from graphloc.core.rejections import Rejections
 from graphloc.landmarks.detection import detect, detect_3d, detect_planar, euclidean_clusters
 from graphloc.types import LidarScan
 
@@ -147,24 +147,25 @@ def test_factor_covariance_at_the_predicted_range():
     measured (2 % long here), and the max-range gate is on the predicted range too."""
     import gtsam
 
+    from graphloc.config.landmarks import LandmarkConfig
     from graphloc.frontend.base import FrontendContext
-    from graphloc.frontend.landmarks import LandmarkFrontend, _Obs
-    from graphloc.frontend.landmarks_config import LandmarkConfig
+    from graphloc.frontend.landmarks import LandmarkFrontend
     from graphloc.landmarks.detection import centroid_covariance
+    from graphloc.landmarks.observation import Obs
 
     cfg = LandmarkConfig()
     fe = LandmarkFrontend(cfg, FrontendContext(datum=None))
     M = cfg.mount.matrix()
     R, t = M[:3, :3], M[:3, 3]
-    o = _Obs(0.0, R @ np.array([10.2, 0.0, 0.0]) + t, np.eye(3), None, None, "synthetic", 1, R.copy(), t.copy())
-    s = fe._predicted(o, gtsam.Pose3(), R @ np.array([10.0, 0.0, 0.0]) + t)
+    o = Obs(0.0, R @ np.array([10.2, 0.0, 0.0]) + t, np.eye(3), None, None, "synthetic", 1, R.copy(), t.copy())
+    s = fe.sightings.predicted(o, gtsam.Pose3(), R @ np.array([10.0, 0.0, 0.0]) + t)
     assert np.allclose(s, [10.0, 0.0, 0.0])
-    assert np.allclose(fe._factor_cov(o, s), R @ centroid_covariance(np.array([10.0, 0.0]), 1, cfg.detection) @ R.T)
-    assert not fe._beyond_range(s)
-    assert fe._beyond_range(fe._predicted(o, gtsam.Pose3(), R @ np.array([10.3, 0.0, 0.0]) + t))
-    given = _Obs(0.0, np.array([5.0, 0.0, 0.0]), np.eye(3) * 0.01, None, None, "msg")  # covariance given: kept
-    assert fe._predicted(given, gtsam.Pose3(), np.array([5.0, 0.0, 0.0])) is None
-    assert np.allclose(fe._factor_cov(given, None), np.eye(3) * 0.01)
+    assert np.allclose(fe.sightings.factor_cov(o, s), R @ centroid_covariance(np.array([10.0, 0.0]), 1, cfg.detection) @ R.T)
+    assert not fe.sightings.beyond_range(s)
+    assert fe.sightings.beyond_range(fe.sightings.predicted(o, gtsam.Pose3(), R @ np.array([10.3, 0.0, 0.0]) + t))
+    given = Obs(0.0, np.array([5.0, 0.0, 0.0]), np.eye(3) * 0.01, None, None, "msg")  # covariance given: kept
+    assert fe.sightings.predicted(given, gtsam.Pose3(), np.array([5.0, 0.0, 0.0])) is None
+    assert np.allclose(fe.sightings.factor_cov(given, None), np.eye(3) * 0.01)
 
 
 def test_factor_bearing_sigma_from_the_predicted_point():
@@ -173,9 +174,10 @@ def test_factor_bearing_sigma_from_the_predicted_point():
     point. At the measured point the long one's bearing weighed 8 % more than the short one's (the
     bearing sigma is the tangential sigma over the measured range): weights correlated with the range
     noise, which expanded the simulated FSDS map by 2.2e-4 with exact, noise-only detections."""
+    from graphloc.config.landmarks import LandmarkConfig
     from graphloc.frontend.base import FrontendContext
-    from graphloc.frontend.landmarks import LandmarkFrontend, _Obs
-    from graphloc.frontend.landmarks_config import LandmarkConfig
+    from graphloc.frontend.landmarks import LandmarkFrontend
+    from graphloc.landmarks.observation import Obs
 
     cfg = LandmarkConfig()
     fe = LandmarkFrontend(cfg, FrontendContext(datum=None))
@@ -184,11 +186,11 @@ def test_factor_bearing_sigma_from_the_predicted_point():
     lm = R @ np.array([8.0, 1.0, 0.0]) + t
     models = {}
     for f in (1.02, 0.98):
-        o = _Obs(0.0, R @ (f * np.array([8.0, 1.0, 0.0])) + t, np.eye(3), None, None, "synthetic", 1, R.copy(), t.copy())
-        s = fe._predicted(o, gtsam_pose(), lm)
-        cov = fe._factor_cov(o, s)
-        at = fe._factor(0, 0, o.p, cov, fe._predicted_body(o, s)).noiseModel().noise().R()
-        legacy = fe._factor(0, 0, o.p, cov).noiseModel().noise().R()
+        o = Obs(0.0, R @ (f * np.array([8.0, 1.0, 0.0])) + t, np.eye(3), None, None, "synthetic", 1, R.copy(), t.copy())
+        s = fe.sightings.predicted(o, gtsam_pose(), lm)
+        cov = fe.sightings.factor_cov(o, s)
+        at = fe.sightings.factor(0, 0, o.p, cov, fe.sightings.predicted_body(o, s)).noiseModel().noise().R()
+        legacy = fe.sightings.factor(0, 0, o.p, cov).noiseModel().noise().R()
         models[f] = (at, legacy)
     assert np.allclose(models[1.02][0], models[0.98][0], rtol=1e-3, atol=1e-3)  # (the measured directions differ a little)
     # at the measured point: the whitening of the bearing rows differs by the ratio of the measured ranges
@@ -272,9 +274,10 @@ def test_detection_placed_inside_a_step_by_the_odometry_shape():
     fe = LandmarkFrontend(LandmarkConfig(), FrontendContext(datum=None))
     step = truth(0.0, 0.1)  # what the calibrated odometry factor predicts
     ts = [0.05, 0.02, 0.08]
-    assert fe._within_step(pg, 0, step, ts) == [None] * 3  # no odometry wired: the caller interpolates in time
-    fe.motion_hint = odometry
-    for t, D in zip(ts, fe._within_step(pg, 0, step, ts)):
+    # no odometry wired: the caller interpolates in time
+    assert fe.placement.within_step(pg, 0, step, ts, fe.hints.motion_many) == [None] * 3
+    fe.hints.motion_many = odometry
+    for t, D in zip(ts, fe.placement.within_step(pg, 0, step, ts, fe.hints.motion_many)):
         exact = truth(0.0, t)
         assert np.linalg.norm(D.translation() - exact.translation()) < 2e-4
         assert abs(D.rotation().yaw() - exact.rotation().yaw()) < 2e-5

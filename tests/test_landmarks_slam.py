@@ -10,10 +10,10 @@ from pathlib import Path
 import gtsam
 import numpy as np
 import pytest
+from conftest import track_laps
 from scipy.spatial import cKDTree
 
-from conftest import track_laps
-from graphloc.io.errors import LogReadError
+from graphloc.core.rejections import LogReadError
 
 REPO = Path(__file__).resolve().parents[1]
 LAYOUT = REPO / "data" / "sim" / "small_track.csv"
@@ -26,10 +26,9 @@ def lap(tmp_path_factory):
 
 def _run(bag: Path, **landmarks):
     from graphloc.config import GraphlocConfig
+    from graphloc.config.landmarks import LandmarkConfig
     from graphloc.io.rosbag import RosbagSource
     from graphloc.pipeline import OfflinePipeline
-
-    from graphloc.frontend.landmarks_config import LandmarkConfig
 
     cfg = GraphlocConfig()
     cfg.sensors.landmarks = LandmarkConfig.model_validate({**cfg.sensors.landmarks.model_dump(), **landmarks})
@@ -88,7 +87,7 @@ def test_slam_lap_then_localize(lap, tmp_path):
     assert "big" not in set(sizes[tags != "big_orange"])
     assert fe.stats["big_cones"] == 4
     # the map files
-    from graphloc.landmarks.cone_map import read_cone_map
+    from graphloc.io.cone_map_files import read_cone_map
 
     back = read_cone_map(tmp_path / "cones.csv")
     assert len(back) == 77 and np.allclose(back.xyz, cm.xyz, atol=1e-9)
@@ -110,7 +109,7 @@ def test_slam_lap_then_localize(lap, tmp_path):
 
 
 def test_cone_map_errors(tmp_path):
-    from graphloc.landmarks.cone_map import read_cone_map
+    from graphloc.io.cone_map_files import read_cone_map
 
     p = tmp_path / "m.csv"
     p.write_text("id,x,y,z,cxx,cxy,cyy,czz\n1,0,0,0,0.01,0,0.01,0.01\n2,1,abc,0,0.01,0,0.01,0.01\n")
@@ -127,11 +126,11 @@ def test_cone_map_errors(tmp_path):
 
 
 def test_victoria_park_reader_and_given_ids(tmp_path):
+    from graphloc.config.landmarks import LandmarkConfig
     from graphloc.frontend.base import FrontendContext
     from graphloc.frontend.landmarks import LandmarkFrontend
-    from graphloc.frontend.landmarks_config import LandmarkConfig
     from graphloc.graph.pose_graph import PoseGraph, X
-    from graphloc.landmarks.victoria_park import read_victoria_park
+    from graphloc.io.victoria_park import read_victoria_park
 
     vp = read_victoria_park(gtsam.findExampleDataFile("victoria_park.txt"))
     assert len(vp.odometry) == 6968 and len(vp.obs_id) == 3640 and len(set(vp.obs_id)) == 151
@@ -225,7 +224,7 @@ def test_revisited_cones_get_new_association_variables_not_new_landmarks(two_lap
         n_landmarks = sum(1 for k in res.values.keys() if chr(gtsam.Symbol(k).chr()) == "l")
         assert n_landmarks == 77
         assert res.graph.count_by_tag()["landmarks"] == res.frontends["landmarks"].summary()["association"]["factors"]
-    isam_points = [k for k in fon.isam.calculateEstimate().keys() if chr(gtsam.Symbol(k).chr()) == "r"]
+    isam_points = [k for k in fon.estimate.isam.calculateEstimate().keys() if chr(gtsam.Symbol(k).chr()) == "r"]
     assert len(isam_points) == fon.stats["isam_revisits"]
     p_on, d_on, j_on, _ = _errors(on, two_laps.out_dir)
     p_off, d_off, _, _ = _errors(off, two_laps.out_dir)
@@ -244,10 +243,10 @@ def test_frontend_isam_restarts_from_its_newest_pose_and_map_with_the_same_resul
     fon = on.frontends["landmarks"]
     n_kf = len(on.trajectory)
     assert fon.stats["isam_rebases"] == (n_kf - 1) // win and off.frontends["landmarks"].stats["isam_rebases"] == 0
-    poses = sorted(gtsam.Symbol(k).index() for k in fon.isam.calculateEstimate().keys()
+    poses = sorted(gtsam.Symbol(k).index() for k in fon.estimate.isam.calculateEstimate().keys()
                    if chr(gtsam.Symbol(k).chr()) == "x")
     # the newest pose at the last restart and the one its odometry factor reaches back to, then all since
-    assert poses == list(range(fon._isam_since - 1, n_kf))
+    assert poses == list(range(fon.estimate.since - 1, n_kf))
     for res in (on, off):
         assert sum(1 for k in res.values.keys() if chr(gtsam.Symbol(k).chr()) == "l") == 77
         assert res.graph.count_by_tag()["landmarks"] == res.frontends["landmarks"].summary()["association"]["factors"]
@@ -277,9 +276,9 @@ def _stiff_chain_batches(n: int):
 
 
 def test_frontend_isam_refactors_by_qr_where_cholesky_finds_the_system_indeterminate():
+    from graphloc.config.landmarks import LandmarkConfig
     from graphloc.frontend.base import FrontendContext
     from graphloc.frontend.landmarks import LandmarkFrontend
-    from graphloc.frontend.landmarks_config import LandmarkConfig
 
     # the same chain in a plain Cholesky iSAM2 throws: the case is real, not staged
     plain = gtsam.ISAM2()
@@ -288,26 +287,26 @@ def test_frontend_isam_refactors_by_qr_where_cholesky_finds_the_system_indetermi
             plain.update(f, v)
 
     fe = LandmarkFrontend(LandmarkConfig(), FrontendContext())
-    assert fe.isam.params().getFactorization() == "CHOLESKY"
+    assert fe.estimate.isam.params().getFactorization() == "CHOLESKY"
     for f, v in _stiff_chain_batches(20):
-        fe._new_f, fe._new_v = f, v
-        fe._update()
+        fe.estimate.new_f, fe.estimate.new_v = f, v
+        fe.estimate.update()
     assert fe.stats["isam_qr_refactorizations"] == 1  # once: the window then stays on QR
-    assert fe.isam.params().getFactorization() == "QR"
-    assert len(fe._in_isam) == 20 and fe._new_f.size() == 0
+    assert fe.estimate.isam.params().getFactorization() == "QR"
+    assert len(fe.estimate.in_isam) == 20 and fe.estimate.new_f.size() == 0
     expect = gtsam.Pose3()
     for _ in range(19):
         expect = expect.compose(gtsam.Pose3(gtsam.Rot3.Yaw(0.1), gtsam.Point3(1.0, 0.0, 0.0)))
-    got = fe.isam.calculateEstimatePose3(gtsam.symbol("x", 19))
+    got = fe.estimate.isam.calculateEstimatePose3(gtsam.symbol("x", 19))
     assert np.linalg.norm(got.translation() - expect.translation()) < 1e-6
     # every factor survived the refactorization (prior + 19 steps)
-    assert sum(fe.isam.getFactorsUnsafe().at(k) is not None for k in range(fe.isam.getFactorsUnsafe().size())) == 20
+    assert sum(fe.estimate.isam.getFactorsUnsafe().at(k) is not None for k in range(fe.estimate.isam.getFactorsUnsafe().size())) == 20
 
     # a landmark seen by range alone is underdetermined for QR too: that error reaches the caller
-    fe._new_f = gtsam.NonlinearFactorGraph()
-    fe._new_v = gtsam.Values()
+    fe.estimate.new_f = gtsam.NonlinearFactorGraph()
+    fe.estimate.new_v = gtsam.Values()
     lk = gtsam.symbol("l", 0)
-    fe._new_f.add(gtsam.RangeFactor3D(gtsam.symbol("x", 19), lk, 5.0, gtsam.noiseModel.Isotropic.Sigma(1, 0.1)))
-    fe._new_v.insert(lk, np.asarray(got.translation()) + np.array([5.0, 0.0, 0.0]))
+    fe.estimate.new_f.add(gtsam.RangeFactor3D(gtsam.symbol("x", 19), lk, 5.0, gtsam.noiseModel.Isotropic.Sigma(1, 0.1)))
+    fe.estimate.new_v.insert(lk, np.asarray(got.translation()) + np.array([5.0, 0.0, 0.0]))
     with pytest.raises(RuntimeError, match="Indeterminate"):
-        fe._update()
+        fe.estimate.update()

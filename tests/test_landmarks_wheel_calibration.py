@@ -108,7 +108,7 @@ def test_calibration_states_recover_simulated_errors() -> None:
     v_meas = v_true * 1.01 * (1 + 0.01 * acc) + rng.standard_normal(len(t)) * 0.005
     for ti, vi in zip(t, v_meas):
         fe.push(WheelOdometry(t=float(ti), origin="t", twist=np.array([vi, 0, 0, 0, 0, 0.0])))
-    fe.accel_hint = lambda a, b: float(np.interp(0.5 * (a + b), t, acc))
+    fe.hints.forward_accel = lambda a, b: float(np.interp(0.5 * (a + b), t, acc))
     pg = PoseGraph()
     kt = np.arange(0.1, 19.5, 1 / 15)
     for i, tk in enumerate(kt):

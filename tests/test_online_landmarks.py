@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-
 REPO = Path(__file__).resolve().parents[1]
 LAYOUT = REPO / "data" / "sim" / "small_track.csv"
 
@@ -24,9 +23,9 @@ def laps(two_laps):
 
 def _causal(sim, keep_map_variables: bool):
     from graphloc.config import GraphlocConfig
+    from graphloc.config.online import OnlineConfig
     from graphloc.io.rosbag import RosbagSource
     from graphloc.io.trajectory_files import read_trajectory
-    from graphloc.online.config import OnlineConfig
     from graphloc.online.estimator import OnlineEstimator
     from graphloc.types import Trajectory
 

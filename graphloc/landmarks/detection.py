@@ -50,11 +50,12 @@ from typing import Optional
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..frontend.landmarks_config import ConeGeometry, DetectionConfig
-from ..io.errors import Rejections
+from ..config.landmarks import ConeGeometry, DetectionConfig
+from ..core.rejections import Rejections
 from ..types import LidarScan
 
-__all__ = ["Detection", "expected_depth", "expected_depths", "centroid_covariance", "centroid_covariances", "euclidean_clusters", "remove_ground", "planar_range", "detect_planar", "detect_3d", "detect", "is_planar",
+__all__ = ["Detection", "expected_depth", "expected_depths", "centroid_covariance", "centroid_covariances",
+           "euclidean_clusters", "remove_ground", "planar_range", "detect_planar", "detect_3d", "detect", "is_planar",
            "fits_circle", "planar_size", "planar_sizes"]
 
 _DEPTH_FACTOR = np.pi / 4  # mean depth of returns spread evenly across the visible half of a circle
