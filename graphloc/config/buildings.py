@@ -94,9 +94,17 @@ class AssociationConfig(_Model):
 class LineFactorConfig(_Model):
     """How matches become factors: point-to-line (one CustomFactor per keyframe) or RIT pose correction."""
 
-    mode: Literal["point_to_line", "pose_correction"] = Field(
-        "point_to_line", description="point_to_line: residuals of segment points against the OSM lines; "
-                                     "pose_correction: align the lines (RIT study) and add the pose as a prior")
+    mode: Literal["point_to_line", "pose_correction", "aligned_pose"] = Field(
+        "point_to_line", description="point_to_line: residuals of segment points against the OSM lines (a Python "
+                                     "factor per keyframe); pose_correction: align the lines (RIT study) and add "
+                                     "the pose as a prior, map offset held; aligned_pose: the same alignment in the "
+                                     "published map's frame, as a compiled between factor from the area's map frame "
+                                     "to the keyframe (graphloc.lines.aligned_pose)"),
+    building_sigma: float = Field(0.5, ge=0.0, description="aligned_pose: how far one building's outline is off "
+                                  "from its neighbours', per axis, m (OSM outlines traced from aerial imagery are "
+                                  "0.5-3 m off; one shift for all of a building's walls)")
+    free_sigma: float = Field(1e3, gt=0.0, description="aligned_pose: sigma of z, roll and pitch in the factor, "
+                              "which facade lines do not measure (so large they leave them to the other sensors)")
     residual_points: Literal["endpoints", "points"] = Field("points")
     points_per_segment: int = Field(8, ge=2, le=200, description="'points': evenly chosen points of each segment")
     sigma: float = Field(0.3, gt=0.0, description="per-endpoint sigma, m: map tracing error + scan noise; "

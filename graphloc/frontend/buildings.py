@@ -37,6 +37,7 @@ from ..config.extrinsic import Extrinsic
 from ..geo import Datum
 from ..graph import noise
 from ..graph.pose_graph import PoseGraph, V, X
+from ..lines.aligned_pose import aligned_pose, map_frame_prior_covariance, offset_about_centre
 from ..lines.association import AssociationResult, associate
 from ..lines.factor import LineMeasurements, line_factor, pose_correction
 from ..lines.segments import Segments, extract_segments
@@ -48,7 +49,8 @@ from .sweep import scan_at, sensor_twist
 
 __all__ = ["BuildingLinesFrontend", "KeyframeLines", "O"]
 
-O = gtsam.symbol_shorthand.O  # map offset variable per area
+O = gtsam.symbol_shorthand.O  # map offset variable per area (Pose2 about its centre: point_to_line)
+M = gtsam.symbol_shorthand.M  # world_T_published of an area (Pose3, planar: aligned_pose)
 
 
 @dataclass
@@ -220,7 +222,24 @@ class BuildingLinesFrontend(Frontend):
             out[j] = self._areas[k]
         return out
 
+    def _aligned(self) -> bool:
+        return self.cfg.factor.mode == "aligned_pose"
+
+    def _ensure_map_frame(self, pg: PoseGraph, a: int, extra: Optional[gtsam.Values]) -> None:
+        """Area a's world_T_published variable, with the offset prior expressed about the area centre."""
+        if not pg.values.exists(M(a)):
+            oc = self.cfg.offset
+            rot = np.radians(oc.prior_sigma_rot_deg if oc.rotation else oc.fixed_rot_sigma_deg)
+            cov = map_frame_prior_covariance(self._area_centre[a], oc.prior_sigma, rot, np.radians(oc.fixed_rot_sigma_deg))
+            pg.values.insert(M(a), gtsam.Pose3())
+            pg.add(gtsam.PriorFactorPose3(M(a), gtsam.Pose3(), noise.from_covariance(cov)), "buildings_offset", area=a)
+        if extra is not None and not extra.exists(M(a)):
+            extra.insert(M(a), pg.values.atPose3(M(a)))
+
     def _ensure_offset(self, pg: PoseGraph, a: int, extra: Optional[gtsam.Values]) -> None:
+        if self._aligned():
+            self._ensure_map_frame(pg, a, extra)
+            return
         if pg.values.exists(O(a)):
             if extra is not None and not extra.exists(O(a)):
                 extra.insert(O(a), pg.values.atPose2(O(a)))
@@ -234,6 +253,10 @@ class BuildingLinesFrontend(Frontend):
                "buildings_offset", area=a)
 
     def _offset(self, values: gtsam.Values, a: int) -> gtsam.Pose2:
+        """Area a's offset D (published minus true, about its centre) in the current estimate."""
+        if self._aligned():
+            return offset_about_centre(values.atPose3(M(a)), self._area_centre[a])[0] if values.exists(M(a)) \
+                else gtsam.Pose2()
         return values.atPose2(O(a)) if values.exists(O(a)) else gtsam.Pose2()
 
     def _edges_in_world(self, idx: np.ndarray, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
@@ -242,7 +265,7 @@ class BuildingLinesFrontend(Frontend):
         mid = 0.5 * (e[:, :2] + e[:, 2:])
         area = self._area_of(mid)
         out = e.copy()
-        if self.cfg.offset.enabled and self.cfg.factor.mode == "point_to_line":
+        if self.cfg.offset.enabled and self.cfg.factor.mode in ("point_to_line", "aligned_pose"):
             for a in np.unique(area):
                 D = self._offset(values, int(a))
                 c = self._area_centre[int(a)]
@@ -322,6 +345,8 @@ class BuildingLinesFrontend(Frontend):
             return False
         fc = self.cfg.factor
         areas = tuple(int(a) for a in np.unique(m.area))
+        if fc.mode == "aligned_pose":
+            return self._add_aligned_factor(pg, i, kf, m, values, insert_into)
         if fc.mode == "pose_correction":
             offs = [self._offset(values, a) for a in areas] if self.cfg.offset.enabled else []
             local = np.searchsorted(np.array(areas), m.area)
@@ -350,6 +375,49 @@ class BuildingLinesFrontend(Frontend):
         kf.areas = areas
         return True
 
+    def _add_aligned_factor(self, pg: PoseGraph, i: int, kf: KeyframeLines, m: LineMeasurements,
+                            values: gtsam.Values, insert_into: Optional[gtsam.Values]) -> bool:
+        """One BetweenFactorPose3(M(a), X(i)) from the alignment of the keyframe's lines in the published frame.
+
+        A keyframe whose matches span several areas (tiled offsets) uses the area with the most points.
+        """
+        fc = self.cfg.factor
+        if len(kf.matches) < fc.correction_min_matches:
+            self.match_counts["aligned: too few matches"] += 1
+            return False
+        areas, n = np.unique(m.area, return_counts=True)
+        a = int(areas[np.argmax(n)])
+        sel = m.area == a
+        mm = LineMeasurements(m.points[sel], m.normal[sel], m.anchor[sel], m.sigma[sel], np.zeros(int(sel.sum()), np.int64),
+                              m.segment[sel])
+        self._ensure_map_frame(pg, a, insert_into)
+        Ma = values.atPose3(M(a)) if values.exists(M(a)) else pg.values.atPose3(M(a))
+        building = self.prior.data.edge_building[self._point_edges(kf)[sel]]
+        robust_k = fc.robust_k if fc.robust != "none" else None
+        out = aligned_pose(Ma.inverse().compose(values.atPose3(X(i))), mm, building, fc.building_sigma, fc.free_sigma,
+                           robust_k=robust_k)
+        if out is None:
+            self.match_counts["aligned: lines do not fix x, y, yaw"] += 1
+            return False
+        Z, cov = out
+        nm = noise.robust(noise.from_covariance(cov), fc.robust, fc.robust_k)
+        kf.factor_index = pg.add(gtsam.BetweenFactorPose3(M(a), X(i), Z, nm), self.tag, keyframe=i,
+                                 matches=len(kf.matches), residuals=len(mm))
+        kf.areas = (a,)
+        return True
+
+    def _point_edges(self, kf: KeyframeLines) -> np.ndarray:
+        """The prior edge of each measurement point, in ``measurements``' order."""
+        fc, res, seg = self.cfg.factor, kf.matches, kf.segments
+        counts = []
+        for s in res.segment:
+            if fc.residual_points == "endpoints":
+                counts.append(2)
+            else:
+                n = seg.last[s] - seg.first[s] + 1
+                counts.append(len(np.unique(np.linspace(0, n - 1, fc.points_per_segment).round().astype(int))))
+        return np.repeat(np.asarray(res.edge), counts)
+
     # -- outputs -----------------------------------------------------------------------------
 
     def offsets(self, values: Optional[gtsam.Values] = None, pg: Optional[PoseGraph] = None) -> list[dict[str, Any]]:
@@ -366,10 +434,17 @@ class BuildingLinesFrontend(Frontend):
                 marg = None
         out = []
         for a in sorted(self._area_centre):
-            if not values.exists(O(a)):
-                continue
-            D = values.atPose2(O(a))
-            cov = marg.marginalCovariance(O(a)).tolist() if marg is not None else None
+            if self._aligned():
+                if not values.exists(M(a)):
+                    continue
+                D, c3 = offset_about_centre(values.atPose3(M(a)), self._area_centre[a],
+                                            marg.marginalCovariance(M(a)) if marg is not None else None)
+                cov = c3.tolist() if c3 is not None else None
+            else:
+                if not values.exists(O(a)):
+                    continue
+                D = values.atPose2(O(a))
+                cov = marg.marginalCovariance(O(a)).tolist() if marg is not None else None
             out.append({"area": a, "centre_enu": [float(v) for v in self._area_centre[a]],
                         "offset_m": [D.x(), D.y()], "rotation_deg": float(np.degrees(D.theta())),
                         "covariance_xy_theta": cov})
