@@ -18,7 +18,7 @@ __all__ = ["BuildingLinesConfig", "VirtualScanConfig", "SegmentConfig", "Associa
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 class VirtualScanConfig(_Model):
@@ -128,7 +128,7 @@ class OffsetConfig(_Model):
 
 
 class BuildingLinesConfig(_Model):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
     enabled: bool = True
     prior_path: Optional[str] = Field(None, description="prior file (priors.load_prior); a prior the driver gives "

@@ -20,7 +20,7 @@ __all__ = ["OnlineConfig", "load_daemon_config"]
 
 
 class OnlineConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
     sensors: list[SensorName] = Field(
         default_factory=lambda: ["lidar", "imu", "gnss"],

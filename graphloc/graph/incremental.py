@@ -113,7 +113,7 @@ class IncrementalSmoother:
             sent.append(idx)
         self.next_factor = end
         if self.keep_map_variables:
-            self._map_keys.update(k for k in new_keys if _key_index(k)[0] in "lLoO")
+            self._map_keys.update(k for k in new_keys if _key_index(k)[0] in "lLoOmM")
         # keyframes that no factor names yet still enter (with their timestamp) when a factor does
         if graph.size() or values.size():
             for k in self._map_keys:
@@ -186,6 +186,8 @@ def _copy_value(values: gtsam.Values, key: int):
         return values.atConstantBias(key)
     if c in "oO":  # a map-offset variable (building lines: Pose2 per area)
         return values.atPose2(key)
+    if c in "mM":  # an area's published-map frame (building lines, aligned_pose: Pose3)
+        return values.atPose3(key)
     if c in "lL":
         try:
             return values.atPoint3(key)
