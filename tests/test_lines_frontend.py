@@ -39,13 +39,15 @@ def _scan(prior, pose: gtsam.Pose3, t: float, rng) -> LidarScan:
 
 
 def _run(use_lines: bool, shift=(1.5, -1.0), rot_deg=0.0, mode="point_to_line", rounds=4, gnss_after=True,
-         track=True, yaw_drift=0.006, scale=1.03):
+         track=True, yaw_drift=0.006, scale=1.03, building_sigma=None):
     rng = np.random.default_rng(0)
     blocks = _blocks()
     true_prior = prior_from_polygons(blocks, DATUM)
     pub = [affinity.translate(affinity.rotate(b, rot_deg, origin=(50, 0)), *shift) for b in blocks]
     cfg = BuildingLinesConfig()
     cfg.factor.mode = mode
+    if building_sigma is not None:
+        cfg.factor.building_sigma = building_sigma
     cfg.association.track_corrections = track
     ctx = FrontendContext(datum=DATUM, prior=prior_from_polygons(pub, DATUM))
     fe = BuildingLinesFrontend(cfg, ctx)
@@ -134,6 +136,23 @@ def test_pose_correction_mode_runs_and_helps():
     _, pg, _, err, _ = _run(True, shift=(0.0, 0.0), mode="pose_correction")
     assert "buildings" in pg.count_by_tag()
     assert np.sqrt(np.mean(err[12:58] ** 2)) < 0.5
+
+
+def test_aligned_pose_mode_holds_the_outage_and_recovers_the_offset():
+    """The compiled factor (a BetweenFactorPose3 per keyframe from the map frame) on the shifted, rotated map."""
+    # this map moves as a whole: no building is off from its neighbours
+    fe, pg, values, err, changed = _run(True, shift=(2.0, 0.0), rot_deg=1.0, mode="aligned_pose", building_sigma=0.0)
+    assert "buildings" in pg.count_by_tag()
+    assert all(isinstance(pg.graph.at(i), gtsam.BetweenFactorPose3) for i in range(pg.graph.size())
+               if pg.tags[i] == "buildings" and pg.graph.at(i) is not None)
+    assert np.sqrt(np.mean(err[12:58] ** 2)) < 0.35
+    off = fe.offsets(values, pg)[0]
+    c = np.array(off["centre_enu"])
+    R = np.array([[np.cos(np.radians(1.0)), -np.sin(np.radians(1.0))], [np.sin(np.radians(1.0)), np.cos(np.radians(1.0))]])
+    expect = R @ (c - [50, 0]) + [50, 0] + [2.0, 0.0] - c
+    np.testing.assert_allclose(off["offset_m"], expect, atol=0.2)
+    assert off["rotation_deg"] == pytest.approx(1.0, abs=0.25)
+    assert np.asarray(off["covariance_xy_theta"]).shape == (3, 3)
 
 
 def test_association_on_keyframe_when_the_world_is_anchored():
