@@ -11,13 +11,17 @@ import hmac
 import json
 import time
 
-import numpy as np
 from fastapi import FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
 
+from .protocol import RelocalizationError
 from .server import Daemon, DaemonSettings, _Client
 
-__all__ = ["create_app", "run_server"]
+__all__ = ["create_app", "run_server", "serve_app"]
+
+
+def _unprocessable(field: str, reason: str, message: str) -> JSONResponse:
+    return JSONResponse({"detail": {"field": field, "reason": reason, "message": message}}, status_code=422)
 
 
 def create_app(settings: DaemonSettings):
@@ -91,19 +95,25 @@ def create_app(settings: DaemonSettings):
 
     @app.post("/relocalize")
     async def relocalize(request: Request):
+        """Body ``{"pose": 16 numbers (4x4 world_T_body, row-major), "sigmas"?: 6 numbers [rot rad x3, trans m x3]}``.
+
+        422 with ``detail: {"field", "reason", "message"}`` unless the pose is a finite rigid transform
+        (rotation orthonormal within 1e-6, det +1, last row 0 0 0 1) and the sigmas 6 finite positive numbers;
+        an accepted one is journaled before the answer, so a restart replays it."""
         guard(request)
         try:
-            body = await request.json()
-            pose = np.asarray(body["pose"], float).reshape(4, 4)
-            if not np.all(np.isfinite(pose)):
-                raise ValueError("pose not finite")
-            sig = body.get("sigmas")
-            if sig is not None and (len(sig) != 6 or min(float(s) for s in sig) <= 0):
-                raise ValueError("sigmas must be 6 positive numbers [rot x3 rad, trans x3 m]")
-        except (KeyError, ValueError, TypeError) as exc:
-            raise HTTPException(422, f"body must be {{'pose': 16 numbers (4x4 world_T_body), 'sigmas'?: 6}}: {exc}") from None
-        daemon.relocalize(pose.reshape(-1).tolist(), sig)
-        return {"status": "queued"}
+            body = json.loads(await request.body())
+        except ValueError as exc:
+            return _unprocessable("body", "not_json", f"the body is not JSON: {exc}")
+        if not isinstance(body, dict):
+            return _unprocessable("body", "not_an_object", "the body must be a JSON object {pose, sigmas?}")
+        if "pose" not in body:
+            return _unprocessable("pose", "missing", "pose (16 numbers, 4x4 world_T_body row-major) is required")
+        try:
+            after = daemon.relocalize(body["pose"], body.get("sigmas"))
+        except RelocalizationError as exc:
+            return _unprocessable(exc.field, exc.reason, exc.message)
+        return {"status": "queued", "journaled": True, "after_seq": after}
 
     @app.get("/", response_class=HTMLResponse)
     def page(request: Request):
@@ -183,9 +193,14 @@ async def _sender(daemon: Daemon, client: _Client) -> None:
 
 def run_server(settings: DaemonSettings, log_level: str = "warning") -> None:
     """Serve until interrupted (uvicorn; frames over twice max_message_bytes close the connection)."""
+    serve_app(create_app(settings), log_level)
+
+
+def serve_app(app, log_level: str = "warning") -> None:
+    """Serve an app ``create_app`` made (its Daemon already holds the state folder's lock)."""
     import uvicorn
 
-    app = create_app(settings)
-    hard = 2 * app.state.daemon.online.max_message_bytes
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=log_level, ws_max_size=hard,
+    daemon = app.state.daemon
+    hard = 2 * daemon.online.max_message_bytes
+    uvicorn.run(app, host=daemon.settings.host, port=daemon.settings.port, log_level=log_level, ws_max_size=hard,
                 ws="websockets-sansio", lifespan="on")

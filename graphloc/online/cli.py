@@ -1,4 +1,4 @@
-"""``graphloc serve`` and ``graphloc replay``: thin wrappers over app.run_server and replay.replay."""
+"""``graphloc serve`` and ``graphloc replay``: thin wrappers over app.create_app + app.serve_app and replay.replay."""
 
 from __future__ import annotations
 
@@ -15,7 +15,9 @@ err = Console(stderr=True)
 
 
 def _fail(msg: str, code: int = 2) -> None:
-    err.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
+    from rich.markup import escape
+
+    err.print(f"[bold red]error:[/] {escape(msg)}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
@@ -36,7 +38,7 @@ def serve_cmd(
     from ..config import ConfigError
     from ..config.online import load_daemon_config
     from ..core.rejections import LogReadError
-    from .app import run_server
+    from .app import create_app, serve_app
     from .server import DaemonSettings
 
     for p, what in ((prior, "prior"), (map_dir, "map"), (config, "config")):
@@ -50,13 +52,16 @@ def serve_cmd(
                        prior=str(prior) if prior else None, map=str(map_dir) if map_dir else None,
                        state_dir=str(state_dir), sensors=[x.strip() for x in sensors.split(",") if x.strip()] if sensors else None)
     try:
-        s.check()
-    except ValueError as exc:
+        s.check()  # the port's range, a token off loopback
+        # the Daemon takes the state folder's lock here: a second daemon on one --state stops now, with the
+        # first's pid, before it prints that it serves or touches the journal
+        web = create_app(s)
+    except (LogReadError, ValueError, OSError) as exc:
         _fail(str(exc))
     err.print(f"graphloc daemon on http://{host}:{port}/ (ws /ws), journal {state_dir}/, "
               f"mode {'localization' if map_dir else 'mapping'}, pid {os.getpid()}")
     try:
-        run_server(s, log_level=log_level)
+        serve_app(web, log_level=log_level)
     except (LogReadError, ValueError) as exc:
         _fail(str(exc))
 
@@ -72,13 +77,25 @@ def replay_cmd(
     fmt: Optional[str] = typer.Option(None, "--format", help="reader name; default: detect"),
     max_messages: Optional[int] = typer.Option(None, "--max-messages", help="stop after this many"),
     token: Optional[str] = typer.Option(None, "--token", envvar="GRAPHLOC_TOKEN"),
+    wait: float = typer.Option(60.0, "--wait", help="seconds to wait for the daemon to answer before giving up"),
 ) -> None:
     """Stream a log to a daemon in (scaled) real time and record the poses it answers with."""
+    from rich.markup import escape
+
     from ..core.rejections import LogReadError
     from .replay import replay
 
+    if not 1 <= port <= 65535:
+        _fail(f"port {port} is not a TCP port (1..65535)")
+    if not wait >= 0:
+        _fail(f"--wait {wait}: seconds, at least 0")
+
+    def say(text: str) -> None:
+        err.print(escape(text), highlight=False, soft_wrap=True)
+
     try:
-        res = replay(log, f"ws://{host}:{port}/ws", rate, out, token, fmt, max_messages, imu_out=imu_out)
+        res = replay(log, f"ws://{host}:{port}/ws", rate, out, token, fmt, max_messages, imu_out=imu_out, wait_s=wait,
+                     say=say)
     except (LogReadError, ValueError, ConnectionError) as exc:
         _fail(str(exc))
     st = res.stats

@@ -127,12 +127,14 @@ class OnlineEstimator:
                 out.append(pr)
         return out
 
-    def relocalize(self, pose: np.ndarray, sigmas: Sequence[float] = (0.05, 0.05, 0.2, 2.0, 2.0, 2.0)) -> None:
+    def relocalize(self, pose: np.ndarray, sigmas: Optional[Sequence[float]] = (0.05, 0.05, 0.2, 2.0, 2.0, 2.0)) -> None:
         """Start (or restart) from a given world_T_body at the next keyframe: a prior with these sigmas."""
-        P = np.asarray(pose, float)
-        if P.shape != (4, 4) or not np.all(np.isfinite(P)):
-            raise ValueError("relocalization pose must be a finite 4x4 matrix")
-        self._reloc = (gtsam.Pose3(P), np.asarray(sigmas, float))
+        from .protocol import check_relocalization
+
+        # the one rule for POST /relocalize and a journaled relocalization alike (RelocalizationError is a ValueError):
+        # a finite rigid transform (orthonormal rotation, det +1, last row 0 0 0 1) and 6 finite positive sigmas
+        P, sig = check_relocalization(pose, (0.05, 0.05, 0.2, 2.0, 2.0, 2.0) if sigmas is None else sigmas)
+        self._reloc = (gtsam.Pose3(P), sig)
 
     def _relocalize_from_fix(self, msg: Stamped) -> None:
         anchor = self.builder.world_anchor()

@@ -21,6 +21,7 @@ import ipaddress
 import json
 import multiprocessing as mp
 import os
+import re
 import threading
 import time
 from dataclasses import dataclass
@@ -34,10 +35,10 @@ from ..core.rejections import Rejections
 from ..frontend.registry import reads_kind
 from ..io.source import TimeOrderGuard
 from .gcstats import GcPauses
-from .journal import ACCEPTED, REJECTED, Journal
+from .journal import ACCEPTED, QUARANTINED, REJECTED, RELOCALIZED, Journal, StateLock
 from .metrics import LatencyStats, render_prometheus
 from .propagator import ImuPropagator
-from .protocol import FrameError, decode, peek
+from .protocol import FrameError, check_relocalization, decode, peek
 from .state import PoseOut, TrajectoryLog
 
 __all__ = ["DaemonSettings", "Daemon", "is_loopback"]
@@ -64,6 +65,8 @@ class DaemonSettings:
     sensors: Optional[list[str]] = None  # None: the config's online.sensors
 
     def check(self) -> None:
+        if isinstance(self.port, bool) or not isinstance(self.port, int) or not 1 <= self.port <= 65535:
+            raise ValueError(f"port {self.port!r} is not a TCP port (1..65535)")
         if not is_loopback(self.host) and not self.token:
             raise ValueError(f"binding {self.host} (not loopback) needs a token: --token or GRAPHLOC_TOKEN")
         if self.token is not None and len(self.token) < 16:
@@ -71,6 +74,10 @@ class DaemonSettings:
 
     def spec(self) -> dict[str, Any]:
         return {"config": self.config, "prior": self.prior, "map": self.map, "sensors": list(self.sensors) if self.sensors else None}
+
+
+# how the estimator process reports an exception a message raised (worker.py): "seq N: Traceback ..."
+_RAISED = re.compile(r"seq (\d+): ")
 
 
 class _Client:
@@ -91,7 +98,20 @@ class Daemon:
         self.settings = settings
         self.cfg, self.online = load_daemon_config(settings.config)
         self.state_dir = Path(settings.state_dir)
+        # one daemon per state folder, for its whole life: a second one would append to the same journal.bin
+        self.lock = StateLock(self.state_dir)  # StateLocked (a ValueError) names the holder's pid
+        try:
+            self._init_state(settings)
+        except BaseException:
+            if getattr(self, "journal", None) is not None:
+                self.journal.close()
+            self.lock.release()
+            raise
+
+    def _init_state(self, settings: DaemonSettings) -> None:
         self.journal = Journal(self.state_dir, self.online.fsync)
+        self.quarantined: dict[int, str] = {}  # seq -> why: journaled messages every replay skips
+        self.relocalizations = 0  # accepted (and journaled) by POST /relocalize, or replayed from the journal
         self.rejections = Rejections()  # server-side: frame errors, ordering, shedding
         self.guard_rej = Rejections()
         self.guard = TimeOrderGuard(self.guard_rej, 0.0)
@@ -168,20 +188,43 @@ class Daemon:
         self._replay_journal()
 
     def _replay_journal(self) -> None:
-        """Feed every journaled message to the (new) estimator: the state after kill -9 is rebuilt from it."""
+        """Feed every journaled message to the (new) estimator: the state after kill -9 is rebuilt from it.
+
+        Relocalizations go to the estimator where they were journaled (after the message they followed);
+        a quarantined message is skipped and counted (``quarantined``), and so is one that no longer
+        decodes or passes validation (a frame an older daemon acknowledged): it is quarantined now, once,
+        instead of failing in the estimator after every restart."""
         n = 0
         self.accepted.clear()
         self.guard = TimeOrderGuard(self.guard_rej, 0.0)
         self.guard_rej.counts.clear()
         self.rejections = Rejections()
-        for seq, status, payload in self.journal.replay():
+        self.relocalizations = 0
+        self.quarantined = {seq: payload.decode(errors="replace")
+                            for seq, status, payload in self.journal.control_records() if status == QUARANTINED}
+        for seq, status, payload in self.journal.replay_all():
+            if status == QUARANTINED:
+                continue
+            if status == RELOCALIZED:
+                try:
+                    rec = json.loads(payload)
+                    P, sig = check_relocalization(rec["pose"], rec.get("sigmas"))
+                except (ValueError, KeyError, TypeError) as exc:
+                    self.rejections.add("journal_record_unreadable", f"relocalization after seq {seq}: {exc}"[:160])
+                    continue
+                self._in_q.put(("relocalize", P.reshape(-1).tolist(), None if sig is None else sig.tolist()))
+                self.relocalizations += 1
+                continue
             if status == REJECTED:
                 self.rejections.add(payload.decode(errors="replace").split(":")[0], f"seq {seq} (journal)")
                 continue
+            if seq in self.quarantined:
+                self.rejections.add("quarantined", f"seq {seq}: {self.quarantined[seq]}"[:200])
+                continue
             try:
                 fr = decode(payload, max_points=self.online.max_points)
-            except FrameError:
-                self.rejections.add("journal_record_unreadable", f"seq {seq}")
+            except FrameError as exc:
+                self._quarantine(seq, f"{exc.reason}: {exc.detail}")
                 continue
             list(self.guard.feed(fr.msg))
             self.accepted[fr.kind] = self.accepted.get(fr.kind, 0) + 1
@@ -193,6 +236,13 @@ class Daemon:
         self.in_flight = n
         self.state = "recovering" if n else "starting"
 
+    def _quarantine(self, seq: int, why: str) -> None:
+        """Journal that message ``seq`` is skipped from now on (once), and count it."""
+        if seq not in self.quarantined and 0 < seq <= self.journal.last_seq and not self.journal.closed:
+            self.quarantined[seq] = why
+            self.journal.append_control(QUARANTINED, seq, why.encode())
+        self.rejections.add("quarantined", f"seq {seq}: {why}"[:200])
+
     async def stop(self) -> None:
         for t in self._tasks:
             t.cancel()
@@ -203,6 +253,7 @@ class Daemon:
                 self._proc.terminate()
         self.journal.close()
         self.gc.close()
+        self.lock.release()
 
     async def _fsync_loop(self) -> None:
         """Batch durability every 0.2 s, the fsync itself in a thread (it releases the GIL) so a slow disk
@@ -298,6 +349,11 @@ class Daemon:
             self.worker_status, self.worker_rejected, self.worker_gc = item[1], item[2], item[3]
         elif op == "error":
             self.worker_errors = (self.worker_errors + [item[1]])[-20:]
+            # "seq N: <traceback>": the estimator raised on message N; skip it on every later replay
+            m = _RAISED.match(item[1])
+            if m is not None:
+                last = item[1].strip().splitlines()[-1] if item[1].strip() else "?"
+                self._quarantine(int(m.group(1)), f"estimator raised: {last}"[:200])
 
     def _publish(self, pose: dict, rec: Optional[tuple[float, str]]) -> None:
         text = json.dumps(pose, separators=(",", ":"))
@@ -312,11 +368,15 @@ class Daemon:
     def _reply(self, client: _Client, obj: dict) -> None:
         client.outbox.put_nowait((json.dumps(obj, separators=(",", ":")), None))
 
-    def _reject(self, client: _Client, seq: Optional[int], reason: str, detail: str = "", journal: bool = True) -> None:
+    def _reject(self, client: _Client, seq: Optional[int], reason: str, detail: str = "", journal: bool = True,
+                field: Optional[str] = None) -> None:
         self.rejections.add(reason, f"seq {seq}: {detail}" if detail else f"seq {seq}")
         if journal and seq is not None and seq == self.journal.last_seq + 1:
             self.journal.append(seq, REJECTED, f"{reason}: {detail}".encode())
-        self._reply(client, {"type": "ack", "seq": seq, "status": "rejected", "reason": reason, "detail": detail})
+        ack = {"type": "ack", "seq": seq, "status": "rejected", "reason": reason, "detail": detail}
+        if field is not None:
+            ack["field"] = field  # the message field at fault (bad_field, bad_shape, ...)
+        self._reply(client, ack)
 
     async def on_frame(self, client: _Client, buf: bytes) -> None:
         t_recv = time.perf_counter()
@@ -337,7 +397,10 @@ class Daemon:
         try:
             fr = decode(buf, max_points=self.online.max_points)
         except FrameError as exc:
-            self._reject(client, seq, exc.reason, exc.detail)
+            self._reject(client, seq, exc.reason, exc.detail, field=exc.field)
+            return
+        except Exception as exc:  # noqa: BLE001 - decode names every failure it knows; a frame never ends the connection
+            self._reject(client, seq, "undecodable_frame", f"{type(exc).__name__}: {exc}"[:160])
             return
         before = dict(self.guard_rej.counts)
         if not list(self.guard.feed(fr.msg)):
@@ -364,8 +427,17 @@ class Daemon:
         if self.in_flight >= self.online.queue_max + max(0, self.replay_left):
             self.space.clear()
 
-    def relocalize(self, pose: Optional[list] = None, sigmas: Optional[list] = None) -> None:
-        self._in_q.put(("relocalize", pose, sigmas))
+    def relocalize(self, pose: Any, sigmas: Any = None) -> int:
+        """Validate (protocol.check_relocalization: RelocalizationError names the field), journal, then queue a
+        relocalization behind every message journaled so far; returns that last seq. Journaled, a restart
+        replays it at the same place, so the relocalized pose survives a kill -9."""
+        P, sig = check_relocalization(pose, sigmas)
+        rec = {"pose": P.reshape(-1).tolist(), "sigmas": None if sig is None else sig.tolist()}
+        after = self.journal.last_seq
+        self.journal.append_control(RELOCALIZED, after, json.dumps(rec).encode())
+        self.relocalizations += 1
+        self._in_q.put(("relocalize", rec["pose"], rec["sigmas"]))
+        return after
 
     # -- views -------------------------------------------------------------------------------
 
@@ -374,6 +446,7 @@ class Daemon:
         return {"status": self.state if alive or self.state == "failed" else "estimator_down",
                 "estimator_alive": alive, "last_seq": self.journal.last_seq, "journal_records": self.journal.records,
                 "recovering_left": max(0, self.replay_left), "uptime_s": round(time.time() - self.started, 3),
+                "quarantined": len(self.quarantined), "relocalizations": self.relocalizations,
                 "estimator": self.worker_status, "errors": self.worker_errors[-3:]}
 
     def all_rejections(self) -> dict[str, dict[str, int]]:
