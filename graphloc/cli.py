@@ -35,12 +35,16 @@ def _fmt(v: Optional[float], unit: str = "", nd: int = 4) -> str:
 
 
 def _print_eval(res: dict) -> None:
+    from .eval.evaluate import ate_lines
+
     t = Table(title="Trajectory error", show_header=True, header_style="bold")
-    t.add_column("metric")
+    t.add_column("metric", no_wrap=True)
     t.add_column("value", justify="right")
+    for label, value in ate_lines(res["ate"]):
+        t.add_row(label, value)
     ate = res["ate_m"]
-    t.add_row(f"ATE ({res['align']}) RMSE", _fmt(ate["rmse"], " m"))
-    t.add_row("ATE mean / median / max", f"{ate['mean']:.4f} / {ate['median']:.4f} / {ate['max']:.4f} m")
+    name = {"none": "absolute", "se3": "SE3-aligned", "sim3": "Sim3-aligned"}[res["align"]]
+    t.add_row(f"ATE {name} mean / median / max", f"{ate['mean']:.4f} / {ate['median']:.4f} / {ate['max']:.4f} m")
     rp = res["rpe"]
     t.add_row(f"RPE ({rp['delta']:g} {rp['unit']}) trans RMSE", _fmt(rp["translation_m"]["rmse"], " m"))
     t.add_row("RPE rot RMSE", _fmt(rp["rotation_deg"]["rmse"], " deg"))
@@ -54,6 +58,32 @@ def _print_eval(res: dict) -> None:
     t.add_row("ordered NN distance mean / RMSE", f"{nn['mean']:.4f} / {nn['rmse']:.4f} m")
     t.add_row("poses matched", f"{res['n_matched']} of {res['n_est']} est, {res['n_ref']} ref")
     console.print(t)
+    fr = res["ate"]["frames"]
+    if fr["estimate_re_expressed_in_reference_datum"]:
+        console.print("estimate re-expressed in the reference's datum (its ENU frame) before comparing", highlight=False)
+    elif fr["reason"]:
+        console.print(fr["reason"], highlight=False)
+
+
+def _gt_datum(text: Optional[str]):
+    """--gt-datum LAT,LON,ALT as a Datum (a bad one is a one-line error)."""
+    if text is None:
+        return None
+    from .geo import Datum
+
+    try:
+        return Datum.parse(text)
+    except ValueError as exc:
+        _fail(f"--gt-datum: {exc}")
+
+
+def _read_reference(gt: Path, gt_datum):
+    """The reference trajectory with its datum: its own record, the simulator's manifest.json beside it, --gt-datum."""
+    from .eval.frames import with_reference_datum
+    from .io.trajectory_files import read_trajectory
+
+    ref, _source = with_reference_datum(read_trajectory(gt), gt, gt_datum)
+    return ref
 
 
 def _print_relations(res: dict) -> None:
@@ -74,35 +104,40 @@ def _print_relations(res: dict) -> None:
 def eval_cmd(
     est: Path = typer.Argument(..., help="estimate: TUM/KITTI/CSV/GeoJSON trajectory, or a log (its odometry track)"),
     gt: Path = typer.Argument(..., help="reference trajectory file, or a Kuemmerle .relations file"),
-    align: str = typer.Option("se3", help="se3 | sim3 | none"),
+    align: str = typer.Option("se3", help="se3 | sim3 | none: the figure under ate_m, the plot's and the ordered NN's "
+                              "(the absolute and SE3-aligned ATE are always both reported)"),
+    gt_datum: Optional[str] = typer.Option(None, "--gt-datum", help="LAT,LON,ALT of the reference's local ENU frame, "
+                                           "when neither its file nor a manifest.json beside it records one"),
     max_dt: float = typer.Option(0.01, help="time tolerance pairing estimate and reference poses [s]"),
     rpe_delta: float = typer.Option(1.0, help="RPE pair spacing"),
     rpe_unit: str = typer.Option("frames", help="frames | m"),
     plot: Optional[Path] = typer.Option(None, help="write a PNG of the route coloured by error"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="write every figure as JSON"),
 ) -> None:
-    """ATE, RPE, KITTI and RIT relative errors, the ordered-NN distance; or the relation error."""
+    """ATE (absolute and SE3-aligned), RPE, KITTI and RIT relative errors, the ordered-NN distance; or the relation error."""
     from .core.rejections import LogReadError
     from .eval.evaluate import evaluate, evaluate_relations, load_estimate
-    from .io.trajectory_files import read_trajectory
 
     if align not in ("se3", "sim3", "none"):
         _fail(f"--align must be se3, sim3 or none, not {align!r}")
+    datum = _gt_datum(gt_datum)
     try:
         estimate = load_estimate(est)
         if gt.suffix == ".relations":
             res = evaluate_relations(estimate, gt)
             _print_relations(res)
         else:
-            reference = read_trajectory(gt)
+            reference = _read_reference(gt, datum)
             res = evaluate(estimate, reference, align=align, max_dt=max_dt, rpe_delta=rpe_delta, rpe_unit=rpe_unit)
             _print_eval(res)
             if plot is not None:
                 from .eval import metrics as M
+                from .eval.frames import relate
                 from .eval.plots import plot_error_map
 
-                a = M.ate(estimate, reference, align=align, max_dt=max_dt)
-                plot_error_map(a.aligned, a.reference, a.errors, plot, title=f"{est.name} vs {gt.name}")
+                a = M.ate(relate(estimate, reference)[0], reference, align=align, max_dt=max_dt)
+                name = {"none": "absolute", "se3": "SE3-aligned", "sim3": "Sim3-aligned"}[align]
+                plot_error_map(a.aligned, a.reference, a.errors, plot, title=f"{est.name} vs {gt.name} ({name})")
                 console.print(f"plot: {plot}")
     except (LogReadError, ValueError) as exc:
         _fail(str(exc))
@@ -153,11 +188,16 @@ def _open_log(log: Path, cfg):
     return open_source(log, cfg.input.format, **opts)
 
 
-def _kinds_in(log: Path, cfg, head: int = 20000) -> set[str]:
-    """Message kinds of a log from its first messages: cheap, and the log is then streamed, not held."""
+def _kinds_in(log: Path, cfg, head: int = 20000, geodetic: Optional[list] = None) -> set[str]:
+    """Message kinds of a log from its first messages: cheap, and the log is then streamed, not held.
+    ``geodetic``: a list that gets True appended when a geodetic GNSS fix (one that sets a datum) is among them."""
+    from .types import GnssFix
+
     kinds: set[str] = set()
     for i, m in enumerate(_open_log(log, cfg)):
         kinds.add(m.kind)
+        if geodetic is not None and not geodetic and isinstance(m, GnssFix):
+            geodetic.append(True)
         if i >= head:
             break
     return kinds
@@ -177,20 +217,25 @@ def optimise_cmd(
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML config (see data/configs/)"),
     prior: Optional[Path] = typer.Option(None, "--prior", help="building prior file (graphloc-prior ingest)"),
     sensors: Optional[str] = typer.Option(None, help="comma list of odom,imu,gnss (default: all the log has)"),
-    gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth trajectory: adds ATE to the report"),
+    gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth trajectory: adds the absolute and the "
+                                      "SE3-aligned ATE to the console, summary.json and report.html"),
+    gt_datum: Optional[str] = typer.Option(None, "--gt-datum", help="LAT,LON,ALT of the ground truth's local ENU "
+                                           "frame, when neither its file nor a manifest.json beside it records one"),
 ) -> None:
     """Batch fusion of a whole log into one optimised trajectory, with report and rejections."""
     from .config import ConfigError, load_config
     from .core.rejections import LogReadError
     from .frontend.registry import SENSOR_KINDS, SENSOR_NAMES, with_prior_lines
-    from .io.trajectory_files import read_trajectory
     from .pipeline import OfflinePipeline
     from .run_outputs import write_run_outputs
 
+    ref_datum = _gt_datum(gt_datum)
     try:
         cfg = load_config(config)
-        present = _kinds_in(log, cfg)
-    except (ConfigError, LogReadError) as exc:
+        geodetic: list = []
+        present = _kinds_in(log, cfg, geodetic=geodetic)
+        reference = _read_reference(gt, ref_datum) if gt is not None else None  # a bad file fails before the run
+    except (ConfigError, LogReadError, ValueError) as exc:
         _fail(str(exc))
     wanted = [s.strip() for s in sensors.split(",")] if sensors else list(cfg.sensors.default)
     unknown = [s for s in wanted if s not in SENSOR_NAMES]
@@ -213,6 +258,9 @@ def optimise_cmd(
             buildings = pr.outline_rings()
         except Exception as exc:  # a bad prior file is a clear error, not a traceback
             _fail(f"{prior}: cannot load prior ({exc})")
+    if reference is not None and reference.datum is None and (prior is not None or ("gnss" in use and geodetic)):
+        _fail(f"{gt}: records no datum (no datum comment or sidecar, no manifest.json beside it), and this run "
+              "will be in ENU at a datum (the prior's or its first GNSS fix's): give --gt-datum LAT,LON,ALT")
     try:
         if prior is not None:
             use = with_prior_lines(use, cfg)
@@ -226,19 +274,44 @@ def optimise_cmd(
                       TimeElapsedColumn(), console=err_console, transient=True) as prog:
             task = prog.add_task(f"fusing {', '.join(use)} from {log.name}", total=None)
             result = pipe.run(_streamed(src, prog, task))
-        reference = read_trajectory(gt) if gt is not None else None
     except (ValueError, LogReadError) as exc:
         _fail(str(exc))
     extra = {"log": str(log), "sensors": use, "reader": {"counts": dict(src.counts), "rejected": dict(src.rejections.counts)}}
-    summary = write_run_outputs(result, out, extra=extra, reference=reference, buildings=buildings)
+    header = ("graphloc optimise: the resolved config of this run, every field (defaults and 'auto' choices as the\n"
+              f"run made them; sensors.default = the sensors it fused). Repeat it with\n"
+              f"  graphloc optimise {log} -c config.yaml{f' --prior {prior}' if prior is not None else ''} -o OUT\n"
+              "(the log and a --prior are not part of a config)")
+    kw = dict(extra=extra, buildings=buildings, config=pipe.cfg, sensors=use, config_header=header)
+    from .eval.frames import FrameError
+
+    try:
+        summary = write_run_outputs(result, out, reference=reference, **kw)
+    except FrameError as exc:  # the ground truth cannot be related to the run's frame: the run is still written
+        write_run_outputs(result, out, **kw)
+        _fail(f"{exc} (outputs in {out}/ written without the ATE)")
     fp = summary["final_position_enu"]
-    console.print(f"{summary['n_keyframes']} keyframes, final position ({fp[0]:.3f}, {fp[1]:.3f}, {fp[2]:.3f}) m")
+    console.print(f"{summary['n_keyframes']} keyframes ({summary['n_poses']} poses in trajectory.tum), "
+                  f"final position ({fp[0]:.3f}, {fp[1]:.3f}, {fp[2]:.3f}) m")
     for source, reasons in summary["rejected"].items():
         for reason, n in reasons.items():
             console.print(f"  rejected {source}: {reason} x{n}")
-    if "ate_rmse_m" in summary:
-        console.print(f"ATE RMSE {summary['ate_rmse_m']:.3f} m")
-    console.print(f"outputs in {out}/ (trajectory.tum, trajectory.kitti, summary.json, report.html)")
+    lost = [f for f in summary.get("config_not_round_tripped", [])
+            if not f.startswith("sensors.") or f.split(".")[1] in use or f.split(".")[1] == "default"]
+    if lost:
+        err_console.print(f"[yellow]warning:[/] config.yaml cannot hold {', '.join(lost)} as this run had it: "
+                          "a run from it may differ", highlight=False)
+    if "ate" in summary:
+        from .eval.evaluate import ate_lines
+
+        for label, value in ate_lines(summary["ate"]):
+            console.print(f"{label}: {value}" if not label.startswith("  ") else f"  {label.strip()}: {value}",
+                          highlight=False)
+        if summary["ate"]["frames"]["estimate_re_expressed_in_reference_datum"]:
+            console.print("  (the trajectory re-expressed in the ground truth's datum before comparing)", highlight=False)
+        elif summary["ate"]["frames"]["reason"]:
+            console.print(f"  ({summary['ate']['frames']['reason']})", highlight=False)
+    console.print(f"outputs in {out}/ (trajectory.tum at every scan, keyframes.tum, trajectory.kitti, config.yaml, "
+                  "summary.json, report.html)")
 
 
 @app.command("demo")

@@ -63,7 +63,8 @@ def _step_husky(out: Path, console: Console) -> dict:
                 out / "husky_tracks.png", title="Husky test1.bag: wheel odometry against GNSS")
     closure = float(np.linalg.norm(gnss.positions[-1, :2] - gnss.positions[0, :2]))
     console.print(f"  Husky bag: {stats['counts']} messages; GNSS path {gnss.path_length():.1f} m, "
-                  f"end-to-start {closure:.2f} m; wheel odometry vs GNSS ATE {res['ate_m']['rmse']:.2f} m RMSE")
+                  f"end-to-start {closure:.2f} m; wheel odometry vs GNSS ATE (SE3-aligned: the odometry frame has no "
+                  f"datum) {res['ate_m']['rmse']:.2f} m RMSE")
     return {"husky": {"reader": stats, "gnss_end_to_start_m": closure, "odom_vs_gnss": res}}
 
 
@@ -107,10 +108,17 @@ def _step_prior(out: Path, console: Console) -> dict:
 
 
 def _step_simulated_drive(out: Path, console: Console) -> dict:
+    """Odometry-only and fused runs of a simulated drive, both scored under both alignments.
+
+    Both runs are put on the simulator's datum (what a --prior gives the CLI: the world frame the map is in);
+    neither is given the ground truth. The absolute figure (no alignment) is what a world-anchored run is
+    judged by: odometry alone starts at the datum's origin with no heading and cannot know where it is; the
+    SE3-aligned figure shows the shape of the track alone.
+    """
     import shutil
 
     from .config import load_config
-    from .eval import metrics as M
+    from .eval.evaluate import ate_figures, public
     from .geo import Datum
     from .io.source import open_source
     from .io.trajectory_files import read_trajectory
@@ -128,21 +136,33 @@ def _step_simulated_drive(out: Path, console: Console) -> dict:
     msgs = open_source(sim.bag).read_all()
     gcfg = load_config(DATA_DIR / "configs" / "sim_urban.yaml")
     gt = read_trajectory(sim.ground_truth)
-    figures = {}
-    for name, sensors, align in (("odometry", ["lidar", "imu", "odom"], "se3"), ("fused", ["lidar", "imu", "odom", "gnss"], "none")):
+    figures: dict = {}
+    for name, sensors in (("odometry", ["lidar", "imu", "odom"]), ("fused", ["lidar", "imu", "odom", "gnss"])):
         res = OfflinePipeline(gcfg, sensors, datum=Datum.from_dict(man["datum"])).run(msgs)
-        write_run_outputs(res, out / f"sim_{name}", extra={"log": str(sim.bag), "sensors": sensors}, reference=gt)
-        a = M.ate(res.trajectory, gt, align=align, max_dt=0.003)
-        figures[name] = a.stats.rmse
-        figures[name + "_horizontal"] = float(np.sqrt(np.mean(np.sum((a.aligned.positions - a.reference.positions)[:, :2] ** 2, 1))))
+        s = write_run_outputs(res, out / f"sim_{name}", extra={"log": str(sim.bag), "sensors": sensors}, reference=gt)
+        # the same figures from the dense trajectory write_run_outputs scored, at the demo's tighter pairing
+        fig = public(ate_figures(res.dense_trajectory(), gt, max_dt=0.003))
+        figures[name] = {"absolute": fig["absolute"], "se3": fig["se3"], "run_summary_ate": s["ate"]}
     g = man["stats"]["gnss"]
+
+    def row(name: str) -> str:
+        a, b = figures[name]["absolute"], figures[name]["se3"]
+        return (f"{name} absolute {a['rmse']:.2f} m ({a['horizontal']['rmse']:.2f} m horizontal), "
+                f"SE3-aligned {b['rmse']:.2f} m ({b['horizontal']['rmse']:.2f} m horizontal)")
+
     console.print(f"  simulated 300 m through {man['stats']['world']['buildings_true']} real OSM buildings "
                   f"({man['stats']['topics'].get('/points', 0)} scans; GNSS horizontal error {g['horizontal_error_rms_m']:.1f} m RMS, "
-                  f"NLOS in {g['epochs_with_nlos']} of {g['epochs']} epochs): ATE odometry (SE3-aligned) "
-                  f"{figures['odometry']:.2f} m, fused {figures['fused']:.2f} m ({figures['fused_horizontal']:.2f} m horizontal); "
+                  f"NLOS in {g['epochs_with_nlos']} of {g['epochs']} epochs): ATE {row('odometry')}; {row('fused')}; "
                   f"report: {out / 'sim_fused' / 'report.html'}")
-    return {"sim_urban": {"ate_odometry_m": figures["odometry"], "ate_fused_m": figures["fused"],
-                          "ate_fused_horizontal_m": figures["fused_horizontal"], "gnss_horizontal_rms_m": g["horizontal_error_rms_m"]}}
+    fo, ff = figures["odometry"], figures["fused"]
+    return {"sim_urban": {
+        "ate_odometry_absolute_m": fo["absolute"]["rmse"], "ate_odometry_se3_m": fo["se3"]["rmse"],
+        "ate_fused_absolute_m": ff["absolute"]["rmse"], "ate_fused_se3_m": ff["se3"]["rmse"],
+        "ate_odometry_absolute_horizontal_m": fo["absolute"]["horizontal"]["rmse"],
+        "ate_fused_absolute_horizontal_m": ff["absolute"]["horizontal"]["rmse"],
+        "ate_odometry_se3_horizontal_m": fo["se3"]["horizontal"]["rmse"],
+        "ate_fused_se3_horizontal_m": ff["se3"]["horizontal"]["rmse"],
+        "figures": figures, "gnss_horizontal_rms_m": g["horizontal_error_rms_m"]}}
 
 
 def _step_cone_track(out: Path, console: Console) -> dict:

@@ -37,13 +37,14 @@ class PipelineResult:
     smoother: dict[str, Any] = field(default_factory=dict)
 
     def dense_trajectory(self) -> Trajectory:
-        """A pose per scan where a frontend registers more scans than keyframes (the LiDAR), else the keyframes."""
-        dense = next((d for d in (fe.dense_poses(self.graph, self.values) for fe in self.frontends.values())
-                      if d is not None), None)
-        if dense is None or len(dense[0]) < 2:
-            return self.trajectory
-        t, P = dense
-        return Trajectory(t, P, datum=self.trajectory.datum)
+        """A pose for every scan or odometry message where a frontend can place them (``dense_poses``: the
+        LiDAR's scans first, by ``hint_rank``, else the wheel odometry's messages); else the keyframes.
+        What ``trajectory.tum`` holds; the keyframes alone are ``trajectory``."""
+        for fe in sorted(self.frontends.values(), key=lambda f: f.hint_rank):
+            d = fe.dense_poses(self.graph, self.values)
+            if d is not None and len(d[0]) >= 2:
+                return Trajectory(d[0], d[1], datum=self.trajectory.datum)
+        return self.trajectory
 
     def rejected(self) -> dict[str, dict[str, int]]:
         out = {"stream": dict(self.stream_rejections.counts)}

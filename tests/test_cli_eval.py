@@ -17,7 +17,8 @@ def test_eval_two_files_prints_and_writes_json(tmp_path):
     r = runner.invoke(app, ["eval", str(tmp_path / "est.csv"), str(tmp_path / "gt.tum"), "--json", str(tmp_path / "r.json"),
                             "--plot", str(tmp_path / "e.png")])
     assert r.exit_code == 0, r.output
-    assert "ATE (se3) RMSE" in r.output and "KITTI rel. error" in r.output
+    assert "ATE SE3-aligned RMSE" in r.output and "ATE absolute (unaligned, no datum) RMSE" in r.output
+    assert "KITTI rel. error" in r.output
     res = json.loads((tmp_path / "r.json").read_text())
     assert res["n_matched"] == 3000
     assert 0.2 < res["ate_m"]["rmse"] < 2.0
@@ -93,3 +94,28 @@ def test_eval_fractional_frame_delta_is_one_line(tmp_path):
     write_trajectory(est, tmp_path / "est.tum")
     r = runner.invoke(app, ["eval", str(tmp_path / "est.tum"), str(tmp_path / "gt.tum"), "--rpe-delta", "2.5"])
     assert r.exit_code == 2 and "whole number" in r.output
+
+
+def test_absolute_and_se3_figures_are_evos(tmp_path):
+    """Both ATE figures `graphloc eval` prints are evo_ape's: without alignment, and with -a (SE3)."""
+    from evo.core import metrics as em
+    from evo.core import sync
+    from evo.tools import file_interface
+
+    gt, est = make_drive(800, seed=11)
+    write_trajectory(gt, tmp_path / "gt.tum")
+    write_trajectory(est, tmp_path / "est.tum")
+    r = runner.invoke(app, ["eval", str(tmp_path / "est.tum"), str(tmp_path / "gt.tum"), "--json", str(tmp_path / "r.json")])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "r.json").read_text())["ate"]
+    for key, align in (("absolute", False), ("se3", True)):
+        ref = file_interface.read_tum_trajectory_file(str(tmp_path / "gt.tum"))
+        e = file_interface.read_tum_trajectory_file(str(tmp_path / "est.tum"))
+        ref, e = sync.associate_trajectories(ref, e, max_diff=0.01)
+        if align:
+            e.align(ref)
+        ape = em.APE(em.PoseRelation.translation_part)
+        ape.process_data((ref, e))
+        for stat in ("rmse", "mean", "max"):
+            assert abs(res[key][stat] - ape.get_statistic(em.StatisticsType[stat])) < 1e-6
+    assert res["absolute"]["rmse"] > 1.5 * res["se3"]["rmse"]

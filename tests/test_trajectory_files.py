@@ -80,3 +80,10 @@ def test_gtsam_gps_csv(shared_data):
     tr = read_trajectory(shared_data / "gtsam_real_examples" / "KittiGps_converted.txt", "csv")
     assert len(tr) == 470
     assert -115 < tr.positions[:, 0].min() < -113 and 409 < tr.positions[:, 0].max() < 411
+
+
+def test_kitti_without_datum_drops_a_stale_sidecar(tmp_path, traj):
+    p = write_trajectory(traj, tmp_path / "c.kitti")
+    assert (tmp_path / "c.kitti.datum.json").exists()
+    write_trajectory(Trajectory(traj.timestamps, traj.poses), p)  # the same name again, no datum this time
+    assert not (tmp_path / "c.kitti.datum.json").exists() and read_trajectory(p).datum is None

@@ -2,6 +2,11 @@
 
 The CLI's ``graphloc eval`` is a thin wrapper over ``evaluate``; a Python user gets the same
 figures as a dict (evo's split between library and command line).
+
+Frames first (``graphloc.eval.frames.relate``): an estimate at another datum than its reference is
+re-expressed at the reference's datum before anything is compared; the absolute trajectory error (no
+alignment, the figure for a world-anchored run) and the SE3-aligned one are both reported, each split
+into horizontal and vertical and, along the reference heading, longitudinal and lateral.
 """
 
 from __future__ import annotations
@@ -13,18 +18,139 @@ import numpy as np
 
 from ..types import Trajectory
 from . import metrics as M
+from .frames import FrameRelation, relate
 
-__all__ = ["evaluate", "evaluate_relations", "load_estimate"]
+__all__ = ["ate_figures", "ate_lines", "evaluate", "evaluate_relations", "load_estimate", "public"]
+
+_LABELS = {"absolute": "ATE absolute (no alignment)", "se3": "ATE SE3-aligned", "sim3": "ATE Sim3-aligned"}
+
+
+def _reference_heading(ref: Trajectory) -> tuple[np.ndarray, str]:
+    """Unit horizontal heading per reference pose (NaN where there is none), and where it came from.
+
+    The reference's body x axis when it has orientations; for a position-only reference (every rotation
+    the identity: a GNSS track) the direction of travel between its neighbouring positions.
+    """
+    R = ref.rotations
+    if len(R) and not np.allclose(R, np.eye(3), atol=1e-12):
+        h, source = R[:, :2, 0].copy(), "orientation"
+        small = np.linalg.norm(h, axis=1) < 1e-3  # pointing (nearly) straight up or down
+    else:
+        h, source = (np.gradient(ref.positions[:, :2], axis=0) if len(ref) > 1 else np.zeros((len(ref), 2))), "travel"
+        small = np.linalg.norm(h, axis=1) < 1e-6  # standing still
+    n = np.linalg.norm(h, axis=1)
+    h = h / np.where(n > 0, n, 1.0)[:, None]
+    h[small] = np.nan
+    return h, source
+
+
+def _error_parts(res: M.AteResult) -> dict[str, Any]:
+    """evo's statistics of the 3D error, and of its horizontal, vertical, longitudinal and lateral parts."""
+    d = res.aligned.positions - res.reference.positions  # estimate minus reference, in the reference's frame
+    out: dict[str, Any] = res.stats.to_dict()
+    out["horizontal"] = M.ErrorStats.of(np.linalg.norm(d[:, :2], axis=1)).to_dict()
+    out["vertical"] = M.ErrorStats.of(np.abs(d[:, 2])).to_dict()
+    h, source = _reference_heading(res.reference)
+    ok = np.all(np.isfinite(h), axis=1)
+    if res.reference.path_length() > 1.0 and ok.sum() >= max(2, len(ok) // 2):  # a drive, not a standstill
+        lon = np.einsum("ij,ij->i", d[ok, :2], h[ok])
+        lat = d[ok, 1] * h[ok, 0] - d[ok, 0] * h[ok, 1]  # positive: estimate left of the reference
+        out["longitudinal"] = M.ErrorStats.of(np.abs(lon)).to_dict()
+        out["lateral"] = M.ErrorStats.of(np.abs(lat)).to_dict()
+        out["heading_from"] = source
+    else:
+        out["longitudinal"] = out["lateral"] = None
+        out["heading_from"] = None
+    return out
+
+
+def ate_figures(est: Trajectory, ref: Trajectory, max_dt: float = 0.01, extra_align: Optional[str] = None,
+                matched: bool = False, relation: Optional[FrameRelation] = None) -> dict[str, Any]:
+    """The absolute (no alignment) and SE3-aligned ATE of ``est`` against ``ref``, frames related first.
+
+    ``est`` is put into ``ref``'s frame by :func:`graphloc.eval.frames.relate` unless ``relation`` says it
+    already is. ``headline`` names the figure that counts: the absolute one for a world-anchored estimate
+    (it has a datum), the aligned one for a run with no world frame, whose absolute error is only labelled
+    as such (or withheld when the reference is at a datum and the estimate is not). ``extra_align``
+    ('sim3') adds that alignment too. Keys ``_results`` (the ``AteResult`` objects) are for callers' plots.
+    """
+    if relation is None:
+        est, relation = relate(est, ref)
+    e, r = (est, ref) if matched else M.associate(est, ref, max_dt)
+    results: dict[str, M.AteResult] = {}
+    out: dict[str, Any] = {"headline": "absolute" if relation.world_anchored else "se3", "frames": relation.to_dict(),
+                           "n_matched": len(e)}
+    if relation.absolute:
+        results["absolute"] = M.ate(e, r, align="none", matched=True)
+        out["absolute"] = _error_parts(results["absolute"])
+    else:
+        out["absolute"] = None
+    out["absolute_unavailable"] = None if relation.absolute else relation.reason
+    try:
+        results["se3"] = M.ate(e, r, align="se3", matched=True)
+        out["se3"], out["se3_unavailable"] = _error_parts(results["se3"]), None
+    except ValueError as exc:  # degenerate geometry (every position on a line): Umeyama has no unique answer
+        if out["absolute"] is None:
+            raise
+        out["se3"], out["se3_unavailable"], out["headline"] = None, str(exc), "absolute"
+    if extra_align == "sim3":
+        results["sim3"] = M.ate(e, r, align="sim3", matched=True)
+        out["sim3"] = _error_parts(results["sim3"])
+        out["sim3"]["scale"] = results["sim3"].scale
+    out["_results"] = results
+    return out
+
+
+def _part_rows(label: str, p: Optional[dict[str, Any]], why: Optional[str]) -> list[tuple[str, str]]:
+    if p is None:
+        return [(f"{label} RMSE", f"- ({why})")]
+    rows = [(f"{label} RMSE", f"{p['rmse']:.4f} m"),
+            ("  horizontal / vertical RMSE", f"{p['horizontal']['rmse']:.4f} / {p['vertical']['rmse']:.4f} m")]
+    if p.get("longitudinal"):
+        rows.append(("  longitudinal / lateral RMSE", f"{p['longitudinal']['rmse']:.4f} / {p['lateral']['rmse']:.4f} m"))
+    return rows
+
+
+def ate_lines(fig: dict[str, Any]) -> list[tuple[str, str]]:
+    """(label, figure) rows of an ``ate_figures`` result, the headline first: what the console and report show."""
+    abs_label = _LABELS["absolute"]
+    if not fig["frames"]["world_anchored"]:  # the reason is in fig["frames"]["reason"]
+        abs_label = "ATE absolute (unaligned, no datum)"
+    absolute = _part_rows(abs_label, fig["absolute"], fig["absolute_unavailable"])
+    se3 = _part_rows(_LABELS["se3"], fig["se3"], fig.get("se3_unavailable"))
+    rows = absolute + se3 if fig["headline"] == "absolute" else se3 + absolute
+    if "sim3" in fig:
+        rows += _part_rows(_LABELS["sim3"], fig["sim3"], None) + [("  scale", f"{fig['sim3']['scale']:.6f}")]
+    return rows
+
+
+def public(fig: dict[str, Any]) -> dict[str, Any]:
+    """An ``ate_figures`` result without its result objects (what goes into JSON)."""
+    return {k: v for k, v in fig.items() if not k.startswith("_")}
 
 
 def evaluate(est: Trajectory, ref: Trajectory, align: str = "se3", max_dt: float = 0.01,
              rpe_delta: float = 1, rpe_unit: str = "frames") -> dict[str, Any]:
-    """ATE, RPE, KITTI and RIT segment errors on time-matched poses; ordered-NN on all positions."""
+    """ATE (absolute and SE3-aligned), RPE, KITTI and RIT segment errors on time-matched poses; ordered-NN.
+
+    ``est`` is first put into ``ref``'s frame (``frames.relate``: re-expressed at the reference's datum;
+    a ValueError when the reference has no datum and the estimate has one). ``align`` picks the figure
+    under ``ate_m`` and the positions the ordered-NN distance uses; ``ate`` holds both ATE figures.
+    """
+    M._check_align(align)
+    est, relation = relate(est, ref)
+    if align == "none" and not relation.absolute:
+        raise ValueError(f"no unaligned comparison: {relation.reason}; use an alignment (se3 or sim3)")
     out: dict[str, Any] = {"align": align, "n_est": len(est), "n_ref": len(ref)}
     e, r = M.associate(est, ref, max_dt)
-    res = M.ate(e, r, align=align, matched=True)
+    fig = ate_figures(e, r, matched=True, relation=relation, extra_align="sim3" if align == "sim3" else None)
+    key = "absolute" if align == "none" else align
+    if key not in fig["_results"]:
+        raise ValueError(fig["se3_unavailable"])
+    res = fig["_results"][key]
     out["n_matched"] = len(e)
     out["ate_m"] = res.stats.to_dict()
+    out["ate"] = public(fig)
     out["alignment"] = {"transform": res.transform.tolist(), "scale": res.scale}
     rp = M.rpe(e, r, delta=rpe_delta, unit=rpe_unit, matched=True)
     out["rpe"] = {"delta": rp.delta, "unit": rp.unit, "translation_m": rp.translation.to_dict(),

@@ -60,11 +60,12 @@ def _route_figure(tracks: Sequence[tuple[str, np.ndarray]], buildings: Sequence[
     return fig
 
 
-def _error_figure(t: np.ndarray, err: np.ndarray):
+def _error_figure(t: np.ndarray, err: np.ndarray, label: str = "position error"):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 3))
     ax.plot(t - t[0], err, lw=1)
+    ax.set_title(label, fontsize=9)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("position error [m]")
     ax.grid(alpha=0.3)
@@ -87,16 +88,28 @@ def _residual_figure(res: dict[str, np.ndarray]):
 
 def write_report(path: Path, summary: dict[str, Any], trajectory: Trajectory, residuals: dict[str, np.ndarray],
                  buildings: Sequence[np.ndarray] = (), fixes: Optional[np.ndarray] = None,
-                 reference: Optional[Trajectory] = None, errors: Optional[tuple[np.ndarray, np.ndarray]] = None) -> Path:
+                 reference: Optional[tuple[str, np.ndarray]] = None,
+                 errors: Optional[tuple[np.ndarray, np.ndarray, str]] = None,
+                 ate_rows: Optional[Sequence[tuple[str, str]]] = None) -> Path:
+    """``reference``: (label, positions in the run's frame); ``errors``: (times, errors, which ATE they are);
+    ``ate_rows``: the labelled ATE figures, headline first (``graphloc.eval.evaluate.ate_lines``)."""
     tracks = [("optimised", trajectory.positions)]
     if reference is not None:
-        tracks.insert(0, ("ground truth", reference.positions))
+        tracks.insert(0, reference)
     parts = [f"<h1>graphloc optimise report</h1><p>{html.escape(str(summary.get('log', '')))}</p>"]
     parts.append("<h2>Summary</h2><table>")
-    for key in ("n_keyframes", "final_position_enu", "ate_rmse_m", "scans_per_s", "sensors"):
+    for key in ("n_keyframes", "n_poses", "final_position_enu", "scans_per_s", "sensors"):
         if key in summary:
             parts.append(f"<tr><th>{key}</th><td>{html.escape(str(summary[key]))}</td></tr>")
     parts.append("</table>")
+    if ate_rows:
+        parts.append("<h2>Trajectory error against the reference</h2><table>")
+        for label, value in ate_rows:
+            parts.append(f"<tr><th>{html.escape(label)}</th><td>{html.escape(value)}</td></tr>")
+        parts.append("</table>")
+        reason = (summary.get("ate") or {}).get("frames", {}).get("reason")
+        if reason:
+            parts.append(f"<p>{html.escape(reason)}</p>")
     parts.append(f"<h2>Route</h2><img src='data:image/png;base64,{_png(_route_figure(tracks, buildings, fixes))}'/>")
     if errors is not None:
         parts.append(f"<h2>Error along the route</h2><img src='data:image/png;base64,{_png(_error_figure(*errors))}'/>")

@@ -165,6 +165,33 @@ class WheelOdometryFrontend(Frontend):
     def offers(self) -> Hints:
         return Hints(motion=self.predict, motion_many=self.predict_many)
 
+    def dense_poses(self, pg: PoseGraph, values: gtsam.Values) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """world_T_body at each accepted message from the first keyframe on, each placed from the keyframe
+        before it by this odometry's own motion; None when the messages are the keyframes already."""
+        times = np.asarray(self.times, dtype=np.float64)
+        kf_t = np.asarray(pg.times, dtype=np.float64)
+        if len(times) == 0 or len(kf_t) == 0:
+            return None
+        times = times[times >= kf_t[0]]
+        if len(times) == len(kf_t) and np.array_equal(times, kf_t):
+            return None
+        owner = np.searchsorted(kf_t, times, side="right") - 1  # the keyframe at or before each message
+        out_t, out_p = [], []
+        for k in np.unique(owner):
+            sel = times[owner == k]
+            base = values.atPose3(X(int(k)))
+            on_kf = sel == kf_t[k]
+            rel = iter(self.predict_many(float(kf_t[k]), [float(t) for t in sel[~on_kf]]) if (~on_kf).any() else [])
+            for t, same in zip(sel, on_kf):
+                d = None if same else next(rel)
+                if same:
+                    out_t.append(float(t))
+                    out_p.append(base.matrix())
+                elif d is not None:  # the odometry cannot tell across a gap: no pose there
+                    out_t.append(float(t))
+                    out_p.append(base.compose(d).matrix())
+        return np.asarray(out_t), np.asarray(out_p).reshape(-1, 4, 4)
+
     def forget_before(self, t: float, i_keep: int) -> int:
         n = max(0, bisect.bisect_left(self.times, t) - 1)  # the sample before t still holds at t
         del self.times[:n]

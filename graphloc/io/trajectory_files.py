@@ -152,6 +152,8 @@ def _write_kitti(traj: Trajectory, path: Path) -> None:
     _atomic_write_text(times_p, "".join(f"{t:.9f}\n" for t in traj.timestamps))
     if traj.datum is not None:
         _atomic_write_text(datum_p, json.dumps(traj.datum.to_dict(), indent=2) + "\n")
+    elif datum_p.exists():  # a sidecar left by an earlier file of this name would give these poses its datum
+        datum_p.unlink()
 
 
 def _read_kitti(path: Path) -> Trajectory:
