@@ -39,3 +39,14 @@ def test_a_folder_is_not_a_config(tmp_path):
 def test_shipped_configs_load(path):
     cfg, online = load_daemon_config(path)
     assert isinstance(cfg, GraphlocConfig) and online.lag_s > 0
+
+
+def test_every_default_is_a_valid_value_and_round_trips():
+    """A default is validated like a user's value (a stray comma once made a Field a tuple default)."""
+    from graphloc.config.online import OnlineConfig
+    from graphloc.config.sim import TrackSimConfig, UrbanSimConfig
+
+    for model in (GraphlocConfig, OnlineConfig, UrbanSimConfig, TrackSimConfig):
+        a = model()
+        assert model.model_validate(a.model_dump(mode="json")) == a
+    assert GraphlocConfig().sensors.buildings.factor.mode == "aligned_pose"

@@ -18,7 +18,7 @@ __all__ = ["BuildingLinesConfig", "VirtualScanConfig", "SegmentConfig", "Associa
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False, validate_default=True)
 
 
 class VirtualScanConfig(_Model):
@@ -95,11 +95,11 @@ class LineFactorConfig(_Model):
     """How matches become factors: point-to-line (one CustomFactor per keyframe) or RIT pose correction."""
 
     mode: Literal["point_to_line", "pose_correction", "aligned_pose"] = Field(
-        "point_to_line", description="point_to_line: residuals of segment points against the OSM lines (a Python "
+        "aligned_pose", description="point_to_line: residuals of segment points against the OSM lines (a Python "
                                      "factor per keyframe); pose_correction: align the lines (RIT study) and add "
                                      "the pose as a prior, map offset held; aligned_pose: the same alignment in the "
                                      "published map's frame, as a compiled between factor from the area's map frame "
-                                     "to the keyframe (graphloc.lines.aligned_pose)"),
+                                     "to the keyframe (graphloc.lines.aligned_pose)")
     building_sigma: float = Field(0.5, ge=0.0, description="aligned_pose: how far one building's outline is off "
                                   "from its neighbours', per axis, m (OSM outlines traced from aerial imagery are "
                                   "0.5-3 m off; one shift for all of a building's walls)")
@@ -128,7 +128,7 @@ class OffsetConfig(_Model):
 
 
 class BuildingLinesConfig(_Model):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False, validate_default=True)
 
     enabled: bool = True
     prior_path: Optional[str] = Field(None, description="prior file (priors.load_prior); a prior the driver gives "

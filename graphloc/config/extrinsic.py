@@ -10,7 +10,7 @@ __all__ = ["Extrinsic"]
 class Extrinsic(BaseModel):
     """Translation in metres, rotation as roll, pitch, yaw in radians (R = Rz Ry Rx, ROS static_transform order)."""
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False, validate_default=True)
 
     xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)

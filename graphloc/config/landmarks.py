@@ -18,7 +18,7 @@ __all__ = ["LandmarkConfig", "DetectionConfig", "AssociationConfig", "ColourConf
 
 
 class _M(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False, validate_default=True)
 
 
 class ConeGeometry(_M):

@@ -15,7 +15,7 @@ __all__ = ["MapMatchingConfig"]
 
 
 class MapMatchingConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False, validate_default=True)
 
     enabled: bool = True
     map_path: Optional[str] = Field(None, description="PLY map (graphloc optimise's map.ply); "

@@ -20,12 +20,12 @@ __all__ = ["OnlineConfig", "load_daemon_config"]
 
 
 class OnlineConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False, validate_default=True)
 
     sensors: list[SensorName] = Field(
         default_factory=lambda: ["lidar", "imu", "gnss"],
-        description="sensors the daemon fuses when `serve --sensors` names none; building lines are opt-in online "
-        "(their factors cost tens of ms a keyframe in iSAM2 relinearisation on 2 cores)")
+        description="sensors the daemon fuses when `serve --sensors` names none; with `--prior` the building "
+        "lines join them (unless sensors.buildings.enabled is false), as in `graphloc optimise --prior`")
     lag_s: float = Field(10.0, gt=0.0, description="fixed-lag window: variables older than this are marginalised")
     relinearize_threshold: float = Field(0.05, gt=0.0)
     relinearize_skip: int = Field(1, ge=1)
