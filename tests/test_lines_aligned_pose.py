@@ -93,3 +93,18 @@ def test_between_factor_moves_the_pose_not_its_height():
     assert abs(out.translation()[2] - 3.0) < 5e-3  # the lines did not move z (2 mrad tilt x 1.5 m moved: 3 mm)
     assert abs(out.rotation().roll() - drifted.rotation().roll()) < 5e-4  # the tilt, decomposed at another yaw
     assert abs(out.rotation().pitch() - drifted.rotation().pitch()) < 5e-4
+
+
+def test_one_wall_constrains_its_distance_and_leaves_the_rest_free():
+    """A single facade (x = 10) fixes the distance to it; along it the estimate stays, with ~free_sigma."""
+    rng = np.random.default_rng(8)
+    truth = gtsam.Pose3(gtsam.Rot3.Yaw(0.0), gtsam.Point3(1.0, 0.5, 0.0))
+    m, building = _walls(truth, rng, n=40)
+    keep = m.normal[:, 0] != 0  # the x = 10 wall only
+    one = LineMeasurements(m.points[keep], m.normal[keep], m.anchor[keep], m.sigma[keep], m.area[keep], m.segment[keep])
+    start = gtsam.Pose3(gtsam.Rot3.Yaw(0.0), gtsam.Point3(1.4, 0.9, 0.0))
+    Z, cov = aligned_pose(start, one, building[keep], building_sigma=0.0, free_sigma=1e3)
+    assert abs(Z.translation()[0] - 1.0) < 1e-6  # across the wall: onto it
+    assert abs(Z.translation()[1] - 0.9) < 1e-3  # along the wall: where it was
+    s = np.sqrt(np.diag(cov))
+    assert s[3] < 0.1 and s[4] > 100  # body x tight, body y (along the wall) free

@@ -382,9 +382,6 @@ class BuildingLinesFrontend(Frontend):
         A keyframe whose matches span several areas (tiled offsets) uses the area with the most points.
         """
         fc = self.cfg.factor
-        if len(kf.matches) < fc.correction_min_matches:
-            self.match_counts["aligned: too few matches"] += 1
-            return False
         areas, n = np.unique(m.area, return_counts=True)
         a = int(areas[np.argmax(n)])
         sel = m.area == a
@@ -397,7 +394,6 @@ class BuildingLinesFrontend(Frontend):
         out = aligned_pose(Ma.inverse().compose(values.atPose3(X(i))), mm, building, fc.building_sigma, fc.free_sigma,
                            robust_k=robust_k)
         if out is None:
-            self.match_counts["aligned: lines do not fix x, y, yaw"] += 1
             return False
         Z, cov = out
         nm = noise.robust(noise.from_covariance(cov), fc.robust, fc.robust_k)

@@ -61,7 +61,7 @@ def offset_about_centre(M: gtsam.Pose3, centre: np.ndarray, cov: Optional[np.nda
     return D, Cd[np.ix_(idx, idx)]
 
 
-def _building_information_loss(m: LineMeasurements, pose_pub: gtsam.Pose3, x: np.ndarray, A: np.ndarray,
+def _building_information_loss(m: LineMeasurements, pose_pub: gtsam.Pose3, x: np.ndarray, Ainv: np.ndarray,
                                building: np.ndarray, building_sigma: float) -> np.ndarray:
     """Covariance the map's per-building error adds to the correction (3x3, [dx, dy, dyaw]).
 
@@ -81,25 +81,30 @@ def _building_information_loss(m: LineMeasurements, pose_pub: gtsam.Pose3, x: np
     # per building: sum_k W_k Jm_k^T n_k (3x2)
     G = np.zeros((len(ub), 3, 2))
     np.add.at(G, inv, (W[:, None, None] * Jm[:, :, None] * n[:, None, :]))
-    Ainv = np.linalg.inv(A)
     S = np.einsum("bij,bkj->ik", G, G) * building_sigma ** 2
     return Ainv @ S @ Ainv
 
 
 def aligned_pose(pose_pub: gtsam.Pose3, m: LineMeasurements, building: np.ndarray, building_sigma: float,
-                 free_sigma: float, robust_k: Optional[float] = None, min_eig: float = 1e-3
-                 ) -> Optional[tuple[gtsam.Pose3, np.ndarray]]:
+                 free_sigma: float, robust_k: Optional[float] = None) -> Optional[tuple[gtsam.Pose3, np.ndarray]]:
     """``Z`` = published_T_body from the keyframe's matched points and its 6x6 covariance (body tangent at Z).
 
     ``pose_pub`` is the current estimate in the published frame (where the alignment starts); ``m``
     holds the points with their published lines; ``building`` the building row of each point's edge.
-    None when the lines do not fix x, y and yaw.
+    One wall fixes only the distance to it and the yaw: the alignment is regularised by a prior of
+    ``free_sigma`` on [dx, dy, dyaw], so a direction the lines do not see keeps the estimate with a
+    covariance of about ``free_sigma``, and the factor holds exactly the information the points give
+    (the point-to-line cost's Gauss-Newton Hessian at the solution). None only without points.
     """
-    out = planar_alignment(pose_pub, [], np.zeros((0, 2)), m, robust_k=robust_k, min_eig=min_eig)
+    if not len(m):
+        return None
+    out = planar_alignment(pose_pub, [], np.zeros((0, 2)), m, prior_cov=np.eye(3) * free_sigma ** 2,
+                           robust_k=robust_k, min_eig=0.0)
     if out is None:
         return None
     x, A = out
-    cov3 = np.linalg.inv(A) + _building_information_loss(m, pose_pub, x, A, building, building_sigma)
+    Ainv = np.linalg.inv(A)
+    cov3 = Ainv + _building_information_loss(m, pose_pub, x, Ainv, building, building_sigma)
     Z = apply_correction(pose_pub, x)
     Rn = Z.rotation().matrix()
     # world-axes covariance over [wx, wy, wz, vx, vy, vz] from [dx, dy, dyaw]; free in roll, pitch, z
