@@ -30,6 +30,8 @@ BENCHES: list[tuple[str, list[str]]] = [
     ("sim", ["bench_sim.py"]),
     ("urban_fusion", ["bench_urban_fusion.py", "--length", "3000"]),
     ("optimise_speed", ["bench_optimise_speed.py", URBAN_1000, "lidar,imu,odom,gnss", "2"]),
+    ("prior_live", ["bench_prior_live.py", "--config", "data/configs/sim_urban.yaml", "--runs",
+                    "no_prior,prior,offset_known"]),
     ("lines_urban", ["bench_lines_urban.py", "--sim", "/tmp/lines_sim", "--make-sim", "--rounds", "4"]),
     ("online_latency", ["bench_online_latency.py", "--skip-husky"]),
     ("online_soak", ["bench_online_soak.py", "--duration", "900", "--interval", "75", "--rate", "4", "--loop-s", "300"]),
