@@ -119,8 +119,14 @@ def test_map_offset_is_recovered_not_absorbed_by_the_trajectory(runs):
     assert values.exists(O(0))
 
 
-def test_rotated_map_offset_and_rotation_recovered():
-    fe, pg, values, err, _ = _run(True, shift=(2.0, 0.0), rot_deg=1.0)
+@pytest.mark.parametrize("mode", ["point_to_line", "aligned_pose"])
+def test_rotated_map_offset_and_rotation_recovered(mode):
+    """Both factor kinds on the shifted, rotated map; aligned_pose is a compiled BetweenFactorPose3 per keyframe
+    (this map moves as a whole, so no building is off from its neighbours: building_sigma 0)."""
+    fe, pg, values, err, _ = _run(True, shift=(2.0, 0.0), rot_deg=1.0, mode=mode, building_sigma=0.0)
+    if mode == "aligned_pose":
+        assert all(isinstance(pg.graph.at(i), gtsam.BetweenFactorPose3) for i in range(pg.graph.size())
+                   if pg.tags[i] == "buildings" and pg.graph.at(i) is not None)
     off = fe.offsets(values, pg)[0]
     c = np.array(off["centre_enu"])
     # published - true at the area centre for a 1 deg rotation about (50, 0) then the shift
@@ -128,6 +134,7 @@ def test_rotated_map_offset_and_rotation_recovered():
     expect = R @ (c - [50, 0]) + [50, 0] + [2.0, 0.0] - c
     np.testing.assert_allclose(off["offset_m"], expect, atol=0.2)
     assert off["rotation_deg"] == pytest.approx(1.0, abs=0.25)
+    assert np.asarray(off["covariance_xy_theta"]).shape == (3, 3)
     assert np.sqrt(np.mean(err[12:58] ** 2)) < 0.35
 
 
@@ -136,23 +143,6 @@ def test_pose_correction_mode_runs_and_helps():
     _, pg, _, err, _ = _run(True, shift=(0.0, 0.0), mode="pose_correction")
     assert "buildings" in pg.count_by_tag()
     assert np.sqrt(np.mean(err[12:58] ** 2)) < 0.5
-
-
-def test_aligned_pose_mode_holds_the_outage_and_recovers_the_offset():
-    """The compiled factor (a BetweenFactorPose3 per keyframe from the map frame) on the shifted, rotated map."""
-    # this map moves as a whole: no building is off from its neighbours
-    fe, pg, values, err, changed = _run(True, shift=(2.0, 0.0), rot_deg=1.0, mode="aligned_pose", building_sigma=0.0)
-    assert "buildings" in pg.count_by_tag()
-    assert all(isinstance(pg.graph.at(i), gtsam.BetweenFactorPose3) for i in range(pg.graph.size())
-               if pg.tags[i] == "buildings" and pg.graph.at(i) is not None)
-    assert np.sqrt(np.mean(err[12:58] ** 2)) < 0.35
-    off = fe.offsets(values, pg)[0]
-    c = np.array(off["centre_enu"])
-    R = np.array([[np.cos(np.radians(1.0)), -np.sin(np.radians(1.0))], [np.sin(np.radians(1.0)), np.cos(np.radians(1.0))]])
-    expect = R @ (c - [50, 0]) + [50, 0] + [2.0, 0.0] - c
-    np.testing.assert_allclose(off["offset_m"], expect, atol=0.2)
-    assert off["rotation_deg"] == pytest.approx(1.0, abs=0.25)
-    assert np.asarray(off["covariance_xy_theta"]).shape == (3, 3)
 
 
 def test_association_on_keyframe_when_the_world_is_anchored():
