@@ -45,6 +45,10 @@ def test_building_lines_enter_the_online_graph(drive):
     assert counts.get("buildings", 0) == s["keyframes_with_factor"] and counts.get("buildings_offset", 0) == 1
     # the map-offset variable went through the smoother without killing it
     assert "smoother_update_failed" not in est.rejections.counts
+    # the daemon's /metrics stages: each of the lines' stages timed, and the smoother's update
+    stages = est.status()["stage_ms"]
+    assert set(stages["buildings"]) >= {"virtual_scan", "segments", "association", "factor"}
+    assert all(v > 0 for v in stages["buildings"].values()) and stages["smoother"]["update"] > 0
     gt = read_trajectory(drive.ground_truth)
     without = _run(drive, prior, ["lidar", "imu", "gnss"]).trajectory()
     # the shape (SE3-aligned ATE) must not suffer from the lines: measured 2.05 m with, 2.13 m without

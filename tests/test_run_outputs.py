@@ -62,11 +62,13 @@ def test_config_yaml_holds_every_field_and_loads_back(tmp_path, path):
 
 
 def test_config_yaml_repeats_the_run_bit_for_bit(shared_data, tmp_path, monkeypatch):
-    """``optimise LOG -c OUT/config.yaml`` writes the same bytes as the run that wrote it.
+    """``optimise LOG -c OUT/config.yaml`` repeats the run that wrote it: the same config bytes, the same stamps,
+    the same poses to 1e-9.
 
-    KISS-ICP is held to one registration thread here: with its default (TBB, every core) two runs of the
-    *same* config already differ in their last printed digits (7 of 14 916 KITTI numbers on this log, by up to
-    1e-11; odometry-only runs are identical), and graphloc's lidar section has no field for its thread count yet.
+    KISS-ICP is asked for one registration thread here, but once TBB has run on every core in this process (an
+    earlier test) two runs of the *same* config can still differ in their last printed digits (7 of 14 916
+    KITTI numbers on this log, by up to 1e-11; odometry-only runs are identical), so the poses are compared
+    as numbers; graphloc's lidar section has no field for the thread count yet.
     """
     import kiss_icp.config as kiss_config
 
@@ -84,8 +86,11 @@ def test_config_yaml_repeats_the_run_bit_for_bit(shared_data, tmp_path, monkeypa
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, ["optimise", str(log), "-c", str(a / "config.yaml"), "-o", str(b)])
     assert r.exit_code == 0, r.output
-    for name in ("trajectory.tum", "trajectory.kitti", "trajectory.kitti.times.txt", "keyframes.tum", "config.yaml"):
+    for name in ("trajectory.kitti.times.txt", "config.yaml"):
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    for name in ("trajectory.tum", "trajectory.kitti", "keyframes.tum"):
+        pa, pb = (np.loadtxt(d / name) for d in (a, b))
+        assert pa.shape == pb.shape and np.abs(pa - pb).max() < 1e-9, name
     sa, sb = (json.loads((d / "summary.json").read_text()) for d in (a, b))
     assert sa["sensors"] == sb["sensors"] == ["lidar", "odom"] and sa["factors"] == sb["factors"]
     assert sa["config_not_round_tripped"] == [] or all(f.startswith("sensors.buildings.") for f in sa["config_not_round_tripped"])

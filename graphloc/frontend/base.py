@@ -169,5 +169,9 @@ class Frontend(abc.ABC):
         """This frontend's own output files (written into ``out_dir``) and summary entries."""
         return Export()
 
+    def stage_ms(self) -> dict[str, float]:
+        """Mean milliseconds per call of each of its stages (cheap: the daemon reports it in /metrics)."""
+        return {}
+
     def summary(self) -> dict[str, Any]:
         return {"accepted": self.accepted, "rejected": self.rejections.to_dict()}

@@ -457,11 +457,14 @@ class BuildingLinesFrontend(Frontend):
             out.files["building_matches_geojson"] = str(p)
         return out
 
+    def stage_ms(self) -> dict[str, float]:
+        return {k: 1e3 * v / max(1, self.n_timed["extract" if k in ("virtual_scan", "segments") else k])
+                for k, v in self.timing_s.items()}
+
     def summary(self) -> dict[str, Any]:
         n_kf = len(self.keyframes)
         matched = [len(k.matches) for k in self.keyframes.values() if k.matches is not None]
-        ms = {k: 1e3 * v / max(1, self.n_timed["extract" if k in ("virtual_scan", "segments") else k])
-              for k, v in self.timing_s.items()}
+        ms = self.stage_ms()
         return {
             "accepted": self.accepted,
             "rejected": self.rejections.to_dict(),

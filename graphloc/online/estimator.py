@@ -322,7 +322,15 @@ class OnlineEstimator:
         return {"mode": self.mode, "aligned": self.aligned, "frame": self.frame, "keyframes": len(self.pg),
                 "messages": self.messages, "window_keys": len(self.smoother.window_keys()),
                 "smoother_updates": self.smoother.updates,
-                "keyframe_ms_p50": float(np.median(self.keyframe_s) * 1e3) if self.keyframe_s else None}
+                "keyframe_ms_p50": float(np.median(self.keyframe_s) * 1e3) if self.keyframe_s else None,
+                "stage_ms": self.stage_ms()}
+
+    def stage_ms(self) -> dict[str, dict[str, float]]:
+        """Mean ms per call of each frontend's stages, and of the smoother's update (for /metrics)."""
+        out = {name: got for name, fe in self.frontends.items() if (got := fe.stage_ms())}
+        if self.smoother.updates:
+            out["smoother"] = {"update": 1e3 * self.smoother.update_s / self.smoother.updates}
+        return out
 
     def trajectory(self) -> Trajectory:
         """The causal trajectory: each keyframe's pose as published when it was made."""

@@ -478,6 +478,10 @@ class Daemon:
                                                 [({"process": k}, v) for k, v in self.rss_bytes().items()]),
             "graphloc_keyframes": ("Keyframes made by the estimator.", [({}, float(self.worker_status.get("keyframes", 0)))]),
             "graphloc_aligned": ("1 once the world frame is fixed.", [({}, float(bool(self.worker_status.get("aligned"))))]),
+            "graphloc_stage_mean_milliseconds": ("Mean ms per call of each estimator stage (building lines: virtual_scan, "
+                                                 "segments, association, factor; smoother: update).", [
+                ({"part": part, "stage": stage}, float(v))
+                for part, d in (self.worker_status.get("stage_ms") or {}).items() for stage, v in d.items()]),
         }
         counters = {
             "graphloc_messages_accepted_total": ("Messages journaled and acknowledged, by kind.",
