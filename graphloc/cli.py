@@ -203,6 +203,25 @@ def _kinds_in(log: Path, cfg, head: int = 20000, geodetic: Optional[list] = None
     return kinds
 
 
+def _log_extrinsics(log: Path, cfg, sensors: list[str]):
+    """Sensor mounts the config leaves open, from the log's /tf_static; each one's source said on the console."""
+    from .frontend.registry import apply_log_extrinsics
+
+    src = _open_log(log, cfg)
+    tf = src.static_transforms()
+    cfg, mounts = apply_log_extrinsics(cfg, sensors, src.sensor_frames(), tf)
+    for c in (tf.conflicts if tf is not None else []):
+        err_console.print(f"[yellow]warning:[/] {log.name} /tf_static: {c}", highlight=False)
+    for name, m in mounts.items():
+        if m["source"].startswith("log"):
+            console.print(f"{name} mount from {m['source']}: {m['base_frame']}_T_{m['frame']} xyz "
+                          f"{', '.join(f'{v:.3f}' for v in m['xyz'])} m", highlight=False)
+        elif m["source"] == "default":
+            err_console.print(f"[yellow]warning:[/] {name} mount: {m['why']} and none in the config; using the "
+                              f"default {m['value']} (set sensors.{name} in -c)", highlight=False)
+    return cfg, mounts
+
+
 def _streamed(src, prog, task):
     for i, m in enumerate(src):
         if i % 1000 == 0:
@@ -247,6 +266,10 @@ def optimise_cmd(
     use = [s for s in wanted if set(SENSOR_KINDS[s]) & present]
     if not use:
         _fail(f"{log}: no usable sensor messages (log has {', '.join(sorted(present)) or 'nothing'})")
+    try:
+        cfg, mounts = _log_extrinsics(log, cfg, use)
+    except LogReadError as exc:
+        _fail(str(exc))
     datum = None
     buildings = []
     if prior is not None:
@@ -276,7 +299,8 @@ def optimise_cmd(
             result = pipe.run(_streamed(src, prog, task))
     except (ValueError, LogReadError) as exc:
         _fail(str(exc))
-    extra = {"log": str(log), "sensors": use, "reader": {"counts": dict(src.counts), "rejected": dict(src.rejections.counts)}}
+    extra = {"log": str(log), "sensors": use, "extrinsics": mounts,
+             "reader": {"counts": dict(src.counts), "rejected": dict(src.rejections.counts)}}
     header = ("graphloc optimise: the resolved config of this run, every field (defaults and 'auto' choices as the\n"
               f"run made them; sensors.default = the sensors it fused). Repeat it with\n"
               f"  graphloc optimise {log} -c config.yaml{f' --prior {prior}' if prior is not None else ''} -o OUT\n"

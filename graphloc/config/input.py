@@ -27,4 +27,6 @@ class InputConfig(Section):
     format: Optional[str] = Field(None, description="reader name (rosbag, kitti_raw, carmen, nmea); None = detect")
     topics: TopicsConfig = TopicsConfig()
     options: dict[str, Any] = Field(default_factory=dict, description="reader options, e.g. carmen scan_odometry")
+    base_frame: str = Field("base_link", description="the vehicle's frame in the log's /tf_static: sensor mounts "
+                            "the config does not give are read from the log as base_frame_T_sensor")
     reorder_window_s: float = Field(0.05, ge=0.0, le=10.0, description="messages later than this are rejected, not reordered")

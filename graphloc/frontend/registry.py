@@ -7,10 +7,11 @@ from __future__ import annotations
 
 from typing import Callable, Iterable, Sequence
 
-from ..config import GraphlocConfig
+from ..config import Extrinsic, GraphlocConfig
 from .base import Frontend, FrontendContext
 
-__all__ = ["build_frontends", "resolve_config", "with_map_matching", "with_prior_lines", "reads_kind", "SENSOR_NAMES", "SENSOR_KINDS"]
+__all__ = ["build_frontends", "resolve_config", "with_map_matching", "with_prior_lines", "apply_log_extrinsics",
+           "MOUNT_FIELDS", "reads_kind", "SENSOR_NAMES", "SENSOR_KINDS"]
 
 
 def _lidar(cfg: GraphlocConfig, ctx: FrontendContext) -> Frontend:
@@ -100,6 +101,50 @@ def with_prior_lines(sensors: Sequence[str], cfg: GraphlocConfig) -> list[str]:
 def reads_kind(sensors: Sequence[str], kind: str) -> bool:
     """Whether any of these sensors' frontends reads messages of ``kind`` (e.g. the daemon's IMU-rate answer)."""
     return any(kind in SENSOR_KINDS.get(s, ()) for s in sensors)
+
+
+# where each sensor's mount lives: (the message kind whose frame id names its sensor, the config field)
+MOUNT_FIELDS: dict[str, tuple[str, str]] = {"lidar": ("lidar", "extrinsic"), "imu": ("imu", "extrinsic"),
+                                            "gnss": ("gnss", "lever_arm"), "landmarks": ("lidar", "mount")}
+
+
+def apply_log_extrinsics(cfg: GraphlocConfig, sensors: Sequence[str], frames: dict[str, str],
+                         tf) -> tuple[GraphlocConfig, dict[str, dict]]:
+    """A copy of ``cfg`` with each sensor mount the config does not set read from the log's static transforms.
+
+    Precedence: the config file (a field it names) > the log's /tf_static (``input.base_frame`` to the
+    frame id of the sensor's messages) > the section's default (identity for most, and said so).
+    Returns the config and, per sensor, where its mount came from (for the console and summary.json).
+    """
+    out = cfg.model_copy(deep=True)
+    base = cfg.input.base_frame
+    report: dict[str, dict] = {}
+    for name in sensors:
+        if name not in MOUNT_FIELDS:
+            continue
+        kind, field = MOUNT_FIELDS[name]
+        section = getattr(out.sensors, name)
+        frame = frames.get(kind)
+        if field in section.model_fields_set:
+            report[name] = {"source": "config", "frame": frame}
+            continue
+        T = tf.lookup(base, frame) if (tf is not None and frame) else None
+        if T is None:
+            why = "no /tf_static in the log" if tf is None else (
+                f"frame {frame!r} not in the log's /tf_static under {base!r}" if frame else "no frame id on its messages")
+            report[name] = {"source": "default", "frame": frame, "why": why,
+                            "value": getattr(section, field).model_dump() if field != "lever_arm" else list(section.lever_arm)}
+            continue
+        if field == "lever_arm":
+            setattr(section, field, tuple(float(v) for v in T[:3, 3]))
+        else:
+            from scipy.spatial.transform import Rotation
+
+            rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz")
+            setattr(section, field, Extrinsic(xyz=tuple(float(v) for v in T[:3, 3]), rpy=tuple(float(v) for v in rpy)))
+        report[name] = {"source": f"log {tf.source}", "frame": frame, "base_frame": base,
+                        "xyz": [float(v) for v in T[:3, 3]]}
+    return out, report
 
 
 def with_map_matching(sensors: Sequence[str]) -> list[str]:

@@ -41,6 +41,7 @@ from ..core.rejections import LogReadError
 from ..types import GnssFix, GnssStatus, ImuSample, LidarScan, Stamped, WheelOdometry
 from .pointcloud2 import PointCloud2Error, decode_pointcloud2_msg
 from .source import LogSource, register_source
+from .tf_tree import TfTree
 
 __all__ = ["RosbagSource", "MSGTYPES", "POINT_TIME_FIELDS", "point_times_absolute"]
 
@@ -58,6 +59,7 @@ MSGTYPES: dict[str, str] = {
 # A 2D scanner (sensor_msgs/LaserScan) also feeds "lidar": chosen when named in ``topics`` or
 # when the bag has no PointCloud2 topic.
 LASERSCAN = "sensor_msgs/msg/LaserScan"
+TFMESSAGE = "tf2_msgs/msg/TFMessage"
 POINT_TIME_FIELDS: tuple[str, ...] = ("t", "time", "timestamp", "offset_time")
 INTENSITY_FIELDS: tuple[str, ...] = ("intensity",)
 RING_FIELDS: tuple[str, ...] = ("ring",)
@@ -214,6 +216,46 @@ class RosbagSource(LogSource):
                 self.path,
                 f"no usable topic (needs one of {', '.join(MSGTYPES.values())}); available: {self._available_text()}",
             )
+        return out
+
+    # -- sensor mounts ---------------------------------------------------------------------------
+    def static_transforms(self) -> Optional[TfTree]:
+        """Every ``tf2_msgs/TFMessage`` on a ``*tf_static`` topic, as one tree (None when the bag has none)."""
+        topics = [t for t, (ty, _) in self._available.items() if ty == TFMESSAGE and t.rstrip("/").endswith("tf_static")]
+        if not topics:
+            return None
+        tree = TfTree()
+        tree.source = f"{self.path.name}:{','.join(topics)}"
+        with self._open() as reader:
+            conns = [c for c in reader.connections if c.topic in topics]
+            for conn, _, raw in self._raw_records(reader, conns):
+                try:
+                    msg = reader.deserialize(raw, conn.msgtype)
+                except Exception as exc:  # one bad record, not a dead run
+                    self.rejections.add("deserialize_error", f"{conn.topic}: {exc}")
+                    continue
+                for tr in msg.transforms:
+                    q, p = tr.transform.rotation, tr.transform.translation
+                    from scipy.spatial.transform import Rotation
+
+                    T = np.eye(4)
+                    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+                    T[:3, 3] = [p.x, p.y, p.z]
+                    tree.add(tr.header.frame_id, tr.child_frame_id, T)
+        return tree
+
+    def sensor_frames(self) -> dict[str, str]:
+        """``header.frame_id`` of the first message on each topic used, by kind."""
+        out: dict[str, str] = {}
+        with self._open() as reader:
+            for kind, topic in self.topics_used.items():
+                conns = [c for c in reader.connections if c.topic == topic]
+                for conn, _, raw in self._raw_records(reader, conns):
+                    try:
+                        out[kind] = str(reader.deserialize(raw, conn.msgtype).header.frame_id).strip("/")
+                    except Exception:  # noqa: BLE001 - an unreadable first record: no frame for that kind
+                        pass
+                    break
         return out
 
     # -- reading -------------------------------------------------------------------------------

@@ -9,11 +9,14 @@ from __future__ import annotations
 import abc
 from collections import Counter
 from pathlib import Path
-from typing import Callable, Iterator, Optional, Type
+from typing import TYPE_CHECKING, Callable, Iterator, Optional, Type
 
 from ..core.ordering import StampOrder
 from ..core.rejections import LogReadError, Rejections
 from ..types import Stamped
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .tf_tree import TfTree
 
 __all__ = ["LogSource", "register_source", "open_source", "available_sources", "TimeOrderGuard"]
 
@@ -45,6 +48,14 @@ class LogSource(abc.ABC):
     @abc.abstractmethod
     def _messages(self) -> Iterator[Stamped]:
         """Messages in file order; ``__iter__`` adds counting."""
+
+    def static_transforms(self) -> Optional["TfTree"]:
+        """The log's own sensor mounts (``/tf_static``), or None when the format carries none."""
+        return None
+
+    def sensor_frames(self) -> dict[str, str]:
+        """The frame id of each message kind's sensor (a topic's ``header.frame_id``), where the log says."""
+        return {}
 
     def __iter__(self) -> Iterator[Stamped]:
         for msg in self._messages():

@@ -1,0 +1,63 @@
+"""Sensor mounts from the log's /tf_static: the tree, precedence (config > log > default), and a simulated bag."""
+
+import numpy as np
+import pytest
+
+from graphloc.config import GraphlocConfig, load_config
+from graphloc.frontend.registry import apply_log_extrinsics
+from graphloc.io.source import open_source
+from graphloc.io.tf_tree import TfTree
+
+
+def _T(x, y, z, yaw=0.0):
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    T[:3, 3] = [x, y, z]
+    return T
+
+
+def test_tree_chains_inverts_and_counts_conflicts():
+    tf = TfTree()
+    tf.add("base_link", "roof", _T(0.5, 0.0, 1.5, np.pi / 2))
+    tf.add("roof", "velodyne", _T(0.0, 0.2, 0.3))
+    tf.add("/base_link", "gps", _T(-0.3, 0.0, 1.8))
+    np.testing.assert_allclose(tf.lookup("base_link", "velodyne")[:3, 3], [0.5 - 0.2, 0.0, 1.8], atol=1e-12)
+    # the other way round, and between two leaves
+    np.testing.assert_allclose(tf.lookup("velodyne", "base_link") @ tf.lookup("base_link", "velodyne"), np.eye(4),
+                               atol=1e-12)
+    np.testing.assert_allclose(tf.lookup("gps", "velodyne")[:3, 3], [0.6, 0.0, 0.0], atol=1e-12)
+    assert tf.lookup("base_link", "camera") is None
+    tf.add("odom", "roof", _T(0, 0, 0))  # a second parent
+    tf.add("roof", "velodyne", _T(9, 9, 9))  # the same edge, another value
+    tf.add("velodyne", "base_link", _T(0, 0, 0))  # a loop
+    assert len(tf.conflicts) == 3 and tf.lookup("base_link", "velodyne")[2, 3] == pytest.approx(1.8)
+
+
+def test_config_wins_over_the_log_and_the_log_over_the_default(tmp_path):
+    tf = TfTree()
+    tf.add("base_link", "lidar", _T(0.0, 0.0, 1.9))
+    tf.add("base_link", "gnss", _T(0.3, 0.0, 1.7))
+    p = tmp_path / "c.yaml"
+    p.write_text("sensors:\n  lidar:\n    max_range: 50\n  imu:\n    extrinsic: {xyz: [1.0, 0.0, 0.5]}\n")
+    cfg = load_config(p)
+    frames = {"lidar": "lidar", "gnss": "gnss", "imu": "imu_link"}
+    out, rep = apply_log_extrinsics(cfg, ["lidar", "imu", "gnss"], frames, tf)
+    assert out.sensors.lidar.extrinsic.xyz == pytest.approx((0.0, 0.0, 1.9)) and rep["lidar"]["source"].startswith("log")
+    assert out.sensors.lidar.max_range == 50  # the rest of the section as the file says
+    assert out.sensors.imu.extrinsic.xyz == (1.0, 0.0, 0.5) and rep["imu"]["source"] == "config"
+    assert out.sensors.gnss.lever_arm == pytest.approx((0.3, 0.0, 1.7))
+    # no tree: defaults, each said with why
+    out, rep = apply_log_extrinsics(GraphlocConfig(), ["lidar", "gnss"], frames, None)
+    assert rep["lidar"]["source"] == "default" and "no /tf_static" in rep["lidar"]["why"]
+    assert out.sensors.lidar.extrinsic.xyz == (0.0, 0.0, 0.0)
+
+
+def test_the_simulators_bag_gives_its_own_mounts(two_laps):
+    src = open_source(two_laps.bag)
+    tf = src.static_transforms()
+    assert tf is not None and not tf.conflicts
+    out, rep = apply_log_extrinsics(GraphlocConfig(), ["odom", "landmarks"], src.sensor_frames(), tf)
+    # the track simulator's 2D scanner sits at (1.5, 0, 0.18) on base_link (graphloc/config/sim.py)
+    assert rep["landmarks"]["source"].startswith("log")
+    assert out.sensors.landmarks.mount.xyz == pytest.approx((1.5, 0.0, 0.18), abs=1e-9)
