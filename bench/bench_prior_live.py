@@ -143,7 +143,7 @@ def run_optimise(name: str, bag: Path, config: Optional[Path], prior, datum, off
     wall = time.perf_counter() - t0
     print(f"  [{name}] done in {wall:.0f} s (frontends {result.timings['frontends_s']:.0f} s, "
           f"optimise {result.timings['optimise_s']:.0f} s), {len(result.graph)} keyframes", flush=True)
-    return {"result": result, "sensors": use, "wall_s": wall,
+    return {"result": result, "sensors": use, "wall_s": wall, "buildings_mode": pipe.cfg.sensors.buildings.factor.mode,
             "reader": {"counts": dict(src.counts), "rejected": dict(src.rejections.counts)}}
 
 
@@ -194,7 +194,8 @@ def errors(traj, gt, window: Optional[tuple[float, float]]) -> dict[str, Any]:
 
 def figures(name: str, run: dict, gt, window, man: dict) -> dict[str, Any]:
     res = run["result"]
-    out: dict[str, Any] = {"sensors": run["sensors"], "keyframes": len(res.graph), "wall_s": run["wall_s"],
+    out: dict[str, Any] = {"sensors": run["sensors"], "buildings_mode": run["buildings_mode"] if "buildings" in run["sensors"] else None,
+                           "keyframes": len(res.graph), "wall_s": run["wall_s"],
                            "timings_s": dict(res.timings), "smoother": res.smoother,
                            "factors": res.graph.count_by_tag(), "rejected": res.rejected(), "reader": run["reader"],
                            "accepted": {k: fe.accepted for k, fe in res.frontends.items()}}
@@ -227,11 +228,12 @@ def _f(v, nd: int = 2) -> str:
     return "-" if v is None else f"{v:.{nd}f}"
 
 
-def table(rows: dict[str, dict]) -> None:
+def table(rows: dict[str, dict], config: Optional[Path] = None) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title="building lines on the real chain (KISS-ICP + IMU + wheels + GNSS, defaults, batch)",
+    t = Table(title=f"building lines on the real chain (KISS-ICP + IMU + wheels + GNSS, batch, "
+                    f"{'config ' + str(config) if config else 'default config'})",
               header_style="bold")
     t.add_column("")
     for name in rows:
@@ -254,6 +256,7 @@ def table(rows: dict[str, dict]) -> None:
     line("  LM iterations, gating rounds",
          lambda r: f"{r['smoother'].get('iterations')}, {len(r['smoother'].get('gating_rounds_changed', []))}")
     line("keyframes", lambda r: str(r["keyframes"]))
+    line("building factor mode", lambda r: r.get("buildings_mode") or "-")
     tags = sorted({k for r in rows.values() for k in r["residual_rms_sigma"]})
     for tag in tags:
         line(f"residual RMS [sigma] {tag}", lambda r, tag=tag: _f(r["residual_rms_sigma"].get(tag)))
@@ -269,6 +272,20 @@ def table(rows: dict[str, dict]) -> None:
     line("  offset error [m]", lambda r: _f(r.get("offset_error_m")))
     line("rejected (gnss)", lambda r: ", ".join(f"{k} {v}" for k, v in r["rejected"].get("gnss", {}).items()) or "-")
     Console(width=200).print(t)
+
+
+def code_version() -> dict[str, Any]:
+    """The commit and the uncommitted library files the figures came from (the tree may move between runs)."""
+    import subprocess
+
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, timeout=30).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    dirty = [ln[3:] for ln in git("status", "--porcelain", "--", "graphloc", "priors").splitlines()]
+    return {"head": git("rev-parse", "HEAD") or None, "dirty_library_files": dirty}
 
 
 def main() -> None:
@@ -303,7 +320,7 @@ def main() -> None:
     print(f"drive {gt.path_length():.0f} m, {gt.timestamps[-1] - gt.timestamps[0]:.0f} s; GNSS outage "
           f"{ow} m of path (mean sky-view factor {g.get('outage_window_sky_view'):.2f}, drive mean {g.get('sky_view_mean'):.2f}), "
           f"{window[1] - window[0]:.0f} s" if window else "no GNSS outage in this drive")
-    report: dict[str, Any] = {"sim": str(a.sim), "config": str(a.config) if a.config else None,
+    report: dict[str, Any] = {"code": code_version(), "sim": str(a.sim), "config": str(a.config) if a.config else None,
                               "sim_stats": {"gnss": g, "topics": man["stats"].get("topics")},
                               "outage_window_s": list(window) if window else None, "runs": {}}
     for name in runs:
@@ -322,7 +339,7 @@ def main() -> None:
         a.out.write_text(json.dumps(report, indent=2, default=float))
     report["total_s"] = time.perf_counter() - t_all
     a.out.write_text(json.dumps(report, indent=2, default=float))
-    table(report["runs"])
+    table(report["runs"], a.config)
     for name, r in report["runs"].items():
         print(f"{name}: rejected {r['rejected']}; reader rejected {r['reader']['rejected']}")
         if "buildings_summary" in r:
@@ -335,6 +352,7 @@ def main() -> None:
         if base and r and r.get("outage_horizontal_rmse_m"):
             print(f"{name}: outage horizontal RMSE {r['outage_horizontal_rmse_m']:.2f} m vs {base:.2f} m without lines "
                   f"({base / r['outage_horizontal_rmse_m']:.2f}x)")
+    print(f"code: {report['code']['head']}, uncommitted library files: {report['code']['dirty_library_files'] or 'none'}")
     print(f"total {report['total_s']:.0f} s; json: {a.out}")
 
 
