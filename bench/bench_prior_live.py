@@ -45,7 +45,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from graphloc.cli import _kinds_in, _open_log  # noqa: E402  (exactly the optimise command's log opening)
+from graphloc.cli import _kinds_in, _log_extrinsics, _open_log  # noqa: E402  (exactly the optimise command's log opening)
 from graphloc.config import load_config  # noqa: E402
 from graphloc.eval.report import factor_residuals  # noqa: E402
 from graphloc.frontend.registry import SENSOR_KINDS, with_prior_lines  # noqa: E402
@@ -121,6 +121,7 @@ def run_optimise(name: str, bag: Path, config: Optional[Path], prior, datum, off
     cfg = load_config(config)
     present = _kinds_in(bag, cfg)
     use = [s for s in cfg.sensors.default if set(SENSOR_KINDS[s]) & present]
+    cfg, _ = _log_extrinsics(bag, cfg, use)  # mounts the config leaves open, from the bag's /tf_static
     if prior is not None:
         use = with_prior_lines(use, cfg)
     if offset_known:
