@@ -24,8 +24,8 @@ class OnlineConfig(BaseModel):
 
     sensors: list[SensorName] = Field(
         default_factory=lambda: ["lidar", "imu", "gnss"],
-        description="sensors the daemon fuses when `serve --sensors` names none; with `--prior` the building "
-        "lines join them (unless sensors.buildings.enabled is false), as in `graphloc optimise --prior`")
+        description="sensors the daemon fuses when `serve --sensors` names none; building lines are opt-in "
+        "online (`--sensors lidar,imu,gnss,buildings`): docs/online.md says what they cost a keyframe")
     lag_s: float = Field(10.0, gt=0.0, description="fixed-lag window: variables older than this are marginalised")
     relinearize_threshold: float = Field(0.05, gt=0.0)
     relinearize_skip: int = Field(1, ge=1)

@@ -25,7 +25,6 @@ __all__ = ["worker_main", "build_estimator"]
 def build_estimator(spec: dict[str, Any], predict: bool = False, record_trajectory: bool = True):
     """The estimator a daemon spec describes (config file, sensors, mode, saved map, prior)."""
     from ..config.online import load_daemon_config
-    from ..frontend.registry import with_prior_lines
     from ..io.saved_map import load_saved_map
     from .estimator import OnlineEstimator
 
@@ -39,8 +38,9 @@ def build_estimator(spec: dict[str, Any], predict: bool = False, record_trajecto
         datum = prior.datum
     saved = load_saved_map(spec["map"]) if spec.get("map") else None
     sensors = list(spec.get("sensors") or online.sensors)
-    if prior is not None:  # a prior given is used: its building lines join the LiDAR (sensors.buildings.enabled: off)
-        sensors = with_prior_lines(sensors, cfg)
+    # building lines online stay opt-in (``--sensors lidar,imu,gnss,buildings``): with them on the 600 m Bavarian
+    # drive the keyframe work grows from ~20 to ~66 ms (p50) and the LiDAR p99 from 37 to 671 ms (bench/
+    # bench_online_latency.py), so the daemon would not keep sensor rate on 2 cores
     mode = "localization" if saved is not None else "mapping"
     return OnlineEstimator(cfg, sensors, datum=datum, online=online, mode=mode, saved_map=saved, predict=predict,
                            prior=prior, record_trajectory=record_trajectory)
