@@ -389,7 +389,7 @@ class BuildingLinesFrontend(Frontend):
                               m.segment[sel])
         self._ensure_map_frame(pg, a, insert_into)
         Ma = values.atPose3(M(a)) if values.exists(M(a)) else pg.values.atPose3(M(a))
-        building = self.prior.data.edge_building[self._point_edges(kf)[sel]]
+        building = self.prior.data.edge_building[np.asarray(kf.matches.edge)[mm.segment]]  # segment j -> its edge
         robust_k = fc.robust_k if fc.robust != "none" else None
         out = aligned_pose(Ma.inverse().compose(values.atPose3(X(i))), mm, building, fc.building_sigma, fc.free_sigma,
                            robust_k=robust_k)
@@ -401,18 +401,6 @@ class BuildingLinesFrontend(Frontend):
                                  matches=len(kf.matches), residuals=len(mm))
         kf.areas = (a,)
         return True
-
-    def _point_edges(self, kf: KeyframeLines) -> np.ndarray:
-        """The prior edge of each measurement point, in ``measurements``' order."""
-        fc, res, seg = self.cfg.factor, kf.matches, kf.segments
-        counts = []
-        for s in res.segment:
-            if fc.residual_points == "endpoints":
-                counts.append(2)
-            else:
-                n = seg.last[s] - seg.first[s] + 1
-                counts.append(len(np.unique(np.linspace(0, n - 1, fc.points_per_segment).round().astype(int))))
-        return np.repeat(np.asarray(res.edge), counts)
 
     # -- outputs -----------------------------------------------------------------------------
 
