@@ -119,9 +119,10 @@ def corrected_prior(published, man: dict):
 def run_optimise(name: str, bag: Path, config: Optional[Path], prior, datum, offset_known: bool = False) -> dict:
     """``graphloc optimise BAG [--prior P]`` (cli.optimise_cmd's steps) at ``datum``; the result and timings."""
     cfg = load_config(config)
-    present = _kinds_in(bag, cfg)
+    frames: dict[str, str] = {}
+    present = _kinds_in(bag, cfg, frames=frames)
     use = [s for s in cfg.sensors.default if set(SENSOR_KINDS[s]) & present]
-    cfg, _ = _log_extrinsics(bag, cfg, use)  # mounts the config leaves open, from the bag's /tf_static
+    cfg, _ = _log_extrinsics(bag, cfg, use, frames)  # mounts the config leaves open, from the bag's /tf_static
     if prior is not None:
         use = with_prior_lines(use, cfg)
     if offset_known:

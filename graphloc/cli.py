@@ -188,14 +188,18 @@ def _open_log(log: Path, cfg):
     return open_source(log, cfg.input.format, **opts)
 
 
-def _kinds_in(log: Path, cfg, head: int = 20000, geodetic: Optional[list] = None) -> set[str]:
+def _kinds_in(log: Path, cfg, head: int = 20000, geodetic: Optional[list] = None,
+              frames: Optional[dict] = None) -> set[str]:
     """Message kinds of a log from its first messages: cheap, and the log is then streamed, not held.
-    ``geodetic``: a list that gets True appended when a geodetic GNSS fix (one that sets a datum) is among them."""
+    ``geodetic``: a list that gets True appended when a geodetic GNSS fix (one that sets a datum) is among them;
+    ``frames``: a dict that gets the frame id of each kind's first message that has one (its sensor's frame)."""
     from .types import GnssFix
 
     kinds: set[str] = set()
     for i, m in enumerate(_open_log(log, cfg)):
         kinds.add(m.kind)
+        if frames is not None and m.frame_id and m.kind not in frames:
+            frames[m.kind] = m.frame_id.strip("/")
         if geodetic is not None and not geodetic and isinstance(m, GnssFix):
             geodetic.append(True)
         if i >= head:
@@ -203,13 +207,13 @@ def _kinds_in(log: Path, cfg, head: int = 20000, geodetic: Optional[list] = None
     return kinds
 
 
-def _log_extrinsics(log: Path, cfg, sensors: list[str]):
-    """Sensor mounts the config leaves open, from the log's /tf_static; each one's source said on the console."""
+def _log_extrinsics(log: Path, cfg, sensors: list[str], frames: dict[str, str]):
+    """Sensor mounts the config leaves open, from the log's /tf_static (``frames``: each kind's frame id, from
+    ``_kinds_in``); each one's source said on the console."""
     from .frontend.registry import apply_log_extrinsics
 
-    src = _open_log(log, cfg)
-    tf = src.static_transforms()
-    cfg, mounts = apply_log_extrinsics(cfg, sensors, src.sensor_frames(), tf)
+    tf = _open_log(log, cfg).static_transforms()
+    cfg, mounts = apply_log_extrinsics(cfg, sensors, frames, tf)
     for c in (tf.conflicts if tf is not None else []):
         err_console.print(f"[yellow]warning:[/] {log.name} /tf_static: {c}", highlight=False)
     for name, m in mounts.items():
@@ -252,7 +256,8 @@ def optimise_cmd(
     try:
         cfg = load_config(config)
         geodetic: list = []
-        present = _kinds_in(log, cfg, geodetic=geodetic)
+        frames: dict[str, str] = {}
+        present = _kinds_in(log, cfg, geodetic=geodetic, frames=frames)
         reference = _read_reference(gt, ref_datum) if gt is not None else None  # a bad file fails before the run
     except (ConfigError, LogReadError, ValueError) as exc:
         _fail(str(exc))
@@ -267,7 +272,7 @@ def optimise_cmd(
     if not use:
         _fail(f"{log}: no usable sensor messages (log has {', '.join(sorted(present)) or 'nothing'})")
     try:
-        cfg, mounts = _log_extrinsics(log, cfg, use)
+        cfg, mounts = _log_extrinsics(log, cfg, use, frames)
     except LogReadError as exc:
         _fail(str(exc))
     datum = None

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from graphloc.cli import _kinds_in
 from graphloc.config import GraphlocConfig, load_config
 from graphloc.frontend.registry import apply_log_extrinsics
 from graphloc.io.source import open_source
@@ -57,7 +58,9 @@ def test_the_simulators_bag_gives_its_own_mounts(two_laps):
     src = open_source(two_laps.bag)
     tf = src.static_transforms()
     assert tf is not None and not tf.conflicts
-    out, rep = apply_log_extrinsics(GraphlocConfig(), ["odom", "landmarks"], src.sensor_frames(), tf)
+    frames: dict = {}
+    _kinds_in(two_laps.bag, GraphlocConfig(), frames=frames)  # what `graphloc optimise` reads them from
+    out, rep = apply_log_extrinsics(GraphlocConfig(), ["odom", "landmarks"], frames, tf)
     # the track simulator's 2D scanner sits at (1.5, 0, 0.18) on base_link (graphloc/config/sim.py)
     assert rep["landmarks"]["source"].startswith("log")
     assert out.sensors.landmarks.mount.xyz == pytest.approx((1.5, 0.0, 0.18), abs=1e-9)

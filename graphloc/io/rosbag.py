@@ -224,6 +224,8 @@ class RosbagSource(LogSource):
         topics = [t for t, (ty, _) in self._available.items() if ty == TFMESSAGE and t.rstrip("/").endswith("tf_static")]
         if not topics:
             return None
+        from scipy.spatial.transform import Rotation
+
         tree = TfTree()
         tree.source = f"{self.path.name}:{','.join(topics)}"
         with self._open() as reader:
@@ -236,27 +238,11 @@ class RosbagSource(LogSource):
                     continue
                 for tr in msg.transforms:
                     q, p = tr.transform.rotation, tr.transform.translation
-                    from scipy.spatial.transform import Rotation
-
                     T = np.eye(4)
                     T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
                     T[:3, 3] = [p.x, p.y, p.z]
                     tree.add(tr.header.frame_id, tr.child_frame_id, T)
         return tree
-
-    def sensor_frames(self) -> dict[str, str]:
-        """``header.frame_id`` of the first message on each topic used, by kind."""
-        out: dict[str, str] = {}
-        with self._open() as reader:
-            for kind, topic in self.topics_used.items():
-                conns = [c for c in reader.connections if c.topic == topic]
-                for conn, _, raw in self._raw_records(reader, conns):
-                    try:
-                        out[kind] = str(reader.deserialize(raw, conn.msgtype).header.frame_id).strip("/")
-                    except Exception:  # noqa: BLE001 - an unreadable first record: no frame for that kind
-                        pass
-                    break
-        return out
 
     # -- reading -------------------------------------------------------------------------------
     def _raw_records(self, reader, conns) -> Iterator[tuple[Any, int, bytes]]:

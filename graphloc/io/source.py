@@ -53,10 +53,6 @@ class LogSource(abc.ABC):
         """The log's own sensor mounts (``/tf_static``), or None when the format carries none."""
         return None
 
-    def sensor_frames(self) -> dict[str, str]:
-        """The frame id of each message kind's sensor (a topic's ``header.frame_id``), where the log says."""
-        return {}
-
     def __iter__(self) -> Iterator[Stamped]:
         for msg in self._messages():
             self.counts[msg.kind] += 1
