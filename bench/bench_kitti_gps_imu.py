@@ -1,6 +1,6 @@
 """KITTI GPS + IMU (real, from the gtsam wheel): fuse with every fifth fix held out, RMSE at the held-out fixes.
 
-Reference figures measured on this machine for the issue: linear interpolation between the used
+Reference figures measured on this machine: linear interpolation between the used
 fixes 0.70 m; GTSAM's own IMUKittiExampleGPS.py adapted to gtsam 4.3: 0.227 m. Goal: 0.20 m or less.
 Run: .venv/bin/python bench/bench_kitti_gps_imu.py
 """

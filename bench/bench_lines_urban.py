@@ -11,7 +11,7 @@ off: the sim's is biased ~+20 m by NLOS). The same graph is optimised without bu
 with them against each published map (exact; shifted 2 m + rotated 1 deg; 20 % missing + 5 %
 extra), and with the exact map and no offset variable (a map known to be right). Prints, per row,
 ATE over the whole run and over the outage (3D and horizontal, unaligned), the map offset error,
-ms per keyframe, and the ratios the issue's goals ask for.
+ms per keyframe, and the improvement ratios with and without lines.
 
 ``--gnss white`` replaces each fix by the truth plus white noise of its reported covariance: a
 control that separates what the lines do from the sim GNSS's mean error over the drive (its
