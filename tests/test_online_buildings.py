@@ -17,7 +17,7 @@ def drive(tmp_path_factory):
     return bavaria_drive(tmp_path_factory.mktemp("sim_online_lines"), 120.0)
 
 
-def _run(drive, prior, sensors):
+def _run(drive, prior, sensors, checks=None):
     cfg = GraphlocConfig()
     cfg.sensors.lidar.extrinsic.xyz = (0.0, 0.0, 1.9)
     cfg.sensors.imu.extrinsic.xyz = (0.8, 0.2, 0.6)
@@ -25,8 +25,23 @@ def _run(drive, prior, sensors):
     cfg.sensors.imu.preintegration = True
     cfg.sensors.gnss.lever_arm = (0.3, 0.0, 1.7)
     est = OnlineEstimator(cfg, sensors, datum=prior.datum, prior=prior)
+    n_kf = 0
     for m in open_source(drive.bag):
+        before = est.pg.count_by_tag().get("buildings", 0) if checks is not None else 0
         est.push(m)
+        if checks is None or len(est.pg) == n_kf:
+            continue
+        n_kf = len(est.pg)
+        fe = est.frontends["buildings"]
+        # the new keyframe's lines wait (its pose is out without them); an older keyframe's never do
+        checks["pending_max"] = max(checks.get("pending_max", 0), fe.pending_work())
+        checks["factors_with_pose"] = checks.get("factors_with_pose", 0) + int(
+            est.pg.count_by_tag().get("buildings", 0) > before and fe.pending_work() == 0)
+        if n_kf % 2 == 0:  # half the keyframes get idle time (the worker's path), half wait for the next keyframe
+            while est.idle():
+                pass
+            checks["idle_factors"] = checks.get("idle_factors", 0) + int(
+                est.pg.count_by_tag().get("buildings", 0) > before)
     return est
 
 
@@ -34,8 +49,13 @@ def test_building_lines_enter_the_online_graph(drive):
     from priors import load_prior
 
     prior = load_prior(drive.files["map_published_prior"])
-    est = _run(drive, prior, ["lidar", "imu", "gnss", "buildings"])
+    checks: dict = {}
+    est = _run(drive, prior, ["lidar", "imu", "gnss", "buildings"], checks)
     assert est.frame == "world" and est.builder.ctx.world_anchored is True
+    # the daemon defers the lines: at most the newest keyframe waits, its pose is never held back by them
+    # (a line factor never arrived in the same push that made its keyframe), and idle time adds factors
+    assert est.builder.ctx.defer_work is True and checks["pending_max"] == 1
+    assert checks["factors_with_pose"] == 0 and checks["idle_factors"] >= 30
     s = est.frontends["buildings"].summary()
     # most keyframes after alignment see a facade of the Bavarian extract and get a line factor
     # before the estimator told the frontend it was anchored, no keyframe ever got one (0 of 210)

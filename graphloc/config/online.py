@@ -24,8 +24,9 @@ class OnlineConfig(BaseModel):
 
     sensors: list[SensorName] = Field(
         default_factory=lambda: ["lidar", "imu", "gnss"],
-        description="sensors the daemon fuses when `serve --sensors` names none; building lines are opt-in "
-        "online (`--sensors lidar,imu,gnss,buildings`): docs/online.md says what they cost a keyframe")
+        description="sensors the daemon fuses when `serve --sensors` names none; with `--prior` the building "
+        "lines join the LiDAR (sensors.buildings.enabled: false keeps them out), their work deferred to the "
+        "estimator's idle time (defer_keyframe_work)")
     lag_s: float = Field(10.0, gt=0.0, description="fixed-lag window: variables older than this are marginalised")
     relinearize_threshold: float = Field(0.05, gt=0.0)
     relinearize_skip: int = Field(1, ge=1)
@@ -37,6 +38,10 @@ class OnlineConfig(BaseModel):
     lidar_profile: LidarProfileName = Field(
         "realtime", description="the KISS-ICP settings the daemon registers with (graphloc.config.lidar_profiles): "
         "realtime bounds the cost of a sweep so the daemon keeps sensor rate; batch keeps sensors.lidar's as they are")
+    defer_keyframe_work: bool = Field(
+        True, description="frontends' heavy per-keyframe work (building lines: virtual scan, segments, matching) "
+        "runs after the keyframe's pose is sent, in the estimator's idle time, and its factors join the next "
+        "keyframe's update; false: before the pose, as in batch")
     covariance_every: int = Field(1, ge=1, description="marginal covariance of the newest pose every N keyframes")
     align_timeout_s: float = Field(30.0, gt=0.0, description="start unrotated if no GNSS course by then")
     gate_probability: Optional[float] = Field(0.999, gt=0.5, lt=1.0, description="online chi-square gate on fixes; None: off")

@@ -61,13 +61,17 @@ class FrontendContext:
     ``datum`` is set by a prior, a config or the first fix; ``prior`` is a building-line prior the
     CLI or daemon loaded; ``point_map`` a saved map's points (world frame) for scan-to-map
     matching; ``world_anchored`` turns true once the online estimator has tied the graph to the
-    world (frontends that match against world-frame maps start then).
+    world (frontends that match against world-frame maps start then). ``defer_work``: the driver
+    publishes each keyframe's pose before it asks for the work a frontend could do later
+    (``Frontend.run_deferred``); the daemon sets it so that heavy per-keyframe work (building lines)
+    stays off the path from a scan to its pose.
     """
 
     datum: Optional[Datum] = None
     prior: Optional["BuildingPrior"] = None
     point_map: Optional[np.ndarray] = None
     world_anchored: bool = False
+    defer_work: bool = False
 
 
 @dataclass
@@ -143,6 +147,15 @@ class Frontend(abc.ABC):
 
     def finalize(self, pg: PoseGraph) -> None:
         """The stream ended: attach or reject whatever is still pending."""
+
+    def pending_work(self) -> int:
+        """Units of deferred keyframe work waiting (only with ``context.defer_work``)."""
+        return 0
+
+    def run_deferred(self, pg: PoseGraph, before: Optional[int] = None) -> bool:
+        """Do the oldest unit of deferred work (its factors join the graph's next update), if it belongs to a
+        keyframe before ``before`` (None: any); False when there is none."""
+        return False
 
     def after_optimise(self, pg: PoseGraph, values: gtsam.Values, covariances) -> bool:
         """Look at the estimate (e.g. gate outliers); True if the graph changed and needs re-optimising."""

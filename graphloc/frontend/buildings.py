@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
@@ -86,6 +86,9 @@ class BuildingLinesFrontend(Frontend):
         self._area_centre: dict[int, np.ndarray] = {}
         self._last_values: Optional[gtsam.Values] = None
         self._last_pg: Optional[PoseGraph] = None
+        # (keyframe, sweep, sensor twist) waiting for the daemon's idle time (context.defer_work)
+        self._forgotten: Counter = Counter()  # what forget_before dropped, for the whole-run summary
+        self._deferred: deque[tuple[int, LidarScan, Optional[np.ndarray]]] = deque()
 
     # -- prior -------------------------------------------------------------------------------
 
@@ -124,11 +127,45 @@ class BuildingLinesFrontend(Frontend):
         s = scan_at(self._last, pg.times[i], self.cfg.scan_time_tol_s)
         if s is None:
             return  # keyframe made by another sensor: no scan of its own
+        self._last = None
+        twist = sensor_twist(pg, i, self.body_T_sensor, self.cfg.deskew_max_dt_s) if self.cfg.deskew else None
+        if not self.context.defer_work:
+            self._process(pg, i, s, twist)
+            return
+        self._deferred.append((i, s, twist))
+
+    def forget_before(self, t: float, i_keep: int) -> int:
+        """The daemon's memory bound: keyframes before i_keep keep their factors, not their segments and scan."""
+        old = [i for i in self.keyframes if i < i_keep]
+        for i in old:
+            kf = self.keyframes.pop(i)
+            self._forgotten["keyframes_with_scan"] += 1
+            if kf.factor_index is not None:
+                self._forgotten["keyframes_with_factor"] += 1
+            if kf.matches is not None:
+                self.match_counts.update(kf.matches.counts)  # the summary's totals stay whole-run totals
+                self._forgotten["matched"] += len(kf.matches)
+                self._forgotten["keyframes_matched"] += 1
+        return len(old)
+
+    def pending_work(self) -> int:
+        return len(self._deferred)
+
+    def run_deferred(self, pg: PoseGraph, before: Optional[int] = None) -> bool:
+        """One waiting keyframe's lines, matched at its current (smoothed) estimate rather than its prediction."""
+        if not self._deferred or (before is not None and self._deferred[0][0] >= before):
+            return False
+        i, s, twist = self._deferred.popleft()
+        if i < len(pg) and pg.values.exists(X(i)):
+            self._process(pg, i, s, twist)
+        return True
+
+    def _process(self, pg: PoseGraph, i: int, s: LidarScan, twist: Optional[np.ndarray]) -> None:
+        """Virtual scan, segments and (once the graph is in the world) matching of keyframe i's sweep."""
         t0 = time.perf_counter()
         pts = s.points
         if self.cfg.deskew:
-            pts = deskew_points(pts, s.point_times, pg.times[i],
-                                sensor_twist(pg, i, self.body_T_sensor, self.cfg.deskew_max_dt_s))
+            pts = deskew_points(pts, s.point_times, pg.times[i], twist)
         vs = virtual_scan(pts, self.cfg.scan)
         t1 = time.perf_counter()
         seg = extract_segments(vs, self.cfg.segments)
@@ -140,7 +177,6 @@ class BuildingLinesFrontend(Frontend):
         pts_body = vs.points @ self._Tbs[:3, :3].T + self._Tbs[:3, 3]
         self.keyframes[i] = KeyframeLines(seg, pts_body)
         self.accepted += 1
-        self._last = None
         mode = self.cfg.associate_on_keyframe
         if mode == "always" or (mode == "auto" and self.context.world_anchored):
             self._match_keyframe(pg, i, pg.values, insert_into=None)
@@ -450,18 +486,21 @@ class BuildingLinesFrontend(Frontend):
                 for k, v in self.timing_s.items()}
 
     def summary(self) -> dict[str, Any]:
-        n_kf = len(self.keyframes)
+        f = self._forgotten
         matched = [len(k.matches) for k in self.keyframes.values() if k.matches is not None]
+        n_matched = len(matched) + f["keyframes_matched"]
         ms = self.stage_ms()
         return {
             "accepted": self.accepted,
             "rejected": self.rejections.to_dict(),
-            "keyframes_with_scan": n_kf,
+            "keyframes_with_scan": len(self.keyframes) + f["keyframes_with_scan"],
             "segments": dict(self.segment_counts),
             "matches": dict(sum((k.matches.counts for k in self.keyframes.values() if k.matches is not None),
                                 Counter()) + self.match_counts),
-            "matched_per_keyframe_mean": float(np.mean(matched)) if matched else 0.0,
-            "keyframes_with_factor": sum(1 for k in self.keyframes.values() if k.factor_index is not None),
+            "matched_per_keyframe_mean": float((sum(matched) + f["matched"]) / n_matched) if n_matched else 0.0,
+            "keyframes_with_factor": sum(1 for k in self.keyframes.values() if k.factor_index is not None)
+            + f["keyframes_with_factor"],
+            "deferred_waiting": len(self._deferred),
             "ms_per_keyframe": ms,
             "offsets": self.offsets(),
             "mode": self.cfg.factor.mode,

@@ -66,6 +66,7 @@ class OnlineEstimator:
         cfg = apply_lidar_profile(cfg, self.online.lidar_profile)
         self.builder = GraphBuilder(cfg, sensors, datum)
         self.builder.ctx.prior = prior
+        self.builder.ctx.defer_work = self.online.defer_keyframe_work
         if saved_map is not None:
             self.builder.ctx.point_map = saved_map.points
         self.cfg = self.builder.cfg
@@ -113,6 +114,8 @@ class OnlineEstimator:
         i = self.builder.push(msg)
         if i is not None:
             t0 = time.perf_counter()
+            while self._run_deferred(before=i):  # what the idle time did not do, at the latest now
+                pass
             p = self._on_keyframe(i)
             self.keyframe_s.append(time.perf_counter() - t0)
             if len(self.keyframe_s) > 5000:
@@ -126,6 +129,21 @@ class OnlineEstimator:
             if pr is not None:
                 out.append(pr)
         return out
+
+    def idle(self) -> bool:
+        """One unit of the keyframe work the frontends deferred (building lines); False when none waits.
+
+        The worker calls it while no message is queued, so the work runs after the keyframe's pose went
+        out; whatever is left runs before the next keyframe's smoother update, so its factors are at most
+        one keyframe late whether or not the daemon had idle time.
+        """
+        return self._run_deferred(before=None)
+
+    def _run_deferred(self, before: Optional[int]) -> bool:
+        for fe in self.frontends.values():
+            if fe.run_deferred(self.pg, before):
+                return True
+        return False
 
     def relocalize(self, pose: np.ndarray, sigmas: Optional[Sequence[float]] = (0.05, 0.05, 0.2, 2.0, 2.0, 2.0)) -> None:
         """Start (or restart) from a given world_T_body at the next keyframe: a prior with these sigmas."""

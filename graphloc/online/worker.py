@@ -38,9 +38,10 @@ def build_estimator(spec: dict[str, Any], predict: bool = False, record_trajecto
         datum = prior.datum
     saved = load_saved_map(spec["map"]) if spec.get("map") else None
     sensors = list(spec.get("sensors") or online.sensors)
-    # building lines online stay opt-in (``--sensors lidar,imu,gnss,buildings``): with them on the 600 m Bavarian
-    # drive the keyframe work grows from ~20 to ~66 ms (p50) and the LiDAR p99 from 37 to 671 ms (bench/
-    # bench_online_latency.py), so the daemon would not keep sensor rate on 2 cores
+    if prior is not None:  # a prior given is used, as `graphloc optimise --prior` does: the lines join the LiDAR
+        from ..frontend.registry import with_prior_lines
+
+        sensors = with_prior_lines(sensors, cfg)
     mode = "localization" if saved is not None else "mapping"
     return OnlineEstimator(cfg, sensors, datum=datum, online=online, mode=mode, saved_map=saved, predict=predict,
                            prior=prior, record_trajectory=record_trajectory)
@@ -116,6 +117,15 @@ def worker_main(in_q, out_q, spec: dict[str, Any]) -> None:
                 if errors[key] <= 3:
                     out_q.put(("error", f"seq {seq}: {traceback.format_exc(limit=3)}"))
             out_q.put(("done", seq, poses, replay, (t_start, time.perf_counter())))
+            while in_q.empty():  # the keyframe work that can wait (building lines) runs while nothing else does
+                try:
+                    if not est.idle():
+                        break
+                except Exception as exc:  # noqa: BLE001 - the daemon must survive any one keyframe's lines
+                    key = f"deferred_exception:{type(exc).__name__}"
+                    errors[key] = errors.get(key, 0) + 1
+                    if errors[key] <= 3:
+                        out_q.put(("error", f"deferred work: {traceback.format_exc(limit=3)}"))
         elif op == "relocalize":
             try:
                 est.relocalize(np.asarray(item[1], float).reshape(4, 4), item[2] if len(item) > 2 and item[2] else
