@@ -32,7 +32,7 @@ import shapely
 from graphloc.core.rejections import Rejections
 from graphloc.geo import Datum
 
-from .heights import HEIGHT_SOURCES, tag_height
+from .heights import HEIGHT_SOURCES, MAX_HEIGHT_M, MAX_LEVELS, tag_height
 from .osm_read import OsmExtract
 
 __all__ = ["BuildingParams", "Buildings", "build_buildings", "default_datum"]
@@ -47,6 +47,8 @@ class BuildingParams:
     level_height: float = 3.0  # m per building:levels
     default_height: float = 6.0  # m where OSM says nothing (two storeys)
     min_area: float = 1.0  # m^2; smaller polygon pieces are slivers
+    max_height: float = MAX_HEIGHT_M  # m; a taller height tag is a tagging error (heights.py says why)
+    max_levels: float = MAX_LEVELS  # a building:levels tag above this is a tagging error
 
 
 @dataclass
@@ -82,6 +84,7 @@ def build_buildings(ext: OsmExtract, params: BuildingParams = BuildingParams(), 
     rej = Rejections()
     rej.merge(ext.rejections)
     notes = Rejections()
+    notes.merge(ext.notes)
     n = len(ext)
     keep = np.ones(n, dtype=bool)
     geoms = ext.geometry.copy()
@@ -161,7 +164,8 @@ def build_buildings(ext: OsmExtract, params: BuildingParams = BuildingParams(), 
         first = np.unique(pi, return_index=True)[1]
         pi, bj = pi[first], bj[first]
         for p, b in zip(pidx[pi], bidx[bj]):
-            h, _src = tag_height(tags[rows[p]], params.level_height, notes, _where(ext, rows[p]))
+            h, _src = tag_height(tags[rows[p]], params.level_height, notes, _where(ext, rows[p]),
+                              params.max_height, params.max_levels)
             if h is not None and not (part_height[b] >= h):
                 part_height[b] = h
             n_parts[b] += 1
@@ -175,7 +179,7 @@ def build_buildings(ext: OsmExtract, params: BuildingParams = BuildingParams(), 
     for k, r in enumerate(rows):
         if not out[k]:
             continue
-        h, src = tag_height(tags[r], params.level_height, notes, _where(ext, r))
+        h, src = tag_height(tags[r], params.level_height, notes, _where(ext, r), params.max_height, params.max_levels)
         if h is None and np.isfinite(part_height[k]):
             h, src = float(part_height[k]), "building:part"
         if h is None:

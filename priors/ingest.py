@@ -16,6 +16,7 @@ from graphloc.core.rejections import LogReadError
 from graphloc.geo import Datum
 
 from .buildings import BuildingParams, build_buildings
+from .heights import MAX_HEIGHT_M, MAX_LEVELS
 from .lines import densify_outlines, facade_edges
 from .osm_read import OsmExtract, read_osm_file, read_osm_online
 from .prior_file import PriorData, write_prior
@@ -34,9 +35,11 @@ class IngestParams:
     default_height: float = 6.0  # m where OSM gives no height
     level_height: float = 3.0  # m per building:levels
     min_area: float = 1.0  # m^2, smaller polygon pieces are slivers
+    max_height: float = MAX_HEIGHT_M  # m, a taller height tag is ignored as a tagging error (priors/heights.py)
+    max_levels: float = MAX_LEVELS  # a building:levels tag above this is ignored as a tagging error
 
     def __post_init__(self) -> None:
-        for name in ("spacing", "default_height", "level_height"):
+        for name in ("spacing", "default_height", "level_height", "max_height", "max_levels"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("rdp_eps", "min_area"):
@@ -62,7 +65,8 @@ def ingest_extract(
 ) -> PriorData:
     """Footprints, edges and points of an already-read extract; no buildings is an error."""
     progress("cleaning footprints")
-    bp = BuildingParams(level_height=params.level_height, default_height=params.default_height, min_area=params.min_area)
+    bp = BuildingParams(level_height=params.level_height, default_height=params.default_height, min_area=params.min_area,
+                        max_height=params.max_height, max_levels=params.max_levels)
     b = build_buildings(ext, bp, datum)
     if len(b) == 0:
         total = sum(ext.candidates.values())

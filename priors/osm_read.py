@@ -2,8 +2,8 @@
 
 Three inputs, one result (:class:`OsmExtract`):
 
-- OSM XML (``.osm``, ``.osm.bz2``, ``.osm.gz``) through osmnx ``features_from_xml`` (the issue's choice;
-  osmnx assembles closed ways and multipolygon relations);
+- OSM XML (``.osm``, ``.osm.bz2``, ``.osm.gz``) through osmnx ``features_from_xml`` (osmnx assembles
+  closed ways and multipolygon relations);
 - OSM PBF (``.osm.pbf``, ``.pbf``) through pyosmium's area assembler (osmnx cannot read PBF);
 - online, a bbox or a place name through osmnx/Overpass with osmnx's own response cache.
 
@@ -12,12 +12,24 @@ objects) lists every building candidate way and relation with the facts needed t
 candidate produced no outline (fewer than 4 nodes, unclosed, multipolygon with member ways missing
 from the extract, ...). Every candidate ends up either as an outline or as a counted rejection;
 nothing is dropped silently. The same pass gives the newest element timestamp for provenance.
+
+Two more checks, because both readers trust the file where they should not:
+
+- The name picks the decoder, so the first bytes are sniffed first; a PBF or compressed file under
+  a plain ``.osm`` name (or XML under ``.osm.pbf``) is a LogReadError saying what it is and the name
+  to give it, not "malformed OSM XML".
+- Duplicate ids: osmnx and pyosmium's location table keep the last copy of an id. Two more
+  passes (ways and relations, then nodes: about 4 us per object in Python) collect every copy of
+  the ways and relations the buildings depend on and of their nodes; a building built from an id
+  with conflicting copies is rejected with the ids (``conflicting duplicate: ...``), identical
+  copies are counted in ``notes`` and kept once.
 """
 
 from __future__ import annotations
 
 import hashlib
 import xml.etree.ElementTree as ET
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Sequence
@@ -58,6 +70,8 @@ class OsmExtract:
     #: candidates seen in the file, by element type ("way", "relation")
     candidates: dict[str, int] = field(default_factory=dict)
     rejections: Rejections = field(default_factory=Rejections)
+    #: facts about the file that cost no candidate (identical duplicate nodes, the duplicate ids themselves)
+    notes: Rejections = field(default_factory=Rejections)
     osm_timestamp: Optional[str] = None
     newest_element_timestamp: Optional[str] = None
     generator: Optional[str] = None
@@ -92,7 +106,9 @@ def read_osm_file(path: Path | str) -> OsmExtract:
     kind = source_kind(path)
     if not path.is_file():
         raise LogReadError(path, "no such file")
+    check_content_matches_name(path)
     scan = _scan_candidates(path, kind)
+    dups = _find_duplicates(path, scan)
     if kind == "pbf":
         ext = _read_pbf_areas(path)
     else:
@@ -103,7 +119,8 @@ def read_osm_file(path: Path | str) -> OsmExtract:
     ext.newest_element_timestamp = scan.newest
     ext.osm_timestamp = scan.header_timestamp
     ext.generator = scan.generator
-    _reconcile(path, ext, scan)
+    dropped = _apply_duplicates(ext, scan, dups)
+    _reconcile(path, ext, scan, dropped, dups.way_defs)
     return ext
 
 
@@ -146,6 +163,7 @@ def read_osm_online(
 class _Scan:
     ways: dict[int, tuple[int, bool, int]] = field(default_factory=dict)  # id -> (n nodes, closed, n missing)
     relations: dict[int, tuple[str, list[int]]] = field(default_factory=dict)  # id -> (type, member way ids)
+    copies: Counter = field(default_factory=Counter)  # (element type, id) -> building-tagged copies in the file
     relation_outers: dict[int, list[int]] = field(default_factory=dict)
     candidates: dict[str, int] = field(default_factory=lambda: {"way": 0, "relation": 0})
     newest: Optional[str] = None
@@ -180,11 +198,13 @@ def _scan_candidates(path: Path, kind: str) -> _Scan:
                 missing = sum(1 for r in refs if not r.location.valid())
                 scan.ways[obj.id] = (n, n > 0 and refs[0].ref == refs[-1].ref, missing)
                 scan.candidates["way"] += 1
+                scan.copies[("way", obj.id)] += 1
             elif obj.is_relation():
                 members = [(m.role, m.ref) for m in obj.members if m.type == "w"]
                 scan.relations[obj.id] = (obj.tags.get("type", ""), [ref for _, ref in members])
                 scan.relation_outers[obj.id] = [ref for role, ref in members if role in ("outer", "")]
                 scan.candidates["relation"] += 1
+                scan.copies[("relation", obj.id)] += 1
     except RuntimeError as exc:
         raise _osmium_error(path, kind, exc) from None
     scan.locations = fp.node_location_storage
@@ -205,6 +225,190 @@ def _xml_root_timestamp(path: Path) -> Optional[str]:
         for _event, elem in ET.iterparse(f, events=("start",)):
             return elem.attrib.get("timestamp") or None
     return None
+
+
+# ---------------------------------------------------------------------------------------------
+# duplicate ids: the same node, way or relation id defined more than once
+
+
+@dataclass
+class _Duplicates:
+    """Every definition of the ids a building depends on, and which ids are defined more than once."""
+
+    way_defs: dict[int, list[tuple]] = field(default_factory=dict)  # id -> [(node refs, tags), ...] in file order
+    rel_defs: dict[int, list[tuple]] = field(default_factory=dict)  # id -> [(members, tags), ...]
+    node_defs: dict[int, list[tuple[int, int]]] = field(default_factory=dict)  # id -> [(x, y) fixed-point], ...
+    conflicting: dict[str, set[int]] = field(default_factory=lambda: {"node": set(), "way": set(), "relation": set()})
+    identical: dict[str, set[int]] = field(default_factory=lambda: {"node": set(), "way": set(), "relation": set()})
+
+
+def _find_duplicates(path: Path, scan: _Scan) -> _Duplicates:
+    """Every copy of the building ways, relations and their member ways, then of every node those reference.
+
+    osmnx keeps the last copy of an id and pyosmium's location table too, so a second definition would
+    silently move a node (a 744 x 1112 m sliver from one stray node) or replace a building; here each id's
+    copies are compared instead. Plain passes over the ways/relations and then the nodes, with the id test
+    in Python (about 4 us per object): osmium's IdFilter keeps a dense bit set per 2^22-id block, and the
+    5,116 building nodes of the Helsinki test extract already cost it 450 MB."""
+    import osmium
+
+    d = _Duplicates()
+    way_ids = set(scan.ways) | {ref for _t, refs in scan.relations.values() for ref in refs}
+    rel_ids = set(scan.relations)
+    if not way_ids and not rel_ids:
+        return d
+    try:
+        for obj in osmium.FileProcessor(str(path), osmium.osm.WAY | osmium.osm.RELATION):
+            if obj.is_way():
+                if obj.id in way_ids:
+                    tags = tuple(sorted((t.k, t.v) for t in obj.tags))
+                    d.way_defs.setdefault(obj.id, []).append((tuple(n.ref for n in obj.nodes), tags))
+            elif obj.id in rel_ids:
+                tags = tuple(sorted((t.k, t.v) for t in obj.tags))
+                members = tuple((m.type, m.ref, m.role) for m in obj.members)
+                d.rel_defs.setdefault(obj.id, []).append((members, tags))
+        node_ids = {r for defs in d.way_defs.values() for refs, _t in defs for r in refs}
+        if node_ids:
+            for obj in osmium.FileProcessor(str(path), osmium.osm.NODE):
+                if obj.id in node_ids:
+                    loc = obj.location
+                    xy = (loc.x, loc.y) if loc.valid() else (0x7FFFFFFF, 0x7FFFFFFF)
+                    d.node_defs.setdefault(obj.id, []).append(xy)
+    except RuntimeError as exc:
+        raise _osmium_error(path, "pbf" if source_kind(path) == "pbf" else "xml", exc) from None
+    for etype, defs in (("way", d.way_defs), ("relation", d.rel_defs), ("node", d.node_defs)):
+        for oid, copies in defs.items():
+            if len(copies) > 1:
+                (d.identical if len(set(copies)) == 1 else d.conflicting)[etype].add(oid)
+    return d
+
+
+def _node_text(xy: tuple[int, int]) -> str:
+    return f"({xy[1] / 1e7:.7f}, {xy[0] / 1e7:.7f})"  # lat, lon from osmium's 1e-7 degree fixed point
+
+
+def _apply_duplicates(ext: OsmExtract, scan: _Scan, d: _Duplicates) -> set[tuple[str, int]]:
+    """Reject every candidate built from a conflicting definition; count identical copies. Returns the
+    (type, id) of the candidates rejected here, whose outline rows are removed from ``ext``.
+
+    Accounting (``kept + rejections == candidates``): a conflicting building id is rejected once per
+    building-tagged copy the scan counted; an identical duplicate keeps one copy and counts the others as
+    ``merged: identical duplicate``. The duplicate ids themselves go to ``notes`` with their definitions.
+    """
+    for oid in sorted(d.conflicting["node"]):
+        ext.notes.add("duplicate node id: conflicting locations",
+                      f"node {oid} at " + " and ".join(_node_text(xy) for xy in d.node_defs[oid]))
+    for oid in sorted(d.identical["node"]):
+        ext.notes.add("duplicate node id: identical copies (tolerated)", f"node {oid}", n=len(d.node_defs[oid]) - 1)
+    for etype, defs in (("way", d.way_defs), ("relation", d.rel_defs)):
+        for oid in sorted(d.conflicting[etype]):
+            ext.notes.add(f"duplicate {etype} id: conflicting definitions", f"{etype} {oid} ({len(defs[oid])} copies)")
+
+    def bad_nodes(wid: int) -> list[int]:
+        return sorted({r for refs, _t in d.way_defs.get(wid, []) for r in refs if r in d.conflicting["node"]})
+
+    why: dict[tuple[str, int], tuple[str, str]] = {}
+    for wid in scan.ways:
+        if wid in d.conflicting["way"]:
+            why[("way", wid)] = ("conflicting duplicate: way id defined twice differently",
+                                 f"way {wid} ({len(d.way_defs[wid])} copies)")
+        elif nodes := bad_nodes(wid):
+            why[("way", wid)] = ("conflicting duplicate: a node id defined twice differently",
+                                 f"way {wid}: node {', '.join(map(str, nodes[:3]))}")
+    for rid, (_rtype, members) in scan.relations.items():
+        if rid in d.conflicting["relation"]:
+            why[("relation", rid)] = ("conflicting duplicate: relation id defined twice differently",
+                                      f"relation {rid} ({len(d.rel_defs[rid])} copies)")
+            continue
+        all_members = {ref for mem, _t in d.rel_defs.get(rid, []) for typ, ref, _r in mem if typ == "w"} | set(members)
+        bad_ways = sorted(w for w in all_members if w in d.conflicting["way"])
+        bad = sorted({n for w in all_members for n in bad_nodes(w)})
+        if bad_ways or bad:
+            what = f"way {', '.join(map(str, bad_ways[:3]))}" if bad_ways else f"node {', '.join(map(str, bad[:3]))}"
+            why[("relation", rid)] = ("conflicting duplicate: a member defined twice differently", f"relation {rid}: {what}")
+    for key, (reason, where) in why.items():
+        ext.rejections.add(reason, where, n=scan.copies[key])
+    for etype in ("way", "relation"):
+        for oid in sorted(d.identical[etype]):
+            if (etype, oid) not in why and scan.copies[(etype, oid)] > 1:
+                ext.rejections.add("merged: identical duplicate of a building", f"{etype} {oid}",
+                                   n=scan.copies[(etype, oid)] - 1)
+    # outline rows: none from a rejected candidate, one per (type, id) otherwise (a reader may emit a copy each)
+    seen: set[tuple[str, int]] = set()
+    keep = np.zeros(len(ext), dtype=bool)
+    for i, (t, oid) in enumerate(zip(ext.osm_type.tolist(), ext.osm_id.tolist())):
+        key = (str(t), int(oid))
+        keep[i] = key not in why and key not in seen
+        seen.add(key)
+    if not keep.all():
+        ext.geometry, ext.osm_type, ext.osm_id = ext.geometry[keep], ext.osm_type[keep], ext.osm_id[keep]
+        ext.tags = [t for t, k in zip(ext.tags, keep) if k]
+    return set(why)
+
+
+# ---------------------------------------------------------------------------------------------
+# what the file really is (a name can lie: a PBF or a compressed file saved as .osm)
+
+#: content kind -> (what it is, the name ending that reads it)
+_CONTENT = {
+    "xml": ("plain OSM XML", ".osm"),
+    "bz2": ("bzip2-compressed data", ".osm.bz2"),
+    "gzip": ("gzip-compressed data", ".osm.gz"),
+    "pbf": ("an OSM PBF file", ".osm.pbf"),
+}
+
+
+def sniff_content(path: Path) -> Optional[str]:
+    """'xml', 'bz2', 'gzip' or 'pbf' from the first bytes, or None when none of them matches.
+
+    bzip2 starts ``BZh`` + block size digit, gzip ``1f 8b``; a PBF starts with the 4-byte big-endian
+    length of its first BlobHeader, whose field 1 (tag 0x0a) is the string ``OSMHeader``
+    (OSM wiki, PBF Format). XML starts with ``<`` after an optional BOM and whitespace.
+    """
+    with open(path, "rb") as f:
+        head = f.read(64)
+    if len(head) >= 4 and head[:3] == b"BZh" and head[3:4].isdigit():
+        return "bz2"
+    if head[:2] == b"\x1f\x8b":
+        return "gzip"
+    if len(head) >= 15 and head[4] == 0x0A and head[6 : 6 + head[5]] in (b"OSMHeader", b"OSMData"):
+        return "pbf"
+    text = head.removeprefix(b"\xef\xbb\xbf").lstrip()
+    if text.startswith(b"<"):
+        return "xml"
+    return None
+
+
+def _named_kind(path: Path) -> str:
+    name = path.name.lower()
+    if name.endswith(_PBF_SUFFIXES):
+        return "pbf"
+    if name.endswith(".bz2"):
+        return "bz2"
+    if name.endswith(".gz"):
+        return "gzip"
+    return "xml"
+
+
+def check_content_matches_name(path: Path) -> None:
+    """A LogReadError saying what the file really is and the name to give it, when its bytes and its
+    name disagree (the readers pick the decoder by name: a PBF named .osm read as XML is 'malformed XML')."""
+    got = sniff_content(path)
+    named = _named_kind(path)
+    if got is None or got == named:
+        return
+    what, suffix = _CONTENT[got]
+    stem = path.name
+    for ending in sorted(_XML_SUFFIXES + _PBF_SUFFIXES, key=len, reverse=True):
+        if stem.lower().endswith(ending):
+            stem = stem[: -len(ending)]
+            break
+    raise LogReadError(
+        path,
+        f"the name says {_CONTENT[named][0]} but the content is {what}; rename it to {stem}{suffix} "
+        "(the reader is chosen by the name)",
+        field="content",
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -285,21 +489,23 @@ def _extract_from_gdf(gdf, source: str, reader: str) -> OsmExtract:
     )
 
 
-def _reconcile(path: Path, ext: OsmExtract, scan: _Scan) -> None:
+def _reconcile(path: Path, ext: OsmExtract, scan: _Scan, dropped: set[tuple[str, int]],
+               way_defs: dict[int, list[tuple]]) -> None:
     """Give every candidate that produced no outline a counted reason.
 
     Extracts are clipped at their bbox, so the usual reason is a way whose nodes (or a relation
-    whose member ways or their nodes) lie outside the extract: checked, not guessed.
+    whose member ways or their nodes) lie outside the extract: checked, not guessed. Candidates
+    already rejected for conflicting duplicates (``dropped``) have their reason.
     """
     got_way = set(ext.osm_id[ext.osm_type == "way"].tolist())
     got_rel = set(ext.osm_id[ext.osm_type == "relation"].tolist())
-    lost_ways = {wid: v for wid, v in scan.ways.items() if wid not in got_way}
-    lost_rels = {rid: v for rid, v in scan.relations.items() if rid not in got_rel and v[0] == "multipolygon"}
+    lost_ways = {wid: v for wid, v in scan.ways.items() if wid not in got_way and ("way", wid) not in dropped}
+    lost_rels = {rid: v for rid, v in scan.relations.items()
+                 if rid not in got_rel and v[0] == "multipolygon" and ("relation", rid) not in dropped}
     for rid, (rtype, _refs) in scan.relations.items():
-        if rid not in got_rel and rtype != "multipolygon":
+        if rid not in got_rel and rtype != "multipolygon" and ("relation", rid) not in dropped:
             ext.rejections.add(f"relation type={rtype or '(none)'} is not a multipolygon", f"relation {rid}")
-    member_ids = {ref for _t, refs in lost_rels.values() for ref in refs}
-    way_nodes = _way_node_refs(path, member_ids)
+    way_nodes = {wid: list(defs[0][0]) for wid, defs in way_defs.items()}  # every member way the file has
 
     def nodes_missing(wid: int) -> int:
         return sum(1 for n in way_nodes.get(wid, ()) if not _has_location(scan.locations, n))
@@ -333,14 +539,6 @@ def _has_location(table, node_id: int) -> bool:
         return False
 
 
-def _way_node_refs(path: Path, way_ids: set[int]) -> dict[int, list[int]]:
-    """Node refs of the given ways (only the member ways of relations that did not assemble)."""
-    import osmium
-
-    if not way_ids:
-        return {}
-    fp = osmium.FileProcessor(str(path), osmium.osm.WAY).with_filter(osmium.filter.IdFilter(way_ids))
-    return {w.id: [n.ref for n in w.nodes] for w in fp}
 
 
 def _version(dist: str) -> str:

@@ -103,17 +103,21 @@ def test_truncated_bag_is_a_log_read_error(tmp_path):
 
 
 def test_corrupt_chunk_is_counted_not_raised(tmp_path):
-    """Index intact, one chunk overwritten: what precedes it is read, the loss is one counted read_error."""
+    """Index intact, one bz2 chunk (the 5th of 10) overwritten: it is skipped with its 1763 messages counted,
+    the chunks before and after it are read (16806 - 1763 = 15043 messages)."""
     data = bytearray(_bag("test1.bag").read_bytes())
     data[700_000:705_000] = b"\xff" * 5000
     bad = tmp_path / "corrupt.bag"
     bad.write_bytes(bytes(data))
     src = RosbagSource(bad)
     msgs = src.read_all()
-    assert dict(src.counts) == {"imu": 4959, "odom": 1653, "gnss": 413}
-    assert src.rejections.total() == 1 and src.rejections["read_error"] == 1
-    assert src.rejections.examples["read_error"][0].startswith("corrupt.bag after 7025 records")
-    assert len(msgs) == 7025
+    assert dict(src.counts) == {"imu": 10619, "odom": 3539, "gnss": 885}
+    assert src.rejections.total() == 1763 and src.rejections["damaged_chunk"] == 1763
+    assert src.rejections.examples["damaged_chunk"][0].startswith("corrupt.bag: chunk at byte 613625, receive time")
+    assert len(msgs) == 15043
+    (t0, t1), = src.lost_time_ranges
+    assert t0 == pytest.approx(1432235663.238, abs=1e-3) and t1 == pytest.approx(1432235704.733, abs=1e-3)
+    assert sum(m.t > t1 for m in msgs) > 8000  # the five chunks after the damaged one
 
 
 def test_bundled_demo_bag_is_test1():

@@ -46,9 +46,10 @@ line and is rejected ``no_checksum``. ``"require"`` rejects every sentence witho
 
 Rejection reasons (per sentence unless said): ``bad_checksum``, ``no_checksum``, ``not_a_sentence``
 (a line with no ``$``: a collision fragment), ``bad_field_count``, ``bad_field`` (the example names
-the field), ``no_fix``, ``dead_reckoning``, ``manual_input``, ``simulated``, ``missing_position``
-(a fix quality with empty lat/lon), ``missing_time``, ``rmc_void``, ``epoch_without_gga`` (per
-epoch: RMC/GST/GSA of a time of day with no GGA at all), ``duplicate_gga`` (a second GGA in one
+the field; a NaN, infinite or negative DOP, GST standard deviation, satellite count or speed is
+one: HDOP -1 is some receivers' "unknown", never a measurement), ``no_fix``, ``dead_reckoning``,
+``manual_input``, ``simulated``, ``missing_position`` (a fix quality with empty lat/lon), ``missing_time``,
+``rmc_void``, ``epoch_without_gga`` (per epoch: RMC/GST/GSA of a time of day with no GGA at all), ``duplicate_gga`` (a second GGA in one
 epoch), and per fix ``time_backwards`` / ``duplicate_stamp`` (a fix not later than the previous
 one). Verified sentences are counted by type in ``sentences`` (GSV, VTG, GLL ... are verified and
 counted, not decoded).
@@ -75,8 +76,9 @@ __all__ = ["NmeaLog", "NmeaFix", "nmea_checksum", "GGA_QUALITY"]
 
 KNOT = 1852.0 / 3600.0
 _SUFFIXES = (".nmea", ".nma", ".gps")
-_ANDROID = re.compile(r"^NMEA,(?P<s>[$!].*?),(?P<ms>\d+)\s*$")
+_ANDROID = re.compile(r"^NMEA,(?P<s>[$!].*?),(?P<ms>[0-9]{1,16})\s*$")  # ms since 1970: 13 digits until 2286
 _SENTENCE_TAIL = re.compile(r"\*([0-9A-Fa-f]{2})$")
+_TIME = re.compile(r"^[0-9]{6}(\.[0-9]+)?$")
 _SNIFF = re.compile(rb"(^|\n)[^\n$]{0,64}\$[A-Z]{2}(GGA|RMC|GSA|GSV|GLL|VTG|ZDA|GST),")
 
 #: GGA quality -> status, or the rejection reason for qualities that are not measurements.
@@ -134,18 +136,24 @@ def _num(fields: list[str], i: int, name: str, empty_ok: bool = True) -> Optiona
     return x
 
 
+def _nonneg(fields: list[str], i: int, name: str) -> Optional[float]:
+    """A quantity that cannot be negative (a DOP, a standard deviation, a count, a speed): a negative
+    value is a receiver's "unknown" (HDOP -1) or damage, never a measurement, so it is a bad field."""
+    x = _num(fields, i, name)
+    if x is not None and x < 0:
+        raise _FieldError(name, fields[i])
+    return x
+
+
 def _tod(fields: list[str], i: int) -> Optional[float]:
-    """hhmmss[.sss] -> UTC seconds of day."""
+    """hhmmss[.sss] -> UTC seconds of day (ASCII digits only: str.isdigit also takes '²', which int() refuses)."""
     s = fields[i].strip() if i < len(fields) else ""
     if s == "":
         return None
-    if len(s) < 6 or not s[:6].isdigit():
+    if not _TIME.match(s):
         raise _FieldError("time", s)
     h, m = int(s[0:2]), int(s[2:4])
-    try:
-        sec = float(s[4:])
-    except ValueError:
-        raise _FieldError("time", s) from None
+    sec = float(s[4:])
     if h > 23 or m > 59 or not 0 <= sec < 61:
         raise _FieldError("time", s)
     return round(h * 3600 + m * 60 + sec, 6)
@@ -161,6 +169,8 @@ def _angle(fields: list[str], i: int, hemi_i: int, name: str, pos: str, neg: str
         x = float(s)
     except ValueError:
         raise _FieldError(name, s) from None
+    if not math.isfinite(x):  # 'nan' / 'inf' parse as floats; math.floor would raise on them
+        raise _FieldError(name, s)
     deg = math.floor(x / 100.0)
     minutes = x - 100.0 * deg
     if not (0 <= minutes < 60) or x < 0:
@@ -296,7 +306,7 @@ class NmeaLog(LogSource):
         if q == "":
             self.rejections.add("no_fix", where)
             return None
-        if not q.isdigit() or int(q) not in GGA_QUALITY:
+        if not (q.isascii() and q.isdigit()) or int(q) not in GGA_QUALITY:
             raise _FieldError("quality", q)
         status = GGA_QUALITY[int(q)]
         if isinstance(status, str):
@@ -307,11 +317,11 @@ class NmeaLog(LogSource):
         if lat is None or lon is None:
             self.rejections.add("missing_position", where)
             return None
-        nsat = _num(f, 6, "num_satellites")
+        nsat = _nonneg(f, 6, "num_satellites")
         return {
             "lat": lat, "lon": lon, "status": status,
             "nsat": None if nsat is None else int(nsat),
-            "hdop": _num(f, 7, "hdop"),
+            "hdop": _nonneg(f, 7, "hdop"),
             "alt_msl": _num(f, 8, "alt"),
             "sep": _num(f, 10, "geoid_sep"),
             "origin": where,
@@ -327,7 +337,7 @@ class NmeaLog(LogSource):
             return None
         if status != "A":
             raise _FieldError("status", status)
-        speed = _num(f, 6, "speed")
+        speed = _nonneg(f, 6, "speed")
         course = _num(f, 7, "course")
         return {
             "speed": None if speed is None else speed * KNOT,
@@ -342,14 +352,15 @@ class NmeaLog(LogSource):
         mode = f[1].strip()
         if mode not in ("", "1", "2", "3"):
             raise _FieldError("fix_mode", mode)
-        return {"mode": int(mode) if mode else None, "pdop": _num(f, 14, "pdop"), "hdop": _num(f, 15, "hdop"),
-                "vdop": _num(f, 16, "vdop")}
+        return {"mode": int(mode) if mode else None, "pdop": _nonneg(f, 14, "pdop"), "hdop": _nonneg(f, 15, "hdop"),
+                "vdop": _nonneg(f, 16, "vdop")}
 
     def _gst(self, f: list[str], where: str) -> Optional[dict]:
         if len(f) < 8:
             self.rejections.add("bad_field_count", f"{where} GST")
             return None
-        return {"lat_std": _num(f, 5, "lat_std"), "lon_std": _num(f, 6, "lon_std"), "alt_std": _num(f, 7, "alt_std")}
+        return {"lat_std": _nonneg(f, 5, "lat_std"), "lon_std": _nonneg(f, 6, "lon_std"),
+                "alt_std": _nonneg(f, 7, "alt_std")}
 
     def _zda(self, f: list[str]) -> Optional[tuple[float, int]]:
         if len(f) < 4:
@@ -515,7 +526,7 @@ def _ddmmyy(s: str) -> Optional[int]:
     """RMC date -> POSIX seconds of that UTC midnight (two-digit years: 80-99 -> 19xx, else 20xx)."""
     if s == "":
         return None
-    if len(s) != 6 or not s.isdigit():
+    if len(s) != 6 or not (s.isascii() and s.isdigit()):
         raise _FieldError("date", s)
     d, m, y = int(s[0:2]), int(s[2:4]), int(s[4:6])
     if not (1 <= d <= 31 and 1 <= m <= 12):

@@ -23,6 +23,14 @@ one is rejected as ``time_backwards`` and an equal one as ``duplicate_stamp``. A
 stamps interleave with that latency jitter, so messages wait in a heap until the newest stamp
 seen is ``reorder_window_s`` past them; a message that still arrives behind what was already
 emitted is rejected as ``reorder_window_exceeded``.
+
+Damage (ROS 1): a chunk that is overwritten or cut is skipped and the bag read on
+(:mod:`.ros1_chunks`); its messages of the topics being read are counted as ``damaged_chunk``
+(one example per chunk naming its byte position, receive-time range and losses per topic), and
+``damaged_chunks`` / ``lost_time_ranges`` / ``read_report()`` give the same for a run's summary.
+An index entry of an intact chunk that points at no message is one ``index_mismatch``. Any other
+failure mid-file (ROS 2 / MCAP storage) ends the pass with what was read kept and one
+``read_error``.
 """
 
 from __future__ import annotations
@@ -40,6 +48,7 @@ from ..core.ordering import StampOrder
 from ..core.rejections import LogReadError
 from ..types import GnssFix, GnssStatus, ImuSample, LidarScan, Stamped, WheelOdometry
 from .pointcloud2 import PointCloud2Error, decode_pointcloud2_msg
+from .ros1_chunks import DamagedChunk, TolerantRos1Reader
 from .source import LogSource, register_source
 from .tf_tree import TfTree
 
@@ -139,6 +148,9 @@ class RosbagSource(LogSource):
         self.notes: list[str] = []
         self.stamp_fallbacks: Counter = Counter()
         self.per_topic: Counter = Counter()
+        #: chunks lost to damage (ROS 1), each with its receive-time range and lost messages per topic
+        self.damaged_chunks: list[DamagedChunk] = []
+        self.index_mismatches: Counter = Counter()  # topic -> index entries that found no message (ROS 1)
         with self._open() as reader:
             by_topic: dict[str, list] = defaultdict(list)
             for conn in reader.connections:
@@ -163,6 +175,8 @@ class RosbagSource(LogSource):
         store = Stores.ROS1_NOETIC if self.path.suffix == ".bag" else Stores.ROS2_HUMBLE
         try:
             reader = AnyReader([self.path], default_typestore=get_typestore(store))
+            if not reader.is2:  # ROS 1: a damaged chunk is skipped and reported, not the end of the log
+                reader.readers = [TolerantRos1Reader(p) for p in reader.paths]
             reader.open()
         except Exception as exc:  # rosbags raises several types (AnyReaderError, ReaderError, OSError)
             raise LogReadError(self.path, f"cannot open bag: {type(exc).__name__}: {exc}") from None
@@ -246,19 +260,64 @@ class RosbagSource(LogSource):
 
     # -- reading -------------------------------------------------------------------------------
     def _raw_records(self, reader, conns) -> Iterator[tuple[Any, int, bytes]]:
-        """rosbags' message iterator, with a read failure mid-file counted instead of raised."""
+        """rosbags' message iterator; a damaged ROS 1 chunk is skipped and counted, any other failure mid-file
+        ends the pass with what was read kept and one ``read_error`` (ROS 2 / MCAP storage errors)."""
+        tolerant = [r for r in getattr(reader, "readers", ()) if hasattr(r, "damaged")]
+        seen = [len(r.damaged) for r in tolerant]
         it = reader.messages(connections=conns)
         n = 0
-        while True:
-            try:
-                rec = next(it)
-            except StopIteration:
-                return
-            except Exception as exc:  # a damaged chunk: what was read stays, the rest is counted lost
-                self.rejections.add("read_error", f"{self.path.name} after {n} records: {type(exc).__name__}: {exc}")
-                return
-            n += 1
-            yield rec
+        try:
+            while True:
+                try:
+                    rec = next(it)
+                except StopIteration:
+                    return
+                except Exception as exc:  # not a chunk the reader could skip: what was read stays
+                    self.rejections.add("read_error", f"{self.path.name} after {n} records: {type(exc).__name__}: {exc}")
+                    return
+                finally:
+                    for k, r in enumerate(tolerant):
+                        for d in r.damaged[seen[k]:]:
+                            self._count_damage(d)
+                        seen[k] = len(r.damaged)
+                n += 1
+                yield rec
+        finally:
+            it.close()
+
+    def _count_damage(self, d: DamagedChunk) -> None:
+        """One lost chunk (or index entry): its messages counted, its receive-time range kept for the report."""
+        if d.pos < 0:  # one index entry of an intact chunk that points at no message of its connection
+            self.rejections.add("index_mismatch", d.describe(self.path.name), n=d.n_lost)
+            self.index_mismatches.update(d.lost)
+            return
+        self.damaged_chunks.append(d)
+        self.rejections.add("damaged_chunk", d.describe(self.path.name), n=d.n_lost)
+        log.warning("%s", d.describe(self.path.name))
+
+    @property
+    def lost_time_ranges(self) -> list[tuple[float, float]]:
+        """Receive-time ranges [s, bag clock] of the chunks skipped as damaged, in time order (merged where they overlap)."""
+        spans = sorted(d.time_range_s for d in self.damaged_chunks)
+        out: list[tuple[float, float]] = []
+        for a, b in spans:
+            if out and a <= out[-1][1]:
+                out[-1] = (out[-1][0], max(out[-1][1], b))
+            else:
+                out.append((a, b))
+        return out
+
+    def read_report(self) -> dict[str, Any]:
+        """What a damaged bag cost, for the run's summary: chunks skipped, messages lost per topic, time ranges."""
+        lost: Counter = Counter(self.index_mismatches)
+        for d in self.damaged_chunks:
+            lost.update(d.lost)
+        return {
+            "skipped_chunks": len({d.pos for d in self.damaged_chunks}),
+            "lost_messages": dict(lost),
+            "lost_time_ranges": [list(r) for r in self.lost_time_ranges],
+            "read_error": self.rejections["read_error"],
+        }
 
     def _messages(self) -> Iterator[Stamped]:
         kind_of = {topic: kind for kind, topic in self.topics_used.items()}
