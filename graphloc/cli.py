@@ -5,11 +5,14 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import typer
 from rich.console import Console
 from rich.table import Table
+
+if TYPE_CHECKING:  # the run's folder type, for hints only: the library is imported inside the commands
+    from .run_outputs import RunFolder
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Factor-graph localization with OpenStreetMap building priors.")
@@ -133,9 +136,11 @@ def eval_cmd(
             if plot is not None:
                 from .eval import metrics as M
                 from .eval.frames import relate
+                from .eval.overlap import in_time_order
                 from .eval.plots import plot_error_map
 
-                a = M.ate(relate(estimate, reference)[0], reference, align=align, max_dt=max_dt)
+                e_ok, r_ok = in_time_order(estimate)[0], in_time_order(reference)[0]  # the poses evaluate compared
+                a = M.ate(relate(e_ok, r_ok)[0], r_ok, align=align, max_dt=max_dt)
                 name = {"none": "absolute", "se3": "SE3-aligned", "sim3": "Sim3-aligned"}[align]
                 plot_error_map(a.aligned, a.reference, a.errors, plot, title=f"{est.name} vs {gt.name} ({name})")
                 console.print(f"plot: {plot}")
@@ -147,9 +152,32 @@ def eval_cmd(
         console.print(f"json: {json_out}")
 
 
+def _keep_every_rejection(src) -> None:
+    """Make ``src`` keep every rejected record it names, not the first few of each reason.
+
+    Why: ``Rejections`` keeps 5 examples a reason (enough for a report), and readers make a fresh one when
+    they start reading, so setting the limit once beforehand would not hold; ``graphloc info`` promises
+    every rejected record with its reason. The reader's class is given a ``rejections`` property that
+    lifts the limit on whatever ``Rejections`` the reader assigns; nothing else about it changes."""
+    base = type(src)
+    if getattr(base, "_keeps_every_rejection", False):
+        return
+
+    def _get(self):
+        return self.__dict__["_every_rejection"]
+
+    def _set(self, rej) -> None:
+        rej.max_examples = sys.maxsize
+        self.__dict__["_every_rejection"] = rej
+
+    src.__class__ = type(base.__name__, (base,), {"rejections": property(_get, _set), "_keeps_every_rejection": True,
+                                                  "__module__": base.__module__, "__doc__": base.__doc__})
+    src.rejections = src.__dict__.pop("rejections")
+
+
 @app.command("info")
 def info_cmd(log: Path = typer.Argument(..., help="a sensor log: rosbag/MCAP, KITTI raw drive, CARMEN .clf, NMEA")) -> None:
-    """Read a whole log: messages by kind, time span, and every rejection with its reason."""
+    """Read a whole log: messages by kind, time span, and every rejected record with its reason."""
     from rich.progress import Progress
 
     from .core.rejections import LogReadError
@@ -157,6 +185,7 @@ def info_cmd(log: Path = typer.Argument(..., help="a sensor log: rosbag/MCAP, KI
 
     try:
         src = open_source(log)
+        _keep_every_rejection(src)
         t0 = t1 = None
         with Progress(transient=True, console=err_console) as prog:
             task = prog.add_task(f"reading {log.name}", total=None)
@@ -167,16 +196,26 @@ def info_cmd(log: Path = typer.Argument(..., help="a sensor log: rosbag/MCAP, KI
                     prog.update(task, completed=i)
     except LogReadError as exc:
         _fail(str(exc))
+    rej = src.rejections
     t = Table(title=f"{log.name} ({src.name} reader, clock: {src.clock})", header_style="bold")
     t.add_column("kind")
     t.add_column("messages", justify="right")
     for kind, n in sorted(src.counts.items()):
         t.add_row(kind, str(n))
-    for reason, n in sorted(src.rejections.counts.items()):
+    for reason, n in sorted(rej.counts.items()):
         t.add_row(f"[yellow]rejected: {reason}[/]", str(n))
     console.print(t)
     if t0 is not None:
         console.print(f"time span {t0:.3f} .. {t1:.3f} s ({t1 - t0:.1f} s)")
+    if rej.counts:
+        console.print(f"rejected records ({rej.total()}), each with its reason:", highlight=False)
+    for reason, n in sorted(rej.counts.items()):
+        where = rej.examples.get(reason, [])
+        for w in where:
+            console.print(f"  {reason}: {w}", highlight=False, soft_wrap=True)
+        if len(where) != n:  # a reader that counts per item (beams, points) names the record that held them
+            console.print(f"  {reason}: {n} counted, {len(where)} record(s) named"
+                          f"{' (the reader names none)' if not where else ''}", highlight=False)
 
 
 def _open_log(log: Path, cfg):
@@ -189,15 +228,18 @@ def _open_log(log: Path, cfg):
 
 
 def _kinds_in(log: Path, cfg, head: int = 20000, geodetic: Optional[list] = None,
-              frames: Optional[dict] = None) -> set[str]:
+              frames: Optional[dict] = None, span: Optional[list] = None) -> set[str]:
     """Message kinds of a log from its first messages: cheap, and the log is then streamed, not held.
     ``geodetic``: a list that gets True appended when a geodetic GNSS fix (one that sets a datum) is among them;
-    ``frames``: a dict that gets the frame id of each kind's first message that has one (its sensor's frame)."""
+    ``frames``: a dict that gets the frame id of each kind's first message that has one (its sensor's frame);
+    ``span``: a list that gets the earliest and latest stamp among them (where the log starts, in time)."""
     from .types import GnssFix
 
     kinds: set[str] = set()
     for i, m in enumerate(_open_log(log, cfg)):
         kinds.add(m.kind)
+        if span is not None:
+            span[:] = [m.t, m.t] if not span else [min(span[0], m.t), max(span[1], m.t)]
         if frames is not None and m.frame_id and m.kind not in frames:
             frames[m.kind] = m.frame_id.strip("/")
         if geodetic is not None and not geodetic and isinstance(m, GnssFix):
@@ -233,34 +275,73 @@ def _streamed(src, prog, task):
         yield m
 
 
+def _span(times) -> str:
+    return f"{times[0]:.3f} .. {times[-1]:.3f} s" if len(times) else "no poses"
+
+
+def _overlaps(t0: float, t1: float, ref, slack: float) -> bool:
+    """Whether [t0, t1] and the reference's time span meet (within ``slack``: the ATE's pairing tolerance)."""
+    r = ref.timestamps
+    return bool(len(r)) and t0 <= float(r.max()) + slack and t1 >= float(r.min()) - slack
+
+
 @app.command("optimise")
 def optimise_cmd(
     log: Path = typer.Argument(..., help="sensor log: rosbag/MCAP, KITTI raw, CARMEN, NMEA"),
-    out: Path = typer.Option(Path("out/optimise"), "-o", "--out", help="output folder"),
+    out: Path = typer.Option(Path("out/optimise"), "-o", "--out",
+                             help="output folder, written whole: the run writes a fresh hidden sibling and swaps it "
+                                  "in at the end, so no file of an earlier run survives and a failed run leaves "
+                                  "nothing; a file is refused, and so is a non-empty folder that is not an earlier "
+                                  "graphloc run (no summary.json of one) unless --overwrite"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="let -o replace a non-empty folder that is not an "
+                                   "earlier graphloc run (its contents are removed)"),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML config (see data/configs/)"),
     prior: Optional[Path] = typer.Option(None, "--prior", help="building prior file (graphloc-prior ingest)"),
     sensors: Optional[str] = typer.Option(None, help="comma list of odom,imu,gnss (default: all the log has)"),
     gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth trajectory: adds the absolute and the "
-                                      "SE3-aligned ATE to the console, summary.json and report.html"),
+                                      "SE3-aligned ATE to the console, summary.json and report.html; one with no "
+                                      "time overlap with the log is refused (before the run when the log starts "
+                                      "after it ends, else before anything is written)"),
     gt_datum: Optional[str] = typer.Option(None, "--gt-datum", help="LAT,LON,ALT of the ground truth's local ENU "
                                            "frame, when neither its file nor a manifest.json beside it records one"),
 ) -> None:
     """Batch fusion of a whole log into one optimised trajectory, with report and rejections."""
     from .config import ConfigError, load_config
     from .core.rejections import LogReadError
-    from .frontend.registry import SENSOR_KINDS, SENSOR_NAMES, with_prior_lines
-    from .pipeline import OfflinePipeline
-    from .run_outputs import write_run_outputs
+    from .run_outputs import ATE_MAX_DT_S, OutputFolderError, RunFolder
 
     ref_datum = _gt_datum(gt_datum)
     try:
         cfg = load_config(config)
         geodetic: list = []
         frames: dict[str, str] = {}
-        present = _kinds_in(log, cfg, geodetic=geodetic, frames=frames)
+        head_span: list = []
+        present = _kinds_in(log, cfg, geodetic=geodetic, frames=frames, span=head_span)
         reference = _read_reference(gt, ref_datum) if gt is not None else None  # a bad file fails before the run
     except (ConfigError, LogReadError, ValueError) as exc:
         _fail(str(exc))
+    if reference is not None and head_span and not _overlaps(head_span[0], float("inf"), reference, ATE_MAX_DT_S):
+        _fail(f"{gt}: no time overlap with {log}: the ground truth spans {_span(reference.timestamps)}, the log starts "
+              f"at {head_span[0]:.3f} s (both must be on one clock); nothing was run or written")
+    try:
+        folder = RunFolder(out, overwrite)  # the inputs read, the output folder next: all before the run
+    except OutputFolderError as exc:
+        _fail(str(exc))
+    try:
+        _optimise(log, out, folder, cfg, prior, sensors, gt, reference, present, geodetic, frames, head_span)
+    finally:  # an error, a refusal, Ctrl-C: the staging folder (and any parent made for it) goes
+        folder.discard()
+
+
+def _optimise(log: Path, out: Path, folder: RunFolder, cfg, prior: Optional[Path], sensors: Optional[str], gt: Optional[Path],
+              reference, present: set[str], geodetic: list, frames: dict[str, str], head_span: list) -> None:
+    """``graphloc optimise`` once its inputs are read and its output folder is staged: every check that can be
+    made before the run is made before it; the folder is committed only when every file is written."""
+    from .core.rejections import LogReadError
+    from .frontend.registry import SENSOR_KINDS, SENSOR_NAMES, with_prior_lines
+    from .pipeline import OfflinePipeline
+    from .run_outputs import ATE_MAX_DT_S, write_run_outputs
+
     wanted = [s.strip() for s in sensors.split(",")] if sensors else list(cfg.sensors.default)
     unknown = [s for s in wanted if s not in SENSOR_NAMES]
     if unknown:
@@ -304,20 +385,29 @@ def optimise_cmd(
             result = pipe.run(_streamed(src, prog, task))
     except (ValueError, LogReadError) as exc:
         _fail(str(exc))
+    if reference is not None:
+        times = result.dense_trajectory().timestamps
+        if not len(times) or not _overlaps(float(times.min()), float(times.max()), reference, ATE_MAX_DT_S):
+            _fail(f"{gt}: no time overlap with the run: its poses span {_span(times)}, the ground truth "
+                  f"{_span(reference.timestamps)} (both must be on one clock); nothing written")
     extra = {"log": str(log), "sensors": use, "extrinsics": mounts,
              "reader": {"counts": dict(src.counts), "rejected": dict(src.rejections.counts)}}
     header = ("graphloc optimise: the resolved config of this run, every field (defaults and 'auto' choices as the\n"
               f"run made them; sensors.default = the sensors it fused). Repeat it with\n"
               f"  graphloc optimise {log} -c config.yaml{f' --prior {prior}' if prior is not None else ''} -o OUT\n"
               "(the log and a --prior are not part of a config)")
-    kw = dict(extra=extra, buildings=buildings, config=pipe.cfg, sensors=use, config_header=header)
+    kw = dict(extra=extra, buildings=buildings, config=pipe.cfg, sensors=use, config_header=header, folder=folder)
     from .eval.frames import FrameError
 
     try:
         summary = write_run_outputs(result, out, reference=reference, **kw)
     except FrameError as exc:  # the ground truth cannot be related to the run's frame: the run is still written
         write_run_outputs(result, out, **kw)
+        folder.commit()
         _fail(f"{exc} (outputs in {out}/ written without the ATE)")
+    except ValueError as exc:  # e.g. too few poses paired in time with the ground truth: checked before writing
+        _fail(f"{gt}: {exc}; nothing written")
+    folder.commit()
     fp = summary["final_position_enu"]
     console.print(f"{summary['n_keyframes']} keyframes ({summary['n_poses']} poses in trajectory.tum), "
                   f"final position ({fp[0]:.3f}, {fp[1]:.3f}, {fp[2]:.3f}) m")

@@ -7,6 +7,11 @@ Frames first (``graphloc.eval.frames.relate``): an estimate at another datum tha
 re-expressed at the reference's datum before anything is compared; the absolute trajectory error (no
 alignment, the figure for a world-anchored run) and the SE3-aligned one are both reported, each split
 into horizontal and vertical and, along the reference heading, longitudinal and lateral.
+
+Then the poses (``graphloc.eval.overlap``): each track in time order (a repeated stamp or one going
+backwards is dropped and counted under ``rejected``), every metric on the span both cover (``overlap``:
+how much of the reference that is), the ordered-NN distance on both tracks cut to that span and, when
+thinned, thinned on one time grid.
 """
 
 from __future__ import annotations
@@ -19,8 +24,9 @@ import numpy as np
 from ..types import Trajectory
 from . import metrics as M
 from .frames import FrameRelation, relate
+from .overlap import crop, in_time_order, thin_common, time_overlap
 
-__all__ = ["ate_figures", "ate_lines", "evaluate", "evaluate_relations", "load_estimate", "public"]
+__all__ = ["ate_figures", "ate_lines", "evaluate", "evaluate_relations", "load_estimate", "overlap_lines", "public"]
 
 _LABELS = {"absolute": "ATE absolute (no alignment)", "se3": "ATE SE3-aligned", "sim3": "ATE Sim3-aligned"}
 
@@ -76,10 +82,16 @@ def ate_figures(est: Trajectory, ref: Trajectory, max_dt: float = 0.01, extra_al
     """
     if relation is None:
         est, relation = relate(est, ref)
+    ordered: dict[str, Any] = {}
+    if not matched:  # the caller's pairs are taken as given; else both tracks in time order first, counted
+        est, rej_e = in_time_order(est, "estimate")
+        ref, rej_r = in_time_order(ref, "reference")
+        ordered = {"overlap": time_overlap(est, ref, max_dt).to_dict(),
+                   "rejected": {"estimate": dict(rej_e.counts), "reference": dict(rej_r.counts)}}
     e, r = (est, ref) if matched else M.associate(est, ref, max_dt)
     results: dict[str, M.AteResult] = {}
     out: dict[str, Any] = {"headline": "absolute" if relation.world_anchored else "se3", "frames": relation.to_dict(),
-                           "n_matched": len(e)}
+                           "n_matched": len(e), **ordered}
     if relation.absolute:
         results["absolute"] = M.ate(e, r, align="none", matched=True)
         out["absolute"] = _error_parts(results["absolute"])
@@ -121,6 +133,21 @@ def ate_lines(fig: dict[str, Any]) -> list[tuple[str, str]]:
     rows = absolute + se3 if fig["headline"] == "absolute" else se3 + absolute
     if "sim3" in fig:
         rows += _part_rows(_LABELS["sim3"], fig["sim3"], None) + [("  scale", f"{fig['sim3']['scale']:.6f}")]
+    return rows + overlap_lines(fig)
+
+
+def overlap_lines(fig: dict[str, Any]) -> list[tuple[str, str]]:
+    """(label, text) rows saying which part of the reference was compared and which poses were dropped."""
+    rows = []
+    ov = fig.get("overlap")
+    if ov is not None:
+        rows.append(("overlap with the reference", f"{100 * ov['reference_fraction']:.1f} % of its time span "
+                     f"({max(0.0, ov['seconds']):.1f} s; {ov['reference_poses']} of {ov['n_ref']} reference poses, "
+                     f"{ov['estimate_poses']} of {ov['n_est']} estimate poses)"))
+    for side, counts in (fig.get("rejected") or {}).items():
+        if counts:
+            kept = " (the first pose at a stamp kept)" if "duplicate_stamp" in counts else ""
+            rows.append((f"{side} poses dropped", ", ".join(f"{why} x{n}" for why, n in sorted(counts.items())) + kept))
     return rows
 
 
@@ -138,12 +165,17 @@ def evaluate(est: Trajectory, ref: Trajectory, align: str = "se3", max_dt: float
     under ``ate_m`` and the positions the ordered-NN distance uses; ``ate`` holds both ATE figures.
     """
     M._check_align(align)
+    est, rej_e = in_time_order(est, "estimate")
+    ref, rej_r = in_time_order(ref, "reference")
     est, relation = relate(est, ref)
     if align == "none" and not relation.absolute:
         raise ValueError(f"no unaligned comparison: {relation.reason}; use an alignment (se3 or sim3)")
-    out: dict[str, Any] = {"align": align, "n_est": len(est), "n_ref": len(ref)}
+    ov = time_overlap(est, ref, max_dt)
+    out: dict[str, Any] = {"align": align, "n_est": len(est), "n_ref": len(ref), "overlap": ov.to_dict(),
+                           "rejected": {"estimate": dict(rej_e.counts), "reference": dict(rej_r.counts)}}
     e, r = M.associate(est, ref, max_dt)
     fig = ate_figures(e, r, matched=True, relation=relation, extra_align="sim3" if align == "sim3" else None)
+    fig["overlap"], fig["rejected"] = out["overlap"], out["rejected"]
     key = "absolute" if align == "none" else align
     if key not in fig["_results"]:
         raise ValueError(fig["se3_unavailable"])
@@ -163,19 +195,13 @@ def evaluate(est: Trajectory, ref: Trajectory, align: str = "se3", max_dt: float
             out[name] = M.segment_relative_error(e, r, lengths, step=max(10, step), matched=True).to_dict()
         else:
             out[name] = None  # route shorter than the shortest segment
-    a = est.positions if align == "none" else _aligned_all(est, res)
-    b = ref.positions
-    # subsample so the O(N*M) assignment stays bounded on long logs
-    ka = max(1, int(np.ceil(len(a) / 3000)))
-    kb = max(1, int(np.ceil(len(b) / 3000)))
-    nn, _ = M.ordered_nn_distance(a[::ka], b[::kb])
+    # the ordered NN needs no shared stamps, but it gets the same span as the rest, and one thinning for both
+    a = crop(est if align == "none" else est.transformed(res.transform, res.scale), ov)
+    a, b, width = thin_common(a, crop(ref, ov), 3000)  # keeps the O(N*M) assignment bounded on long logs
+    nn, _ = M.ordered_nn_distance(a.positions, b.positions)
     out["ordered_nn_m"] = nn.to_dict()
+    out["ordered_nn_poses"] = {"estimate": len(a), "reference": len(b), "thinning_bin_s": width}
     return out
-
-
-def _aligned_all(est: Trajectory, res: M.AteResult) -> np.ndarray:
-    """All estimate positions under the alignment found on the matched ones."""
-    return est.transformed(res.transform, res.scale).positions
 
 
 def evaluate_relations(est: Trajectory, relations_path: str | Path, max_dt: float = 1e-3) -> dict[str, Any]:

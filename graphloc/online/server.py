@@ -519,17 +519,21 @@ class Daemon:
                                for k in sorted(self.latency.samples)}}
 
     def export_map(self) -> Path:
-        """Write the causal trajectory + datum as a folder ``--map`` (localization mode) can load."""
+        """Write the causal trajectory + datum as a folder ``--map`` (localization mode) can load.
+
+        Checked first, then written whole (``run_outputs.RunFolder``: a hidden sibling swapped in for
+        ``map_export/``): a refused export (too few keyframes) leaves nothing behind, not an empty folder that
+        ``--map`` would later fail on, and a failed one leaves the last good export as it was."""
         from ..geo import Datum
         from ..io.trajectory_files import write_trajectory
+        from ..run_outputs import RunFolder
 
-        out = self.state_dir / "map_export"
-        out.mkdir(parents=True, exist_ok=True)
         datum = Datum.from_dict(self.datum) if self.datum else None  # self.datum is Datum.to_dict()
         traj = self.trajectory.trajectory(datum)
         if len(traj) < 2:
             raise ValueError(f"only {len(traj)} keyframe poses published: nothing to export yet")
-        write_trajectory(traj, out / "trajectory.tum")
-        (out / "summary.json").write_text(json.dumps({"datum": self.datum, "n_keyframes": len(traj),
-                                                      "source": "graphloc serve /map/export"}, indent=2))
-        return out
+        with RunFolder(self.state_dir / "map_export", overwrite=True) as folder:  # the daemon's own folder
+            write_trajectory(traj, folder.path / "trajectory.tum")
+            (folder.path / "summary.json").write_text(json.dumps({"datum": self.datum, "n_keyframes": len(traj),
+                                                                  "source": "graphloc serve /map/export"}, indent=2))
+        return folder.final
