@@ -392,6 +392,8 @@ def _optimise(log: Path, out: Path, folder: RunFolder, cfg, prior: Optional[Path
                   f"{_span(reference.timestamps)} (both must be on one clock); nothing written")
     extra = {"log": str(log), "sensors": use, "extrinsics": mounts,
              "reader": {"counts": dict(src.counts), "rejected": dict(src.rejections.counts)}}
+    if hasattr(src, "read_report"):  # a damaged bag: the chunks skipped, what they held, when
+        extra["reader"]["damage"] = src.read_report()
     header = ("graphloc optimise: the resolved config of this run, every field (defaults and 'auto' choices as the\n"
               f"run made them; sensors.default = the sensors it fused). Repeat it with\n"
               f"  graphloc optimise {log} -c config.yaml{f' --prior {prior}' if prior is not None else ''} -o OUT\n"
@@ -414,6 +416,11 @@ def _optimise(log: Path, out: Path, folder: RunFolder, cfg, prior: Optional[Path
     for source, reasons in summary["rejected"].items():
         for reason, n in reasons.items():
             console.print(f"  rejected {source}: {reason} x{n}")
+    for reason, n in src.rejections.counts.items():
+        console.print(f"  rejected reader: {reason} x{n}")
+    for a, b in getattr(src, "lost_time_ranges", []):
+        err_console.print(f"[yellow]warning:[/] log damaged: messages received {a:.3f}..{b:.3f} s (bag clock) "
+                          f"were lost; the run reads on past them")
     lost = [f for f in summary.get("config_not_round_tripped", [])
             if not f.startswith("sensors.") or f.split(".")[1] in use or f.split(".")[1] == "default"]
     if lost:

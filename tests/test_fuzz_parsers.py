@@ -200,17 +200,6 @@ def test_carmen_every_line_is_a_record_or_a_counted_rejection(work, lines):
 #: FrameError reasons the daemon counts (docs/online.md)
 FRAME_REASONS = {"bad_array", "bad_field", "bad_header", "bad_magic", "bad_shape", "time_not_finite",
                  "too_many_points", "trailing_bytes", "truncated_frame", "unknown_field", "unknown_type"}
-#: Exceptions that escape decode() today, found by this file and reported rather than fixed here (protocol.py
-#: belongs to the daemon's owners). (type name, message start) -> the input that reaches it. The live server
-#: turns them into "undecodable_frame" (server.py's catch-all); journal replay catches only FrameError.
-KNOWN_ESCAPES = {
-    ("OverflowError", "int too large to convert to float"):
-        "a float field given as a JSON integer beyond float64 (e.g. 400 digits): float(v) in _check_scalar",
-    ("TypeError", "len() of unsized object"):
-        "a LidarScan per-point array (point_times, intensity, ring) of shape [] (0-d): len() in decode",
-    ("RecursionError", "maximum recursion depth exceeded"):
-        "a header of JSON arrays nested deeper than Python's recursion limit: json.loads",
-}
 DTYPES = ["f4", "f8", "i1", "i2", "i4", "i8", "u1", "u2", "u4", "u8", "f2", "c8", "x", ""]
 JSON = st.recursive(
     st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=5)),
@@ -219,24 +208,13 @@ JSON = st.recursive(
 )
 
 
-def _known_escape(exc: Exception) -> Optional[tuple[str, str]]:
-    for name, start in KNOWN_ESCAPES:
-        if type(exc).__name__ == name and str(exc).startswith(start):
-            return name, start
-    return None
-
-
 def _outcome(buf: bytes) -> str:
-    """'accepted', 'rejected:<reason>' or 'escaped:<known type>'; an unknown escape fails the test."""
+    """'accepted' or 'rejected:<reason>'; any other exception fails the test."""
     try:
         fr = decode(buf)
     except FrameError as exc:
         assert exc.reason in FRAME_REASONS, exc.reason
         return f"rejected:{exc.reason}"
-    except Exception as exc:  # noqa: BLE001 - the property under test: nothing else may escape
-        if _known_escape(exc) is None:
-            raise
-        return f"escaped:{type(exc).__name__}"
     assert isinstance(fr.msg, TYPES[fr.type_code]) and math.isfinite(fr.t)
     if isinstance(fr.msg, GnssFix):
         assert -90 <= fr.msg.lat <= 90 and -180 <= fr.msg.lon <= 180
@@ -328,10 +306,8 @@ def _with_header(header: bytes, body: bytes = b"", code: int = 2) -> bytes:
     return PREFIX.pack(b"GLC1", code, 0, len(header), 7, 1.0) + header + body
 
 
-# The escapes found above, one input each. xfail(strict): they fail today with the named exception; once
-# protocol.py turns them into FrameErrors these pass, strict xfail reports that, and the entry in KNOWN_ESCAPES
-# and the mark come out.
-@pytest.mark.xfail(strict=True, raises=OverflowError, reason=KNOWN_ESCAPES[("OverflowError", "int too large to convert to float")])
+# Three inputs the fuzzing found escaping decode() (OverflowError, TypeError, RecursionError), one each: each is
+# now a FrameError, so a journal replay (which catches only FrameError) cannot be stopped by one.
 def test_frame_float_field_given_a_huge_integer_is_a_bad_field():
     buf = _with_header(b'{"fields": {"lat": 1' + b"0" * 400 + b', "lon": 1.0}}', code=3)
     with pytest.raises(FrameError) as exc:
@@ -339,7 +315,6 @@ def test_frame_float_field_given_a_huge_integer_is_a_bad_field():
     assert exc.value.reason == "bad_field" and exc.value.field == "lat"
 
 
-@pytest.mark.xfail(strict=True, raises=TypeError, reason=KNOWN_ESCAPES[("TypeError", "len() of unsized object")])
 def test_frame_zero_dim_per_point_array_is_a_bad_shape():
     header = json.dumps({"fields": {}, "arrays": [["points", "f8", [1, 3]], ["intensity", "f8", []]]}).encode()
     with pytest.raises(FrameError) as exc:
@@ -347,7 +322,6 @@ def test_frame_zero_dim_per_point_array_is_a_bad_shape():
     assert exc.value.reason == "bad_shape"
 
 
-@pytest.mark.xfail(strict=True, raises=RecursionError, reason=KNOWN_ESCAPES[("RecursionError", "maximum recursion depth exceeded")])
 def test_frame_deeply_nested_header_is_a_bad_header():
     with pytest.raises(FrameError) as exc:
         decode(_with_header(b"[" * 30000 + b"]" * 30000))

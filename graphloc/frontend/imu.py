@@ -42,6 +42,7 @@ class ImuFrontend(Frontend):
         self.gyro: list[np.ndarray] = []
         self.orient: list[Optional[np.ndarray]] = []  # world_R_body per sample (after extrinsic)
         self.orient_sigma: list[float] = []
+        self._orientations_seen = 0  # samples that carried a usable orientation (an AHRS), whole run
         self.needs_nav_states = bool(cfg.preintegration)  # type: ignore[misc]
         self._pim_params = self._make_params() if cfg.preintegration else None
 
@@ -67,6 +68,7 @@ class ImuFrontend(Frontend):
             else:
                 R_wb = matrix_from_xyzw(q) @ self.R_bi.T  # world_R_imu * imu_R_body
                 sig = self._orientation_sigma(msg)
+                self._orientations_seen += 1
         self.times.append(msg.t)
         self.acc.append(acc)
         self.gyro.append(gyr)
@@ -170,6 +172,11 @@ class ImuFrontend(Frontend):
             del lst[:n]
         return n
 
+    def summary(self) -> dict:
+        out = super().summary()
+        out["orientations_reported"] = self._orientations_seen  # 0: a bare IMU (no AHRS), nothing to use
+        return out
+
     def absolute_yaw(self) -> bool:
         return self.cfg.orientation == "full" and any(o is not None for o in self.orient)
 
@@ -223,7 +230,8 @@ class ImuFrontend(Frontend):
         t = pg.times[i]
         mode = self.cfg.orientation
         got = self._orientation_at(t) if mode != "none" else None
-        if mode != "none" and got is None:
+        if mode != "none" and got is None and self._orientations_seen:
+            # a gap in an AHRS stream; a bare IMU that never reports one is no rejection (summary: orientations 0)
             self.rejections.add("no_orientation_near_keyframe", f"keyframe {i} t={t:.3f}")
         if got is not None:
             R_wb, sig = got

@@ -88,6 +88,8 @@ class OnlineEstimator:
         fuses_imu = any("imu" in fe.consumed_kinds() for fe in self.frontends.values())
         self.propagator = ImuPropagator(self.cfg.sensors.imu) if (predict and fuses_imu) else None
         self.messages = 0
+        # deferred keyframe work (building lines) done in idle time vs. forced before the next keyframe's update
+        self.deferred_runs = {"idle": 0, "before_keyframe": 0}
 
     def _new_smoother(self) -> IncrementalSmoother:
         o = self.online
@@ -115,7 +117,7 @@ class OnlineEstimator:
         if i is not None:
             t0 = time.perf_counter()
             while self._run_deferred(before=i):  # what the idle time did not do, at the latest now
-                pass
+                self.deferred_runs["before_keyframe"] += 1
             p = self._on_keyframe(i)
             self.keyframe_s.append(time.perf_counter() - t0)
             if len(self.keyframe_s) > 5000:
@@ -137,7 +139,9 @@ class OnlineEstimator:
         out; whatever is left runs before the next keyframe's smoother update, so its factors are at most
         one keyframe late whether or not the daemon had idle time.
         """
-        return self._run_deferred(before=None)
+        ran = self._run_deferred(before=None)
+        self.deferred_runs["idle"] += ran
+        return ran
 
     def _run_deferred(self, before: Optional[int]) -> bool:
         for fe in self.frontends.values():
@@ -339,7 +343,7 @@ class OnlineEstimator:
     def status(self) -> dict:
         return {"mode": self.mode, "aligned": self.aligned, "frame": self.frame, "keyframes": len(self.pg),
                 "messages": self.messages, "window_keys": len(self.smoother.window_keys()),
-                "smoother_updates": self.smoother.updates,
+                "smoother_updates": self.smoother.updates, "deferred_runs": dict(self.deferred_runs),
                 "keyframe_ms_p50": float(np.median(self.keyframe_s) * 1e3) if self.keyframe_s else None,
                 "stage_ms": self.stage_ms()}
 

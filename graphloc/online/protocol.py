@@ -170,8 +170,8 @@ def decode(buf: bytes, max_points: int = 1_000_000, origin: str = "") -> Frame:
         header = json.loads(bytes(buf[PREFIX.size:PREFIX.size + hlen]))
         fields = dict(header.get("fields", {}))
         arrays = list(header.get("arrays", []))
-    except (ValueError, TypeError, AttributeError) as exc:
-        raise FrameError("bad_header", str(exc)[:100], seq) from None
+    except (ValueError, TypeError, AttributeError, RecursionError) as exc:  # RecursionError: arrays nested deep
+        raise FrameError("bad_header", f"{type(exc).__name__}: {exc}"[:100], seq) from None
     cls = TYPES[code]
     kinds = _FIELDS[cls]
     names = set(kinds) - {"t"}
@@ -233,8 +233,8 @@ def decode(buf: bytes, max_points: int = 1_000_000, origin: str = "") -> Frame:
         if len(pts) > max_points:
             raise FrameError("too_many_points", f"{len(pts)} > {max_points}", seq)
         for name in _PER_POINT[:3]:
-            if name in kwargs and len(kwargs[name]) != len(pts):
-                raise FrameError("bad_shape", f"{name} has {len(kwargs[name])} values for {len(pts)} points", seq,
+            if name in kwargs and (np.ndim(kwargs[name]) != 1 or len(kwargs[name]) != len(pts)):
+                raise FrameError("bad_shape", f"{name} has shape {np.shape(kwargs[name])} for {len(pts)} points", seq,
                                  field=name)
     if origin and not kwargs.get("origin"):
         kwargs["origin"] = origin
@@ -277,7 +277,10 @@ def _check_scalar(cls: type, name: str, v: Any, kind: tuple[Any, bool], seq: int
         if abs(v) > _INT_MAX:
             raise bad(f"{v} outside the 64-bit range")
     elif base is float:
-        v = float(v)
+        try:
+            v = float(v)
+        except OverflowError:  # a JSON integer of hundreds of digits
+            raise bad("too large for a float") from None
         if math.isnan(v) and name not in _MAY_BE_NAN:
             raise bad("NaN")
         if math.isinf(v) and name not in _MAY_BE_INF:

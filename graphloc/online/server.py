@@ -488,6 +488,9 @@ class Daemon:
                                                  [({"kind": k}, float(n)) for k, n in sorted(self.accepted.items())]),
             "graphloc_rejections_total": ("Rejected messages and measurements, by source and reason.", rej_rows),
             "graphloc_journal_records_total": ("Records in the write-ahead journal.", [({}, float(self.journal.records))]),
+            "graphloc_deferred_work_total": ("Deferred keyframe work (building lines) done in the estimator's idle "
+                                             "time, or forced before the next keyframe's update.", [
+                ({"when": k}, float(n)) for k, n in (self.worker_status.get("deferred_runs") or {}).items()]),
             **self._gc_counters(),
         }
         return render_prometheus(self.latency, gauges, counters, self.stages)
