@@ -26,7 +26,8 @@
    the runs in the world): horizontal RMSE in the outage and over the whole drive, the outage error's
    longitudinal (along the true heading) and lateral (across it) parts, vertical RMSE in the outage
    and overall, wall time (and the pipeline's own frontends / optimise timings), the whitened
-   residual RMS per factor tag (``summary.json``'s ``residual_rms_sigma``), the rejection counts and
+   residual RMS per factor tag (``summary.json``'s ``residual_rms_sigma``; and per measured dimension,
+   ``residual_rms_per_dof``: 1 when a sensor's noise model fits its data), the rejection counts and
    the buildings frontend's map-offset estimate (``summary.json``'s ``building_offsets``) beside the
    simulator's true one at the same area centre. A table on stdout, everything as JSON in ``--out``.
 """
@@ -47,7 +48,7 @@ sys.path.insert(0, str(REPO))
 
 from graphloc.cli import _kinds_in, _log_extrinsics, _open_log  # noqa: E402  (exactly the optimise command's log opening)
 from graphloc.config import load_config  # noqa: E402
-from graphloc.eval.report import factor_residuals  # noqa: E402
+from graphloc.eval.report import factor_residuals, residual_rms_per_dof  # noqa: E402
 from graphloc.frontend.registry import SENSOR_KINDS, with_prior_lines  # noqa: E402
 from graphloc.io.trajectory_files import read_trajectory, write_trajectory  # noqa: E402
 from graphloc.lines.evaluation import outage_window_times, prior_from_polygons  # noqa: E402
@@ -204,6 +205,7 @@ def figures(name: str, run: dict, gt, window, man: dict) -> dict[str, Any]:
     out.update(errors(res.trajectory, gt, window))
     r = factor_residuals(res.graph, res.values)
     out["residual_rms_sigma"] = {k: float(np.sqrt(np.mean(v ** 2))) for k, v in r.items() if len(v)}
+    out["residual_rms_per_dof"] = residual_rms_per_dof(res.graph, res.values)  # 1: the noise model fits
     fe = res.frontends.get("buildings")
     if fe is not None:
         t0 = time.perf_counter()
@@ -262,6 +264,8 @@ def table(rows: dict[str, dict], config: Optional[Path] = None) -> None:
     tags = sorted({k for r in rows.values() for k in r["residual_rms_sigma"]})
     for tag in tags:
         line(f"residual RMS [sigma] {tag}", lambda r, tag=tag: _f(r["residual_rms_sigma"].get(tag)))
+    for tag in tags:
+        line(f"  per measured dof {tag}", lambda r, tag=tag: _f(r.get("residual_rms_per_dof", {}).get(tag)))
     line("building factors / keyframes w. scan",
          lambda r: (f"{r['buildings_summary']['keyframes_with_factor']} / {r['buildings_summary']['keyframes_with_scan']}"
                     if "buildings_summary" in r else "-"))

@@ -35,8 +35,7 @@ def _run(drive, prior, sensors, checks=None):
         fe = est.frontends["buildings"]
         # the new keyframe's lines wait (its pose is out without them); an older keyframe's never do
         checks["pending_max"] = max(checks.get("pending_max", 0), fe.pending_work())
-        checks["factors_with_pose"] = checks.get("factors_with_pose", 0) + int(
-            est.pg.count_by_tag().get("buildings", 0) > before and fe.pending_work() == 0)
+        checks["cut_with_pose"] = checks.get("cut_with_pose", 0) + int((n_kf - 1) in fe.keyframes)
         if n_kf % 2 == 0:  # half the keyframes get idle time (the worker's path), half wait for the next keyframe
             while est.idle():
                 pass
@@ -53,13 +52,14 @@ def test_building_lines_enter_the_online_graph(drive):
     est = _run(drive, prior, ["lidar", "imu", "gnss", "buildings"], checks)
     assert est.frame == "world" and est.builder.ctx.world_anchored is True
     # the daemon defers the lines: at most the newest keyframe waits, its pose is never held back by them
-    # (a line factor never arrived in the same push that made its keyframe), and idle time adds factors
+    # (no keyframe's sweep was cut in the push that made it), and idle time adds factors
     assert est.builder.ctx.defer_work is True and checks["pending_max"] == 1
-    assert checks["factors_with_pose"] == 0 and checks["idle_factors"] >= 30
+    assert checks["cut_with_pose"] == 0 and checks["idle_factors"] >= 30
     s = est.frontends["buildings"].summary()
     # most keyframes after alignment see a facade of the Bavarian extract and get a line factor
     # before the estimator told the frontend it was anchored, no keyframe ever got one (0 of 210)
-    assert s["keyframes_with_scan"] > 100 and s["keyframes_with_factor"] >= 0.5 * s["keyframes_with_scan"]
+    # (sweeps cut once per min_spacing_m = 1 m of the 120 m drive: at most ~120, half of them at least)
+    assert s["keyframes_with_scan"] >= 60 and s["keyframes_with_factor"] >= 0.5 * s["keyframes_with_scan"]
     assert s["matches"]["accepted"] >= 200
     counts = est.pg.count_by_tag()
     assert counts.get("buildings", 0) == s["keyframes_with_factor"] and counts.get("buildings_offset", 0) == 1

@@ -146,6 +146,11 @@ class BuildingLinesConfig(_Model):
                             "the driver says the graph is tied to the world (FrontendContext.world_anchored); "
                             "batch runs associate in after_optimise")
     reassociate: bool = Field(True, description="after each batch optimisation, redo every keyframe's matches")
+    min_spacing_m: float = Field(
+        1.0, ge=0.0, description="cut lines from a keyframe only this far (predicted travel) from the last one that "
+        "was: sweeps a few tens of centimetres apart see the same walls with the same map error, one measurement "
+        "rather than several (a keyframe every 10 Hz sweep would count each facade three times at 10 m/s and "
+        "triple the cost); 0: every keyframe with a sweep")
     scan: VirtualScanConfig = Field(default_factory=VirtualScanConfig)
     segments: SegmentConfig = Field(default_factory=SegmentConfig)
     association: AssociationConfig = Field(default_factory=AssociationConfig)

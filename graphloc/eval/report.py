@@ -29,6 +29,42 @@ def factor_residuals(pg, values) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in out.items()}
 
 
+#: a factor dimension with a sigma this large (m or rad) measures nothing: it only keeps the system determined
+FREE_SIGMA = 100.0
+
+
+def _measured_dof(f) -> int:
+    """How many dimensions of a factor measure something: its noise model's sigmas below FREE_SIGMA.
+
+    A facade alignment leaves z, roll and pitch at sigma 1e3; counted, they would make a perfect model's
+    whitened residual look like sqrt(6) per factor instead of sqrt(3)."""
+    try:
+        m = f.noiseModel()
+    except AttributeError:  # not a noise-model factor
+        return int(f.dim())
+    base = m.noise() if hasattr(m, "noise") else m
+    try:
+        sig = np.sqrt(np.maximum(np.linalg.eigvalsh(np.asarray(base.covariance())), 0.0))
+    except (AttributeError, RuntimeError):
+        return int(f.dim())
+    return max(1, int(np.sum(sig < FREE_SIGMA)))
+
+
+def residual_rms_per_dof(pg, values) -> dict[str, float]:
+    """Per sensor tag, sqrt(sum of 2 * error / sum of measured dimensions): 1 for a noise model that matches
+    its data (a chi-square per degree of freedom), whatever each factor's dimension; above 1 overconfident."""
+    chi2: dict[str, float] = {}
+    dof: dict[str, int] = {}
+    for i in range(pg.graph.size()):
+        f = pg.graph.at(i)
+        if f is None or pg.tags[i].endswith(":removed"):
+            continue
+        t = pg.tags[i]
+        chi2[t] = chi2.get(t, 0.0) + max(0.0, 2.0 * f.error(values))
+        dof[t] = dof.get(t, 0) + _measured_dof(f)
+    return {t: float(np.sqrt(chi2[t] / dof[t])) for t in chi2 if dof[t]}
+
+
 def _png(fig) -> str:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)

@@ -87,6 +87,7 @@ class BuildingLinesFrontend(Frontend):
         self._last_values: Optional[gtsam.Values] = None
         self._last_pg: Optional[PoseGraph] = None
         # (keyframe, sweep, sensor twist) waiting for the daemon's idle time (context.defer_work)
+        self._last_cut: Optional[int] = None  # the last keyframe whose sweep was cut into lines
         self._forgotten: Counter = Counter()  # what forget_before dropped, for the whole-run summary
         self._deferred: deque[tuple[int, LidarScan, Optional[np.ndarray]]] = deque()
 
@@ -128,11 +129,23 @@ class BuildingLinesFrontend(Frontend):
         if s is None:
             return  # keyframe made by another sensor: no scan of its own
         self._last = None
+        if not self._far_enough(pg, i):
+            self.segment_counts["keyframes within min_spacing_m"] += 1
+            return
+        self._last_cut = i
         twist = sensor_twist(pg, i, self.body_T_sensor, self.cfg.deskew_max_dt_s) if self.cfg.deskew else None
         if not self.context.defer_work:
             self._process(pg, i, s, twist)
             return
         self._deferred.append((i, s, twist))
+
+    def _far_enough(self, pg: PoseGraph, i: int) -> bool:
+        """Whether keyframe i lies min_spacing_m of predicted travel from the last keyframe lines were cut from."""
+        j = self._last_cut
+        if j is None or self.cfg.min_spacing_m <= 0 or not (pg.values.exists(X(j)) and pg.values.exists(X(i))):
+            return True
+        d = pg.values.atPose3(X(j)).translation() - pg.values.atPose3(X(i)).translation()
+        return float(np.linalg.norm(d)) >= self.cfg.min_spacing_m
 
     def forget_before(self, t: float, i_keep: int) -> int:
         """The daemon's memory bound: keyframes before i_keep keep their factors, not their segments and scan."""
