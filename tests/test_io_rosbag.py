@@ -377,3 +377,44 @@ def test_not_a_bag(tmp_path):
     junk.write_text("this is not a rosbag\n")
     with pytest.raises(LogReadError, match="junk.bag: cannot open bag"):
         open_source(junk)
+
+
+def _two_imu_bag(path: Path, n_a: int, n_b: int) -> Path:
+    """A ROS 2 bag with two sensor_msgs/Imu topics of n_a and n_b messages."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    with Writer(path, version=8, storage_plugin=StoragePlugin.MCAP) as w:
+        for topic, n in (("/imu/data", n_a), ("/imu/data_raw", n_b)):
+            c = w.add_connection(topic, "sensor_msgs/msg/Imu", typestore=ts)
+            for k in range(n):
+                ns = T0 + k * 10_000_000
+                hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9),
+                                               frame_id="imu_link")
+                v = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=9.81)
+                m = T["sensor_msgs/msg/Imu"](header=hdr, orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+                                             orientation_covariance=np.array([-1.0] + [0.0] * 8), angular_velocity=v,
+                                             angular_velocity_covariance=np.zeros(9), linear_acceleration=v,
+                                             linear_acceleration_covariance=np.zeros(9))
+                w.write(c, ns, ts.serialize_cdr(m, "sensor_msgs/msg/Imu"))
+    return path
+
+
+def test_two_like_imu_topics_are_refused_naming_the_config_field(tmp_path):
+    """Raw and filtered IMU at one rate: the reader does not guess; it names both and input.topics."""
+    bag = _two_imu_bag(tmp_path / "two_imus", 20, 20)
+    with pytest.raises(LogReadError) as exc:
+        RosbagSource(bag)
+    msg = str(exc.value)
+    assert "/imu/data (20 msgs)" in msg and "/imu/data_raw (20 msgs)" in msg and "input: {topics: {imu:" in msg
+    src = RosbagSource(bag, topics={"imu": "/imu/data_raw"})  # named: read, and only that one
+    assert len(src.read_all()) == 20 and src.topics_used == {"imu": "/imu/data_raw"}
+
+
+def test_a_clearly_busier_topic_is_picked_and_the_choice_said(tmp_path):
+    bag = _two_imu_bag(tmp_path / "busy_imu", 30, 10)  # 30 > 2 x 10: the busier stream is the sensor
+    src = RosbagSource(bag)
+    assert src.topics_used == {"imu": "/imu/data"}
+    assert len(src.notes) == 1 and "more than twice" in src.notes[0] and "/imu/data_raw (10)" in src.notes[0]

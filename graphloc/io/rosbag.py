@@ -127,8 +127,10 @@ class RosbagSource(LogSource):
     """A ROS 1 ``.bag``, a ROS 2 bag directory (``metadata.yaml``) or a bare ``.mcap``/``.db3``.
 
     ``topics`` maps kind ("lidar", "gnss", "imu", "odom") to a topic and reads only those; with
-    None every kind is found by message type, taking the topic with most messages when several
-    share a type (the others are named in ``notes``). ``topics_used`` says what was chosen.
+    None every kind is found by message type (PointCloud2 before LaserScan for LiDAR). When several
+    topics share a type, the one with more than twice the messages of any other is taken (the others
+    are named in ``notes``); like counts are refused with a LogReadError naming ``input.topics``.
+    ``topics_used`` says what was chosen.
     """
 
     clock = "header.stamp (receive time where the stamp is zero)"
@@ -217,11 +219,19 @@ class RosbagSource(LogSource):
                                key=lambda x: (-x[0], x[1]))
             if not cands:
                 continue
+            if len(cands) > 1 and 2 * cands[1][0] > cands[0][0]:
+                # two streams of one type at a like rate (raw and filtered IMU, two GNSS receivers): which one the
+                # user means is not in the bag; guessing would fuse the wrong one without a word
+                names = ", ".join(f"{t} ({n} msgs)" for n, t in cands)
+                raise LogReadError(
+                    self.path, f"{len(cands)} {msgtype} topics could feed {kind}: {names}; name one "
+                    f"in the config, e.g. `input: {{topics: {{{kind}: {cands[0][1]}}}}}` (graphloc ... --config FILE)")
             out[kind] = cands[0][1]
             if len(cands) > 1:
                 note = (
-                    f"{len(cands)} {msgtype} topics; using {cands[0][1]} ({cands[0][0]} msgs), ignoring "
-                    + ", ".join(f"{t} ({n})" for n, t in cands[1:])
+                    f"{len(cands)} {msgtype} topics; using {cands[0][1]} ({cands[0][0]} msgs, more than twice any "
+                    "other's), ignoring " + ", ".join(f"{t} ({n})" for n, t in cands[1:])
+                    + "; `input.topics` in the config picks another"
                 )
                 self.notes.append(note)
                 log.warning("%s: %s", self.path.name, note)
