@@ -187,11 +187,14 @@ def info_cmd(log: Path = typer.Argument(..., help="a sensor log: rosbag/MCAP, KI
         src = open_source(log)
         _keep_every_rejection(src)
         t0 = t1 = None
+        frames: dict[str, str] = {}
         with Progress(transient=True, console=err_console) as prog:
             task = prog.add_task(f"reading {log.name}", total=None)
             for i, msg in enumerate(src):
                 t0 = msg.t if t0 is None else min(t0, msg.t)
                 t1 = msg.t if t1 is None else max(t1, msg.t)
+                if msg.frame_id and msg.kind not in frames:
+                    frames[msg.kind] = msg.frame_id.strip("/")
                 if i % 2000 == 0:
                     prog.update(task, completed=i)
     except LogReadError as exc:
@@ -216,6 +219,29 @@ def info_cmd(log: Path = typer.Argument(..., help="a sensor log: rosbag/MCAP, KI
         if len(where) != n:  # a reader that counts per item (beams, points) names the record that held them
             console.print(f"  {reason}: {n} counted, {len(where)} record(s) named"
                           f"{' (the reader names none)' if not where else ''}", highlight=False)
+    _print_topics_and_mounts(log, src, frames)
+
+
+def _print_topics_and_mounts(log: Path, src, frames: dict[str, str]) -> None:
+    """Which topic feeds which sensor, the log's /tf_static tree, and the mount each default frontend would use."""
+    from .config import GraphlocConfig
+    from .frontend.registry import SENSOR_KINDS
+
+    used = getattr(src, "topics_used", None)
+    if used:
+        console.print("topics: " + ", ".join(f"{k} <- {t}" + (f" (frame {frames[k]})" if k in frames else "")
+                                             for k, t in sorted(used.items())), highlight=False)
+    for note in getattr(src, "notes", []):
+        console.print(f"  {note}", highlight=False)
+    tf = src.static_transforms() if hasattr(src, "static_transforms") else None
+    if tf is not None and len(tf):
+        console.print(f"/tf_static ({len(tf)} transforms):", highlight=False)
+        for child, (parent, T) in sorted(tf.parent.items()):
+            console.print(f"  {parent} -> {child}: xyz {', '.join(f'{v:.3f}' for v in T[:3, 3])} m", highlight=False)
+    cfg = GraphlocConfig()
+    use = [s for s in cfg.sensors.default if set(SENSOR_KINDS[s]) & set(src.counts)]
+    if use:
+        _log_extrinsics(log, cfg, use, frames)  # prints each mount's source (log, config or a default, warned)
 
 
 def _open_log(log: Path, cfg):

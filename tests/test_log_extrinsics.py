@@ -64,3 +64,17 @@ def test_the_simulators_bag_gives_its_own_mounts(two_laps):
     # the track simulator's 2D scanner sits at (1.5, 0, 0.18) on base_link (graphloc/config/sim.py)
     assert rep["landmarks"]["source"].startswith("log")
     assert out.sensors.landmarks.mount.xyz == pytest.approx((1.5, 0.0, 0.18), abs=1e-9)
+
+
+def test_info_prints_topics_tree_and_mounts(two_laps):
+    """`graphloc info BAG`: which topic feeds which sensor, the /tf_static tree, and each mount's source."""
+    from typer.testing import CliRunner
+
+    from graphloc.cli import app
+
+    r = CliRunner().invoke(app, ["info", str(two_laps.bag)], terminal_width=200)
+    assert r.exit_code == 0, r.output
+    out = " ".join(r.output.split())  # the console wraps at its width
+    assert "topics: " in out and "lidar <- /scan (frame laser)" in out
+    assert "/tf_static (3 transforms):" in out and "base_link -> laser: xyz 1.500, 0.000, 0.180 m" in out
+    assert "lidar mount from log bag:/tf_static: base_link_T_laser xyz 1.500, 0.000, 0.180 m" in out
