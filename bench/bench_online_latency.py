@@ -1,12 +1,14 @@
 """Daemon latency (receipt to pose out) and causal ATE on a simulated urban drive, next to the batch ATE; then the Husky bag.
 
-    .venv/bin/python bench/bench_online_latency.py [--length 600] [--columns 1800] [--out out/bench_online]
+    .venv/bin/python bench/bench_online_latency.py [--length 600] [--columns 1800] [--out out/bench_online] [--no-lines]
 
 The drive: graphloc.sim.simulate_urban on data/sim/bavaria_small.osm, VLP-16 at 10 Hz, IMU 100 Hz,
 GNSS 5 Hz; fused with lidar (KISS-ICP) + IMU preintegration + GNSS, batch (OfflinePipeline) and
 online (graphloc serve on 127.0.0.1, replayed at --rate by the Python client). Latencies are the
 daemon's /metrics quantiles (server-side receipt to the pose handed to the socket) and the
-client's round trip. A screenshot of the live page goes to bench/online_live_page.png.
+client's round trip. A screenshot of the live page goes to bench/online_live_page.png. The daemon gets
+``--prior`` (the datum and the page), so its building lines run; ``--no-lines`` turns them off
+(``sensors.buildings.enabled: false``) for the baseline of what they cost.
 """
 
 from __future__ import annotations
@@ -100,6 +102,8 @@ def main() -> None:
     ap.add_argument("--lidar-queue-max", type=int, default=1000,
                     help="scans waiting before new ones are shed (3: keep real time on a slow machine)")
     ap.add_argument("--skip-husky", action="store_true")
+    ap.add_argument("--no-lines", action="store_true", help="the daemon without building lines (sensors.buildings."
+                    "enabled: false; --prior still gives the datum and the page): the baseline of their cost")
     ap.add_argument("--out", type=Path, default=REPO / "out" / "bench_online")
     a = ap.parse_args()
     out = a.out
@@ -110,7 +114,14 @@ def main() -> None:
         t = time.perf_counter()
         simulated_drive(sim_dir, a.length, a.columns)
         print(f"simulated {a.length:.0f} m in {time.perf_counter() - t:.0f} s", flush=True)
-    (sim_dir / "daemon.yaml").write_text(SIM_YAML.replace("lidar_queue_max: 1000", f"lidar_queue_max: {a.lidar_queue_max}"))
+    daemon_yaml = SIM_YAML.replace("lidar_queue_max: 1000", f"lidar_queue_max: {a.lidar_queue_max}")
+    if a.no_lines:
+        import yaml
+
+        d = yaml.safe_load(daemon_yaml)
+        d["sensors"].setdefault("buildings", {})["enabled"] = False
+        daemon_yaml = yaml.safe_dump(d, sort_keys=False)
+    (sim_dir / "daemon.yaml").write_text(daemon_yaml)
     from priors import load_prior
 
     prior = sim_dir / "map_published.prior"
