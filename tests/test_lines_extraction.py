@@ -94,10 +94,11 @@ def test_fast_gicp_pair_segments_agree_under_the_reference_transform():
         pytest.skip("shared data folder absent")
     from graphloc.lines.realscans import compare_pair
 
-    # a sparse, facade-poor scene (few walls reach the band): defaults find nothing there, a relaxed
-    # setting (coarser bins, looser linearity, shorter segments) finds the few walls there are
-    assert compare_pair(_pcd(PAIR / "251370668.pcd"), _pcd(PAIR / "251371071.pcd"), np.eye(4),
-                        BuildingLinesConfig())["segments_a"] == 0
+    # a sparse, facade-poor scene (few walls reach the band): the defaults find its longest wall (4.3 m, fit RMS
+    # 0.146 m: a real facade is no plane, and max_rms 0.2 m is set from this pair), a relaxed setting (coarser
+    # bins, shorter segments) the few walls there are
+    d = compare_pair(_pcd(PAIR / "251370668.pcd"), _pcd(PAIR / "251371071.pcd"), np.eye(4), BuildingLinesConfig())
+    assert d["segments_a"] == 1 and min(d["a"]["length_m"]) > 4.0
     cfg = BuildingLinesConfig()
     cfg.scan.azimuth_bins = 720
     cfg.segments.max_rms = 0.15

@@ -57,7 +57,11 @@ class SegmentConfig(_Model):
     max_gap_rel: float = Field(0.08, ge=0.0, description="... or farther than this fraction of their range")
     min_length: float = Field(4.0, gt=0.0, description="shortest kept segment, m")
     min_points: int = Field(10, ge=3)
-    max_rms: float = Field(0.08, gt=0.0, description="RMS distance of its points to the fitted line, m")
+    max_rms: float = Field(0.2, gt=0.0, description="RMS distance of its points to the fitted line, m: a real facade "
+                           "is no plane (window recesses, sills, balconies): the one wall of the real fast_gicp scan "
+                           "that reaches the band fits at 0.146 m with these bins, so 0.2 m with margin (0.08 m, a "
+                           "simulated wall's, found no wall on either real scanner); curved outlines still fail it "
+                           "and the association gates judge the rest")
 
 
 class AssociationConfig(_Model):
