@@ -205,7 +205,7 @@ def figures(name: str, run: dict, gt, window, man: dict) -> dict[str, Any]:
     out.update(errors(res.trajectory, gt, window))
     r = factor_residuals(res.graph, res.values)
     out["residual_rms_sigma"] = {k: float(np.sqrt(np.mean(v ** 2))) for k, v in r.items() if len(v)}
-    out["residual_rms_per_dof"] = residual_rms_per_dof(res.graph, res.values)  # 1: the noise model fits
+    out["residual_rms_per_dof"] = residual_rms_per_dof(res.graph, res.values, r)  # 1: the noise model fits
     fe = res.frontends.get("buildings")
     if fe is not None:
         t0 = time.perf_counter()

@@ -152,29 +152,6 @@ def eval_cmd(
         console.print(f"json: {json_out}")
 
 
-def _keep_every_rejection(src) -> None:
-    """Make ``src`` keep every rejected record it names, not the first few of each reason.
-
-    Why: ``Rejections`` keeps 5 examples a reason (enough for a report), and readers make a fresh one when
-    they start reading, so setting the limit once beforehand would not hold; ``graphloc info`` promises
-    every rejected record with its reason. The reader's class is given a ``rejections`` property that
-    lifts the limit on whatever ``Rejections`` the reader assigns; nothing else about it changes."""
-    base = type(src)
-    if getattr(base, "_keeps_every_rejection", False):
-        return
-
-    def _get(self):
-        return self.__dict__["_every_rejection"]
-
-    def _set(self, rej) -> None:
-        rej.max_examples = sys.maxsize
-        self.__dict__["_every_rejection"] = rej
-
-    src.__class__ = type(base.__name__, (base,), {"rejections": property(_get, _set), "_keeps_every_rejection": True,
-                                                  "__module__": base.__module__, "__doc__": base.__doc__})
-    src.rejections = src.__dict__.pop("rejections")
-
-
 @app.command("info")
 def info_cmd(log: Path = typer.Argument(..., help="a sensor log: rosbag/MCAP, KITTI raw drive, CARMEN .clf, NMEA")) -> None:
     """Read a whole log: messages by kind, time span, and every rejected record with its reason."""
@@ -185,7 +162,7 @@ def info_cmd(log: Path = typer.Argument(..., help="a sensor log: rosbag/MCAP, KI
 
     try:
         src = open_source(log)
-        _keep_every_rejection(src)
+        src.name_every_rejection()  # as info promises: every rejected record with its reason
         t0 = t1 = None
         frames: dict[str, str] = {}
         with Progress(transient=True, console=err_console) as prog:
@@ -233,7 +210,7 @@ def _print_topics_and_mounts(log: Path, src, frames: dict[str, str]) -> None:
                                              for k, t in sorted(used.items())), highlight=False)
     for note in getattr(src, "notes", []):
         console.print(f"  {note}", highlight=False)
-    tf = src.static_transforms() if hasattr(src, "static_transforms") else None
+    tf = src.static_transforms()
     if tf is not None and len(tf):
         console.print(f"/tf_static ({len(tf)} transforms):", highlight=False)
         for child, (parent, T) in sorted(tf.parent.items()):
@@ -241,7 +218,7 @@ def _print_topics_and_mounts(log: Path, src, frames: dict[str, str]) -> None:
     cfg = GraphlocConfig()
     use = [s for s in cfg.sensors.default if set(SENSOR_KINDS[s]) & set(src.counts)]
     if use:
-        _log_extrinsics(log, cfg, use, frames)  # prints each mount's source (log, config or a default, warned)
+        _log_extrinsics(log, cfg, use, frames, src)  # prints each mount's source (log, config or a default, warned)
 
 
 def _open_log(log: Path, cfg):
@@ -275,12 +252,12 @@ def _kinds_in(log: Path, cfg, head: int = 20000, geodetic: Optional[list] = None
     return kinds
 
 
-def _log_extrinsics(log: Path, cfg, sensors: list[str], frames: dict[str, str]):
+def _log_extrinsics(log: Path, cfg, sensors: list[str], frames: dict[str, str], src=None):
     """Sensor mounts the config leaves open, from the log's /tf_static (``frames``: each kind's frame id, from
-    ``_kinds_in``); each one's source said on the console."""
+    ``_kinds_in``); each one's source said on the console. ``src``: the log already open, else it is opened."""
     from .frontend.registry import apply_log_extrinsics
 
-    tf = _open_log(log, cfg).static_transforms()
+    tf = (src if src is not None else _open_log(log, cfg)).static_transforms()
     cfg, mounts = apply_log_extrinsics(cfg, sensors, frames, tf)
     for c in (tf.conflicts if tf is not None else []):
         err_console.print(f"[yellow]warning:[/] {log.name} /tf_static: {c}", highlight=False)

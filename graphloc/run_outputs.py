@@ -316,7 +316,7 @@ def _write_into(folder: RunFolder, result, traj: Trajectory, fig: Optional[dict[
     res = factor_residuals(result.graph, result.values)
     summary["residual_rms_sigma"] = {k: float(np.sqrt(np.mean(v**2))) for k, v in res.items() if len(v)}
     # the same per measured dimension: 1 when a sensor's noise model fits its data, whatever the factor's size
-    summary["residual_rms_per_dof"] = residual_rms_per_dof(result.graph, result.values)
+    summary["residual_rms_per_dof"] = residual_rms_per_dof(result.graph, result.values, res)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     ref_track = _reference_for_route(traj, reference, fig) if reference is not None else None
     write_report(out / "report.html", summary, traj, res, buildings=buildings, fixes=fixes, reference=ref_track,

@@ -50,19 +50,20 @@ def _measured_dof(f) -> int:
     return max(1, int(np.sum(sig < FREE_SIGMA)))
 
 
-def residual_rms_per_dof(pg, values) -> dict[str, float]:
+def residual_rms_per_dof(pg, values, residuals: Optional[dict[str, np.ndarray]] = None) -> dict[str, float]:
     """Per sensor tag, sqrt(sum of 2 * error / sum of measured dimensions): 1 for a noise model that matches
-    its data (a chi-square per degree of freedom), whatever each factor's dimension; above 1 overconfident."""
-    chi2: dict[str, float] = {}
+    its data (a chi-square per degree of freedom), whatever each factor's dimension; above 1 overconfident.
+
+    ``residuals``: :func:`factor_residuals` of the same graph and values, when the caller has them (each
+    factor's error is then not evaluated a second time)."""
+    res = residuals if residuals is not None else factor_residuals(pg, values)
     dof: dict[str, int] = {}
     for i in range(pg.graph.size()):
         f = pg.graph.at(i)
         if f is None or pg.tags[i].endswith(":removed"):
             continue
-        t = pg.tags[i]
-        chi2[t] = chi2.get(t, 0.0) + max(0.0, 2.0 * f.error(values))
-        dof[t] = dof.get(t, 0) + _measured_dof(f)
-    return {t: float(np.sqrt(chi2[t] / dof[t])) for t in chi2 if dof[t]}
+        dof[pg.tags[i]] = dof.get(pg.tags[i], 0) + _measured_dof(f)
+    return {t: float(np.sqrt(np.sum(v ** 2) / dof[t])) for t, v in res.items() if dof.get(t)}
 
 
 def _png(fig) -> str:

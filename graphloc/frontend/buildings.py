@@ -86,9 +86,9 @@ class BuildingLinesFrontend(Frontend):
         self._area_centre: dict[int, np.ndarray] = {}
         self._last_values: Optional[gtsam.Values] = None
         self._last_pg: Optional[PoseGraph] = None
-        # (keyframe, sweep, sensor twist) waiting for the daemon's idle time (context.defer_work)
         self._last_cut: Optional[int] = None  # the last keyframe whose sweep was cut into lines
         self._forgotten: Counter = Counter()  # what forget_before dropped, for the whole-run summary
+        # (keyframe, sweep, sensor twist) waiting for the daemon's idle time (context.defer_work)
         self._deferred: deque[tuple[int, LidarScan, Optional[np.ndarray]]] = deque()
 
     # -- prior -------------------------------------------------------------------------------
@@ -513,7 +513,7 @@ class BuildingLinesFrontend(Frontend):
             "matched_per_keyframe_mean": float((sum(matched) + f["matched"]) / n_matched) if n_matched else 0.0,
             "keyframes_with_factor": sum(1 for k in self.keyframes.values() if k.factor_index is not None)
             + f["keyframes_with_factor"],
-            "deferred_waiting": len(self._deferred),
+            "deferred_waiting": self.pending_work(),
             "ms_per_keyframe": ms,
             "offsets": self.offsets(),
             "mode": self.cfg.factor.mode,

@@ -138,9 +138,9 @@ def apply_log_extrinsics(cfg: GraphlocConfig, sensors: Sequence[str], frames: di
         if field == "lever_arm":
             setattr(section, field, tuple(float(v) for v in T[:3, 3]))
         else:
-            from scipy.spatial.transform import Rotation
+            import gtsam
 
-            rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz")
+            rpy = gtsam.Rot3(T[:3, :3]).rpy()  # roll, pitch, yaw of R = Rz Ry Rx, as Extrinsic.pose3 reads them
             setattr(section, field, Extrinsic(xyz=tuple(float(v) for v in T[:3, 3]), rpy=tuple(float(v) for v in rpy)))
         report[name] = {"source": f"log {tf.source}", "frame": frame, "base_frame": base,
                         "xyz": [float(v) for v in T[:3, 3]]}

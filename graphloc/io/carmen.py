@@ -58,7 +58,7 @@ from typing import Iterator, Literal, Optional, Union
 
 import numpy as np
 
-from ..core.rejections import LogReadError, Rejections
+from ..core.rejections import LogReadError
 from ..types import LidarScan, ScanOdometry, Stamped, WheelOdometry
 from .relations import Relations, read_relations  # re-exported: the one reader is in io.relations
 from .source import LogSource, TimeOrderGuard, register_source
@@ -152,7 +152,7 @@ class CarmenLog(LogSource):
         self._reset()
 
     def _reset(self) -> None:
-        self.rejections = Rejections()
+        self.rejections = self._new_rejections()
         self.counts = Counter()
         self.params: dict[str, str] = {}
         self.time_backwards: Counter = Counter()

@@ -68,7 +68,7 @@ from typing import Iterator, Literal, Optional, Union
 import numpy as np
 
 from ..core.ordering import StampOrder
-from ..core.rejections import LogReadError, Rejections
+from ..core.rejections import LogReadError
 from ..types import GnssFix, GnssStatus, Stamped
 from .source import LogSource, register_source
 
@@ -220,7 +220,7 @@ class NmeaLog(LogSource):
         self._reset()
 
     def _reset(self) -> None:
-        self.rejections = Rejections()
+        self.rejections = self._new_rejections()
         self.counts = Counter()
         self.sentences: Counter = Counter()
         self.stats: Counter = Counter()

@@ -46,6 +46,7 @@ import numpy as np
 
 from ..core.ordering import StampOrder
 from ..core.rejections import LogReadError
+from ..rotations import matrix_from_xyzw
 from ..types import GnssFix, GnssStatus, ImuSample, LidarScan, Stamped, WheelOdometry
 from .pointcloud2 import PointCloud2Error, decode_pointcloud2_msg
 from .ros1_chunks import DamagedChunk, TolerantRos1Reader
@@ -244,12 +245,17 @@ class RosbagSource(LogSource):
 
     # -- sensor mounts ---------------------------------------------------------------------------
     def static_transforms(self) -> Optional[TfTree]:
-        """Every ``tf2_msgs/TFMessage`` on a ``*tf_static`` topic, as one tree (None when the bag has none)."""
+        """Every ``tf2_msgs/TFMessage`` on a ``*tf_static`` topic, as one tree (None when the bag has none); read
+        once per source (a second call, e.g. ``graphloc info`` printing the tree then resolving mounts, reuses it)."""
+        if "_tf_static" in self.__dict__:
+            return self._tf_static
+        self._tf_static = self._read_static_transforms()
+        return self._tf_static
+
+    def _read_static_transforms(self) -> Optional[TfTree]:
         topics = [t for t, (ty, _) in self._available.items() if ty == TFMESSAGE and t.rstrip("/").endswith("tf_static")]
         if not topics:
             return None
-        from scipy.spatial.transform import Rotation
-
         tree = TfTree()
         tree.source = f"{self.path.name}:{','.join(topics)}"
         with self._open() as reader:
@@ -263,7 +269,10 @@ class RosbagSource(LogSource):
                 for tr in msg.transforms:
                     q, p = tr.transform.rotation, tr.transform.translation
                     T = np.eye(4)
-                    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+                    try:
+                        T[:3, :3] = matrix_from_xyzw([q.x, q.y, q.z, q.w])
+                    except ValueError:  # a zero or non-finite quaternion: tree.add counts it as non-finite
+                        T[:3, :3] = np.nan
                     T[:3, 3] = [p.x, p.y, p.z]
                     tree.add(tr.header.frame_id, tr.child_frame_id, T)
         return tree

@@ -7,6 +7,7 @@ pipeline and the CLI look a reader up by name or by file, never by importing it 
 from __future__ import annotations
 
 import abc
+import sys
 from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Iterator, Optional, Type
@@ -32,13 +33,25 @@ class LogSource(abc.ABC):
 
     name: str = "abstract"
     clock: str = "log"  # which clock the timestamps are on, said by every source
+    #: rejected records named per reason (a report needs a few; ``graphloc info`` sets None: every one)
+    examples_per_reason: Optional[int] = 5
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         if not self.path.exists():
             raise LogReadError(self.path, "no such file or directory")
-        self.rejections = Rejections()
+        self.rejections = self._new_rejections()
         self.counts: Counter = Counter()
+
+    def _new_rejections(self) -> Rejections:
+        """A fresh counter for a (re)read, naming ``examples_per_reason`` records a reason."""
+        n = self.examples_per_reason
+        return Rejections(max_examples=sys.maxsize if n is None else n)
+
+    def name_every_rejection(self) -> None:
+        """Name every rejected record from now on (readers that reset per read keep doing so)."""
+        self.examples_per_reason = None
+        self.rejections = self._new_rejections()
 
     @classmethod
     def can_open(cls, path: Path) -> bool:

@@ -25,6 +25,7 @@ __all__ = ["worker_main", "build_estimator"]
 def build_estimator(spec: dict[str, Any], predict: bool = False, record_trajectory: bool = True):
     """The estimator a daemon spec describes (config file, sensors, mode, saved map, prior)."""
     from ..config.online import load_daemon_config
+    from ..frontend.registry import with_prior_lines
     from ..io.saved_map import load_saved_map
     from .estimator import OnlineEstimator
 
@@ -39,8 +40,6 @@ def build_estimator(spec: dict[str, Any], predict: bool = False, record_trajecto
     saved = load_saved_map(spec["map"]) if spec.get("map") else None
     sensors = list(spec.get("sensors") or online.sensors)
     if prior is not None:  # a prior given is used, as `graphloc optimise --prior` does: the lines join the LiDAR
-        from ..frontend.registry import with_prior_lines
-
         sensors = with_prior_lines(sensors, cfg)
     mode = "localization" if saved is not None else "mapping"
     return OnlineEstimator(cfg, sensors, datum=datum, online=online, mode=mode, saved_map=saved, predict=predict,
