@@ -14,7 +14,7 @@ from graphloc.types import GnssStatus
 
 EPOCH_13_02_25 = 1317042145  # `date -u -d "2011-09-26 13:02:25" +%s`
 
-# first oxts line of 2011_09_26_drive_0001 as the brief quotes it (lat..yaw), rest real-looking
+# first oxts line of 2011_09_26_drive_0001 as the KITTI raw file has it (lat..yaw), rest real-looking
 OXTS0 = (
     "49.015003823272 8.4342971002335 116.43032836914 0.035752 0.00903 -0.6811 "
     "-4.1567339331213 3.4075022437197 5.3724070485364 -0.15108528284848 0.1029187002778 "
