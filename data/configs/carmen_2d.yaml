@@ -1,6 +1,6 @@
 # 2D laser logs in CARMEN format (180 beams over 180 deg: ACES, Intel, fr-clinic).
 # Settings by rule, not by search against the relations:
-# - KISS-ICP sized for these logs (30 m indoor ranges): voxel 0.25 m, range 30 m, fixed threshold 0.3 m, and the
+# - KISS-ICP sized for these indoor logs: voxel 0.25 m, range 30 m, fixed threshold 0.3 m, and the
 #   wheel odometry as its motion prior (its constant-velocity guess fails with irregular scan timing and turns
 #   on the spot);
 # - keyframes every 0.5 m or 0.25 rad: registration error is relative to the local map, not cumulative, so
