@@ -8,15 +8,19 @@ import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = REPO.parent / "shared" / "data"
 BUNDLED = REPO / "data"
+REAL_DATA = BUNDLED / "real"  # copies of the public logs the tests check against (data/SOURCES.md)
+
+
+@pytest.fixture(scope="session")
+def real_data() -> Path:
+    return REAL_DATA
 
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
-    if not SHARED_DATA.is_dir():
-        pytest.skip(f"public data folder {SHARED_DATA} not present")
-    return SHARED_DATA
+    """The older name of `real_data`."""
+    return REAL_DATA
 
 
 def make_drive(n: int = 400, seed: int = 0, dt: float = 0.1, speed: float = 8.0):

@@ -26,8 +26,8 @@ def test_eval_two_files_prints_and_writes_json(tmp_path):
     assert (tmp_path / "e.png").stat().st_size > 10_000
 
 
-def test_eval_relations_on_the_aces_log(shared_data, tmp_path):
-    d = shared_data / "radish_2d_laser"
+def test_eval_relations_on_the_aces_log(real_data, tmp_path):
+    d = real_data / "radish_2d_laser"
     r = runner.invoke(app, ["eval", str(d / "aces.clf.bz2"), str(d / "aces.relations"), "--json", str(tmp_path / "r.json")])
     assert r.exit_code == 0, r.output
     res = json.loads((tmp_path / "r.json").read_text())
@@ -46,8 +46,8 @@ def test_eval_errors_are_one_line(tmp_path):
     assert r.exit_code == 2 and "--align" in r.output
 
 
-def test_info_counts_and_rejections(shared_data):
-    r = runner.invoke(app, ["info", str(shared_data / "gnss_nmea_gpsd_testlogs" / "triton400.log")])
+def test_info_counts_and_rejections(real_data):
+    r = runner.invoke(app, ["info", str(real_data / "gnss_nmea_gpsd_testlogs" / "triton400.log")])
     assert r.exit_code == 0, r.output
     assert "bad_checksum" in r.output
 

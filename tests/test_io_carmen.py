@@ -1,4 +1,4 @@
-"""CARMEN reader against the real Radish/Freiburg logs (counts from shared/data/radish_2d_laser/SOURCE.md)."""
+"""CARMEN reader against the real Radish/Freiburg logs (counts from the dataset notes in data/SOURCES.md)."""
 
 from __future__ import annotations
 
@@ -14,9 +14,7 @@ from graphloc.io.carmen import CarmenLog, CarmenScan, planar_pose, read_relation
 from graphloc.io.source import open_source
 from graphloc.types import WheelOdometry
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "radish_2d_laser"
-if not DATA.is_dir():
-    pytest.skip(f"no data folder {DATA}", allow_module_level=True)
+DATA = Path(__file__).resolve().parents[1] / "data" / "real" / "radish_2d_laser"
 
 
 @pytest.fixture(scope="module")

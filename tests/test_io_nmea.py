@@ -14,11 +14,9 @@ from graphloc.io.nmea import NmeaFix, NmeaLog, nmea_checksum
 from graphloc.io.source import open_source
 from graphloc.types import GnssStatus
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = Path(__file__).resolve().parents[1] / "data" / "real"
 GPSD = DATA / "gnss_nmea_gpsd_testlogs"
 LIB = DATA / "gnss_logs_gnss_lib_py"
-if not GPSD.is_dir() or not LIB.is_dir():
-    pytest.skip(f"no data folders under {DATA}", allow_module_level=True)
 
 # sentences ok / bad checksum, from the SOURCE.md table of gnss_nmea_gpsd_testlogs
 SENTENCES = {

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -19,14 +20,14 @@ from graphloc.io.rosbag import RosbagSource, point_times_absolute
 from graphloc.io.source import open_source
 from graphloc.types import GnssStatus
 
-BAGS = Path(__file__).resolve().parents[2] / "shared" / "data" / "ros1bags_robot_localization"
+BAGS = Path(__file__).resolve().parents[1] / "data" / "real" / "ros1bags_robot_localization"
 REPO = Path(__file__).resolve().parents[1]
+TEST1_SHA256 = "fd759aa942a3ef549412ff724d15e7280a347a366996a012cf9079329ec28f4a"
 
 
 def _bag(name: str) -> Path:
-    if not BAGS.is_dir():
-        pytest.skip(f"{BAGS} absent")
-    return BAGS / name
+    """robot_localization's test bags: test1 is the bundled demo bag, test2 a copy under data/real."""
+    return REPO / "data" / "bags" / "husky_test1.bag" if name == "test1.bag" else BAGS / name
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +47,7 @@ def test_test1_counts_and_order(test1):
     t = np.array([m.t for m in msgs])
     assert np.all(np.diff(t) >= 0)
     assert t[0] == pytest.approx(1432235497.988949, abs=1e-6)  # first IMU header stamp, before its receive time
-    assert msgs[0].origin == "test1.bag:/imu/data#0"
+    assert msgs[0].origin == "husky_test1.bag:/imu/data#0"
 
 
 def test_test1_values(test1):
@@ -54,7 +55,7 @@ def test_test1_values(test1):
     fixes = [m for m in msgs if m.kind == "gnss"]
     assert fixes[0].lat == pytest.approx(42.375812, abs=1e-6)
     assert fixes[0].lon == pytest.approx(-71.1473947, abs=1e-6)
-    assert fixes[0].origin == "test1.bag:/fix#0" and fixes[-1].origin == "test1.bag:/fix#988"
+    assert fixes[0].origin == "husky_test1.bag:/fix#0" and fixes[-1].origin == "husky_test1.bag:/fix#988"
     assert {f.status for f in fixes} == {GnssStatus.SBAS}
     cxx = np.array([f.covariance_enu[0, 0] for f in fixes])
     assert cxx.min() == pytest.approx(0.64) and cxx.max() == pytest.approx(2.89)  # SOURCE.md range
@@ -123,8 +124,8 @@ def test_corrupt_chunk_is_counted_not_raised(tmp_path):
 def test_bundled_demo_bag_is_test1():
     bundled = REPO / "data" / "bags" / "husky_test1.bag"
     assert bundled.stat().st_size == 1470835
-    if BAGS.is_dir():
-        assert bundled.read_bytes() == (BAGS / "test1.bag").read_bytes()
+    # sha256 of robot_localization's test/test1.bag at the commit data/SOURCES.md names
+    assert hashlib.sha256(bundled.read_bytes()).hexdigest() == TEST1_SHA256
 
 
 # ---------------------------------------------------------------- ROS 2 + MCAP written here

@@ -16,8 +16,8 @@ def _pcd(path):
     return a[np.linalg.norm(a, axis=1) > 0.5]  # the files hold invalid returns at range 0
 
 
-def test_kiss_icp_on_the_fast_gicp_pair(shared_data):
-    d = shared_data / "lidar_scan_pair_fast_gicp"
+def test_kiss_icp_on_the_fast_gicp_pair(real_data):
+    d = real_data / "lidar_scan_pair_fast_gicp"
     ref = np.loadtxt(d / "relative.txt")
     fe = LidarOdometryFrontend(LidarConfig(deskew=False, max_range=80.0), FrontendContext())
     fe.push(LidarScan(t=0.0, points=_pcd(d / "251370668.pcd")))

@@ -9,7 +9,7 @@ from graphloc.config.buildings import BuildingLinesConfig
 from graphloc.lines.segments import extract_segments, fit_lines
 from graphloc.lines.virtual_scan import ground_plane, virtual_scan
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = Path(__file__).resolve().parents[1] / "data" / "real"
 PAIR = DATA / "lidar_scan_pair_fast_gicp"
 
 
@@ -90,8 +90,6 @@ def _pcd(path: Path) -> np.ndarray:
 
 
 def test_fast_gicp_pair_segments_agree_under_the_reference_transform():
-    if not PAIR.is_dir():
-        pytest.skip("shared data folder absent")
     from graphloc.lines.realscans import compare_pair
 
     # a sparse, facade-poor scene (few walls reach the band): the defaults find its longest wall (4.3 m, fit RMS

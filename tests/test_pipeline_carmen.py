@@ -17,8 +17,8 @@ from graphloc.pipeline import OfflinePipeline
 CFG = BUNDLED / "configs" / "carmen_2d.yaml"
 
 
-def _aces_head(shared_data, tmp_path, n_lines=3000):
-    src = shared_data / "radish_2d_laser" / "aces.clf.bz2"
+def _aces_head(real_data, tmp_path, n_lines=3000):
+    src = real_data / "radish_2d_laser" / "aces.clf.bz2"
     with bz2.open(src, "rt") as fh:
         lines = [next(fh) for _ in range(n_lines)]
     p = tmp_path / "aces_head.clf"
@@ -26,19 +26,19 @@ def _aces_head(shared_data, tmp_path, n_lines=3000):
     return p
 
 
-def test_laser_beats_wheel_odometry_on_the_relations(shared_data):
-    log = shared_data / "radish_2d_laser" / "aces.clf.bz2"
+def test_laser_beats_wheel_odometry_on_the_relations(real_data):
+    log = real_data / "radish_2d_laser" / "aces.clf.bz2"
     cfg = load_config(CFG)
     msgs = open_source(log, **cfg.input.options).read_all()
     res = OfflinePipeline(cfg, ["lidar", "odom"]).run(msgs)
     assert res.frontends["lidar"].summary()["planar"]
     dense = res.dense_trajectory()
     assert len(dense) == res.frontends["lidar"].accepted  # a pose for every scan, not only keyframes
-    rel = evaluate_relations(dense, shared_data / "radish_2d_laser" / "aces.relations")
+    rel = evaluate_relations(dense, real_data / "radish_2d_laser" / "aces.relations")
     from graphloc.io.odometry_track import odometry_trajectory
 
     wheel = evaluate_relations(odometry_trajectory(open_source(log, **cfg.input.options)),
-                               shared_data / "radish_2d_laser" / "aces.relations")
+                               real_data / "radish_2d_laser" / "aces.relations")
     assert rel["n_used"] == 1279
     # measured: wheel odometry 0.549 m, laser + wheel 0.127 m (bench/bench_carmen.py)
     assert rel["translation_abs"]["mean"] < 0.2
@@ -46,8 +46,8 @@ def test_laser_beats_wheel_odometry_on_the_relations(shared_data):
     assert np.ptp(dense.positions[:, 2]) < 1e-6  # planar: z held by the plane
 
 
-def test_optimise_writes_point_cloud_and_occupancy_grid(shared_data, tmp_path):
-    log = _aces_head(shared_data, tmp_path, 1500)
+def test_optimise_writes_point_cloud_and_occupancy_grid(real_data, tmp_path):
+    log = _aces_head(real_data, tmp_path, 1500)
     out = tmp_path / "run"
     r = CliRunner().invoke(app, ["optimise", str(log), "-c", str(CFG), "--sensors", "lidar,odom", "-o", str(out)])
     assert r.exit_code == 0, r.output

@@ -25,8 +25,8 @@ runner = CliRunner()
 CARMEN = BUNDLED / "configs" / "carmen_2d.yaml"
 
 
-def _aces_head(shared_data, tmp_path, n_lines):
-    with bz2.open(shared_data / "radish_2d_laser" / "aces.clf.bz2", "rt") as fh:
+def _aces_head(real_data, tmp_path, n_lines):
+    with bz2.open(real_data / "radish_2d_laser" / "aces.clf.bz2", "rt") as fh:
         lines = [next(fh) for _ in range(n_lines)]
     p = tmp_path / "aces_head.clf"
     p.write_text("".join(lines))
@@ -61,7 +61,7 @@ def test_config_yaml_holds_every_field_and_loads_back(tmp_path, path):
         assert getattr(back.sensors, sensor) == getattr(cfg.sensors, sensor)
 
 
-def test_config_yaml_repeats_the_run_bit_for_bit(shared_data, tmp_path, monkeypatch):
+def test_config_yaml_repeats_the_run_bit_for_bit(real_data, tmp_path, monkeypatch):
     """``optimise LOG -c OUT/config.yaml`` repeats the run that wrote it: the same config bytes, the same stamps,
     the same poses to 1e-9.
 
@@ -80,7 +80,7 @@ def test_config_yaml_repeats_the_run_bit_for_bit(shared_data, tmp_path, monkeypa
         return c
 
     monkeypatch.setattr(kiss_config, "load_config", one_thread)
-    log = _aces_head(shared_data, tmp_path, 2500)
+    log = _aces_head(real_data, tmp_path, 2500)
     a, b = tmp_path / "a", tmp_path / "b"
     r = runner.invoke(app, ["optimise", str(log), "-c", str(CARMEN), "--sensors", "lidar,odom", "-o", str(a)])
     assert r.exit_code == 0, r.output
@@ -101,9 +101,9 @@ def test_config_yaml_repeats_the_run_bit_for_bit(shared_data, tmp_path, monkeypa
 
 # --- B: a pose at every scan ----------------------------------------------------------------------
 
-def test_trajectory_at_every_scan_scores_as_the_bench(shared_data, tmp_path):
+def test_trajectory_at_every_scan_scores_as_the_bench(real_data, tmp_path):
     """`graphloc eval OUT/trajectory.tum aces.relations` is bench_carmen's figure (laser + wheel 0.0951 m)."""
-    d = shared_data / "radish_2d_laser"
+    d = real_data / "radish_2d_laser"
     out = tmp_path / "aces"
     r = runner.invoke(app, ["optimise", str(d / "aces.clf.bz2"), "-c", str(CARMEN), "--sensors", "lidar,odom", "-o", str(out)])
     assert r.exit_code == 0, r.output

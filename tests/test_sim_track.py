@@ -14,18 +14,17 @@ from graphloc.sim.meshes import material
 
 REPO = Path(__file__).resolve().parents[1]
 LAYOUT = REPO / "data" / "sim" / "small_track.csv"
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "fs_cone_tracks_eufs" / "csv"
+EUFS = Path(__file__).resolve().parents[1] / "data" / "real" / "fs_cone_tracks_eufs" / "csv"
 
 
 def test_read_layout_counts_and_errors(tmp_path):
     lay = read_layout(LAYOUT)
     assert len(lay.tags) == 77 and (lay.tags == "blue").sum() == 35 and (lay.tags == "yellow").sum() == 38
     assert (lay.tags == "big_orange").sum() == 4 and lay.start == (0.0, 0.0, 0.0)
-    if SHARED.is_dir():
-        tc = read_layout(SHARED / "track_created.csv")
-        assert tc.rejections["repeated header row (skipped)"] == 1 and len(tc.tags) == 154
-        sk = read_layout(SHARED / "skidpad.csv")
-        assert sk.rejections["tag 'midpoint' is not a cone (skipped)"] == 30
+    tc = read_layout(EUFS / "track_created.csv")
+    assert tc.rejections["repeated header row (skipped)"] == 1 and len(tc.tags) == 154
+    sk = read_layout(EUFS / "skidpad.csv")
+    assert sk.rejections["tag 'midpoint' is not a cone (skipped)"] == 30
     bad = tmp_path / "bad.csv"
     bad.write_text("tag,x,y,direction\nblue,1.0,2.0,0\nyellow,abc,2.0,0\n")
     with pytest.raises(LogReadError, match="line 3"):

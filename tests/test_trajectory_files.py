@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -76,8 +77,10 @@ def test_bad_files_name_the_line(tmp_path):
         read_trajectory(q)
 
 
-def test_gtsam_gps_csv(shared_data):
-    tr = read_trajectory(shared_data / "gtsam_real_examples" / "KittiGps_converted.txt", "csv")
+def test_gtsam_gps_csv():
+    import gtsam
+
+    tr = read_trajectory(Path(gtsam.findExampleDataFile("KittiGps_converted.txt")), "csv")
     assert len(tr) == 470
     assert -115 < tr.positions[:, 0].min() < -113 and 409 < tr.positions[:, 0].max() < 411
 
