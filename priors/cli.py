@@ -52,6 +52,10 @@ def ingest(
     bbox: Optional[str] = typer.Option(None, "--bbox", help="online: S,W,N,E degrees (Overpass via osmnx)"),
     place: Optional[str] = typer.Option(None, "--place", help="online: place name (Overpass via osmnx)"),
     cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="osmnx response cache for --bbox/--place"),
+    overpass_url: Optional[str] = typer.Option(
+        None, "--overpass-url", help="Overpass API base URL for --bbox/--place (default: osmnx's, overpass-api.de)"),
+    nominatim_url: Optional[str] = typer.Option(
+        None, "--nominatim-url", help="Nominatim base URL for --place (default: osmnx's)"),
 ) -> None:
     """Build a prior file from an OSM file or an online query."""
     from .ingest import IngestParams, ingest_file, ingest_online
@@ -67,7 +71,8 @@ def ingest(
                 data = ingest_file(src, output, params, dat, progress)
             else:
                 bb = _parse_floats(bbox, 4, "--bbox") if bbox else None
-                data = ingest_online(bbox=bb, place=place, cache_dir=cache_dir, out=output, params=params, datum=dat, progress=progress)
+                data = ingest_online(bbox=bb, place=place, cache_dir=cache_dir, out=output, params=params, datum=dat,
+                                     progress=progress, overpass_url=overpass_url, nominatim_url=nominatim_url)
     except (LogReadError, PriorWriteError, ValueError) as exc:
         _fail(str(exc))
     c = data.counts()

@@ -135,10 +135,13 @@ def ingest_online(
     params: IngestParams = IngestParams(),
     datum: Optional[Datum] = None,
     progress: Progress = _noop,
+    overpass_url: Optional[str] = None,
+    nominatim_url: Optional[str] = None,
 ) -> PriorData:
     """Ingest buildings from Overpass (bbox S,W,N,E or place name), responses cached in ``cache_dir``."""
     progress("querying Overpass (osmnx)")
-    ext = read_osm_online(bbox=bbox, place=place, cache_dir=cache_dir)
+    ext = read_osm_online(bbox=bbox, place=place, cache_dir=cache_dir, overpass_url=overpass_url,
+                          nominatim_url=nominatim_url)
     data = ingest_extract(ext, params, datum, progress)
     if out is not None:
         progress("writing prior")

@@ -125,31 +125,54 @@ def read_osm_file(path: Path | str) -> OsmExtract:
 
 
 def read_osm_online(
-    *, bbox: Optional[Sequence[float]] = None, place: Optional[str] = None, cache_dir: Optional[Path] = None
+    *, bbox: Optional[Sequence[float]] = None, place: Optional[str] = None, cache_dir: Optional[Path] = None,
+    overpass_url: Optional[str] = None, nominatim_url: Optional[str] = None,
 ) -> OsmExtract:
     """Buildings from Overpass via osmnx, ``bbox`` as (south, west, north, east) degrees, or a place name.
 
     osmnx caches every Overpass response under ``cache_dir`` (its ``settings.cache_folder``), so a
-    second run of the same query is offline. Not exercised by the tests (they never use the network).
+    second run of the same query is offline. ``overpass_url`` / ``nominatim_url`` name another
+    server (a local Overpass mirror, or a test server); osmnx's settings are global, so they are put
+    back afterwards and one call's endpoint never leaks into the next. A server named here is not asked
+    for query slots (osmnx's courtesy to the public overpass-api.de), so an unreachable one fails at
+    once instead of after osmnx's 60 s default wait.
     """
     import osmnx as ox
+    import requests
 
     if (bbox is None) == (place is None):
         raise ValueError("give exactly one of bbox or place")
-    ox.settings.use_cache = True
-    if cache_dir is not None:
-        Path(cache_dir).mkdir(parents=True, exist_ok=True)
-        ox.settings.cache_folder = str(cache_dir)
-    tags = {k: True for k in BUILDING_KEYS}
-    if bbox is not None:
-        s, w, n, e = (float(v) for v in bbox)
-        if not (s < n and w < e):
-            raise ValueError(f"bbox must be S,W,N,E with S<N and W<E, got {bbox!r}")
-        gdf = ox.features_from_bbox((w, s, e, n), tags=tags)  # osmnx 2: (left, bottom, right, top)
-        source = f"overpass:bbox={s},{w},{n},{e}"
-    else:
-        gdf = ox.features_from_place(place, tags=tags)
-        source = f"overpass:place={place}"
+    keep = {k: getattr(ox.settings, k)
+            for k in ("use_cache", "cache_folder", "overpass_url", "nominatim_url", "overpass_rate_limit")}
+    try:
+        ox.settings.use_cache = True
+        if cache_dir is not None:
+            Path(cache_dir).mkdir(parents=True, exist_ok=True)
+            ox.settings.cache_folder = str(cache_dir)
+        if overpass_url:  # a mirror of one's own: the public server's slot etiquette (/status, waits) is not its
+            ox.settings.overpass_url = overpass_url
+            ox.settings.overpass_rate_limit = False
+        if nominatim_url:
+            ox.settings.nominatim_url = nominatim_url
+        tags = {k: True for k in BUILDING_KEYS}
+        if bbox is not None:
+            s, w, n, e = (float(v) for v in bbox)
+            if not (s < n and w < e):
+                raise ValueError(f"bbox must be S,W,N,E with S<N and W<E, got {bbox!r}")
+            source = f"overpass:bbox={s},{w},{n},{e}"
+        else:
+            source = f"overpass:place={place}"
+        try:
+            if bbox is not None:
+                gdf = ox.features_from_bbox((w, s, e, n), tags=tags)  # osmnx 2: (left, bottom, right, top)
+            else:
+                gdf = ox.features_from_place(place, tags=tags)
+        except requests.RequestException as exc:
+            raise LogReadError(source, f"cannot reach {ox.settings.overpass_url} / {ox.settings.nominatim_url}: "
+                                       f"{type(exc).__name__}") from None
+    finally:
+        for k, v in keep.items():
+            setattr(ox.settings, k, v)
     ext = _extract_from_gdf(gdf, source, reader=f"osmnx {ox.__version__} (Overpass)")
     ext.candidates = {t: int((ext.osm_type == t).sum()) for t in ("way", "relation")}
     return ext
