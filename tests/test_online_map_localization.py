@@ -77,3 +77,49 @@ def test_bad_map_files_fail_clearly(tmp_path):
     bad.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 5\n")  # truncated header
     with pytest.raises(LogReadError):
         read_point_map(bad)
+
+
+def test_serve_map_replay_and_pose_from_the_command_line(mapped, tmp_path):
+    """The same localization through the programs a user runs: `graphloc serve --map`, a relocalization
+    posted over HTTP, `graphloc replay` streaming the drive, and `/pose` answering on the map."""
+    import subprocess
+    import sys
+
+    import gtsam
+    import httpx
+    from conftest import REPO
+    from test_online_server import TOKEN, Daemon
+
+    from graphloc.io.saved_map import load_saved_map
+    from graphloc.io.trajectory_files import read_trajectory
+
+    d, _ = mapped
+    sm = load_saved_map(d / "map")
+    daemon = Daemon(tmp_path / "state", "--map", str(d / "map"), "--config", str(d / "daemon.yaml"),
+                    "--sensors", "lidar,imu", token=TOKEN).start()
+    try:
+        r = daemon.get("/pose")
+        assert r.status_code == 503 and r.json()["detail"] == "no pose yet"
+        start = sm.trajectory.poses[0] @ gtsam.Pose3(gtsam.Rot3.Yaw(np.radians(2.0)), gtsam.Point3(0, 1.0, 0)).matrix()
+        r = httpx.post(f"http://127.0.0.1:{daemon.port}/relocalize", json={"pose": start.reshape(-1).tolist()},
+                       headers={"Authorization": f"Bearer {TOKEN}"}, timeout=10)
+        assert r.status_code == 200 and r.json()["journaled"] is True
+        out = tmp_path / "poses.tum"
+        rep = subprocess.run([sys.executable, "-m", "graphloc.online.cli", "replay", str(d / "sim" / "bag"), "--port",
+                              str(daemon.port), "--token", TOKEN, "--rate", "0", "-o", str(out)],
+                             cwd=REPO, capture_output=True, text=True, timeout=600)
+        assert rep.returncode == 0, rep.stderr
+        assert " 0 rejected" in rep.stdout, rep.stdout
+        got = daemon.get("/pose")
+        assert got.status_code == 200
+        p = got.json()
+        assert p["frame"] == "world" and p["t"] <= sm.trajectory.timestamps[-1] + 1.0
+        ref = sm.trajectory.interpolate(np.array([min(p["t"], sm.trajectory.timestamps[-1])]))
+        assert np.linalg.norm(np.array(p["xyz"][:2]) - ref.positions[0, :2]) < 1.3
+        kf = read_trajectory(out)
+        ok = (kf.timestamps > kf.timestamps[0] + 3.0) & (kf.timestamps <= sm.trajectory.timestamps[-1])
+        err = np.linalg.norm(kf.positions[ok, :2] - sm.trajectory.interpolate(kf.timestamps[ok]).positions[:, :2], axis=1)
+        # the library run of the same drive measured 0.32 m mean; odometry alone keeps the 1 m start error (4.3 m mean)
+        assert ok.sum() > 50 and err.mean() < 0.5 and err.max() < 1.3
+    finally:
+        daemon.stop()
