@@ -305,3 +305,79 @@ class Trajectory:
         T[:3, :3] = r
         T[:3, 3] = t
         return self.transformed(T, s), T, float(s)
+
+
+@dataclass(frozen=True)
+class RawGnssEpoch(Stamped):
+    """One receiver epoch of raw GNSS: per-satellite arrays, all of length N (one row per signal).
+
+    Below the fix: the tightly coupled frontend weighs each satellite itself (and the building map
+    says which are in sight), so one NLOS satellite costs one row, not the whole fix. ``t`` is on the
+    log's clock (UTC POSIX seconds for phone and receiver logs, like their fixes); ``gps_time_s``
+    is the same instant in GPS seconds, which ephemeris and satellite clocks need. ECEF is WGS84
+    metres. Where the source gives no value a row is NaN (satellite states without ephemeris,
+    Doppler a logger did not report); ``iono_m``/``tropo_m`` NaN means "use the frontend's model".
+    ``sat_clock_m`` is added to the pseudorange (c * dt_sv); ``isrb_m`` (inter-signal bias) is
+    subtracted. ``receiver_ecef`` is the receiver's or the file's own position solution, kept for
+    comparison only (never an input to an estimate).
+    """
+
+    gps_time_s: float = float("nan")
+    constellation: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))
+    sv_id: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    signal: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))
+    pseudorange_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    pseudorange_sigma_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    range_rate_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    range_rate_sigma_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    cn0_dbhz: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    sat_pos_ecef: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    sat_vel_ecef: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    sat_clock_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    sat_clock_drift_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    iono_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    tropo_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    isrb_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    receiver_ecef: Optional[np.ndarray] = None
+    clock_discontinuity: Optional[int] = None
+
+    kind: ClassVar[str] = "raw_gnss"
+
+    def __post_init__(self) -> None:
+        n = len(np.asarray(self.pseudorange_m).reshape(-1))
+        where = self.origin or "RawGnssEpoch"
+        for name in ("constellation", "signal"):
+            a = np.asarray(getattr(self, name), dtype=object).reshape(-1)
+            if len(a) != n:
+                raise ValueError(f"{where}: {name} has {len(a)} rows, pseudorange_m {n}")
+            object.__setattr__(self, name, a)
+        sv = np.asarray(self.sv_id, dtype=np.int64).reshape(-1)
+        if len(sv) != n:
+            raise ValueError(f"{where}: sv_id has {len(sv)} rows, pseudorange_m {n}")
+        object.__setattr__(self, "sv_id", sv)
+        for name in ("pseudorange_m", "pseudorange_sigma_m", "range_rate_mps", "range_rate_sigma_mps", "cn0_dbhz",
+                     "sat_clock_m", "sat_clock_drift_mps", "iono_m", "tropo_m", "isrb_m"):
+            a = np.asarray(getattr(self, name), dtype=np.float64).reshape(-1)
+            if len(a) != n:
+                raise ValueError(f"{where}: {name} has {len(a)} rows, pseudorange_m {n}")
+            object.__setattr__(self, name, a)
+        for name in ("sat_pos_ecef", "sat_vel_ecef"):
+            a = np.asarray(getattr(self, name), dtype=np.float64)
+            if a.shape != (n, 3):
+                raise ValueError(f"{where}: {name} must be ({n}, 3), got {a.shape}")
+            object.__setattr__(self, name, a)
+        if self.receiver_ecef is not None:
+            object.__setattr__(self, "receiver_ecef", np.asarray(self.receiver_ecef, dtype=np.float64).reshape(3))
+
+    @property
+    def n_sat(self) -> int:
+        return int(len(self.pseudorange_m))
+
+    def subset(self, keep: np.ndarray) -> "RawGnssEpoch":
+        """The same epoch with only the rows where ``keep`` is true (a reader's or a gate's choice)."""
+        import dataclasses
+
+        keep = np.asarray(keep, dtype=bool)
+        rows = {f.name: getattr(self, f.name)[keep] for f in dataclasses.fields(self)
+                if isinstance(getattr(self, f.name), np.ndarray) and f.name != "receiver_ecef"}
+        return dataclasses.replace(self, **rows)

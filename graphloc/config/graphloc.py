@@ -15,7 +15,9 @@ from .input import InputConfig
 from .keyframes import KeyframeConfig
 from .landmarks import LandmarkConfig
 from .lidar import LidarConfig
+from .loops import LoopsConfig
 from .map_matching import MapMatchingConfig
+from .raw_gnss import RawGnssConfig
 from .smoother import SmootherConfig
 from .wheel import WheelOdometryConfig
 
@@ -37,6 +39,7 @@ class SensorsConfig(Section):
     buildings: BuildingLinesConfig = BuildingLinesConfig()
     landmarks: LandmarkConfig = LandmarkConfig()
     map: MapMatchingConfig = MapMatchingConfig()
+    raw_gnss: RawGnssConfig = RawGnssConfig()
 
 
 class GraphlocConfig(Section):
@@ -44,4 +47,5 @@ class GraphlocConfig(Section):
     keyframes: KeyframeConfig = KeyframeConfig()
     sensors: SensorsConfig = SensorsConfig()
     smoother: SmootherConfig = SmootherConfig()
+    loops: LoopsConfig = LoopsConfig()
     eval: EvalConfig = EvalConfig()

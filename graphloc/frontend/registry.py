@@ -66,12 +66,14 @@ _FACTORIES: dict[str, Callable[[GraphlocConfig, FrontendContext], Frontend]] = {
     "buildings": _buildings,
     "landmarks": _landmarks,
     "map": _map,
+    "raw_gnss": lambda cfg, ctx: __import__("graphloc.frontend.raw_gnss", fromlist=["_"]).RawGnssFrontend(
+        cfg.sensors.raw_gnss, ctx),
 }
 SENSOR_NAMES = tuple(_FACTORIES)
 # which message kinds each sensor's frontend reads: a log "has" a sensor when it has one of these
 SENSOR_KINDS: dict[str, tuple[str, ...]] = {"lidar": ("lidar",), "odom": ("odom",), "imu": ("imu",), "gnss": ("gnss",),
                                             "buildings": ("lidar",), "landmarks": ("lidar", "landmark"),
-                                            "map": ("lidar",)}
+                                            "map": ("lidar",), "raw_gnss": ("raw_gnss",)}
 
 
 def resolve_config(cfg: GraphlocConfig, sensors: Sequence[str]) -> GraphlocConfig:

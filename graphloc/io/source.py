@@ -88,7 +88,8 @@ def _load_builtin_readers() -> None:
     # Imported lazily so `import graphloc` stays light; each module registers itself.
     import importlib
 
-    for mod in ("carmen", "nmea", "rosbag", "kitti_raw", "gtsam_kitti", "victoria_park"):
+    for mod in ("carmen", "nmea", "rosbag", "kitti_raw", "gtsam_kitti", "victoria_park", "raw_gnss_android",
+                "raw_gnss_ubx", "raw_gnss_rinex"):
         try:
             importlib.import_module(f"graphloc.io.{mod}")
         except ModuleNotFoundError as exc:  # a reader module not present yet is not fatal
