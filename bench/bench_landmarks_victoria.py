@@ -116,12 +116,20 @@ def calibrate_obs_scale(vp, drift: Optional[DriftModel], n_poses: int = 600, inl
     """Sighting noise from our own id-free solution: ICNN over the first ``n_poses`` with the file's
     covariance, then the RMS scatter (per axis) of the associated sightings about their optimised
     trees, sightings off by more than ``inlier_m`` left out (wrong associations of that run: the MAD,
-    0.10-0.14 m, is too tight a gate on these heavy tails). Returns (covariance scale, sigma m). No ids are read."""
+    0.10-0.14 m, is too tight a gate on these heavy tails). The scatter is about trees fitted to those
+    same sightings, so each tree's 2 coordinates absorb 2 of its 2m residual dimensions: the variance is
+    the residual sum of squares over (2 x sightings - 2 x trees), as for any least-squares fit. Returns
+    (covariance scale, sigma m). No ids are read."""
     _, fe, _, values = run_frontend(vp, "icnn", n_poses, drift, 1.0, gate=0.99)
-    res = np.array([values.atPose3(X(k)).transformTo(values.atPoint3(L(j)))[:2] - p
-                    for k, j, p, _ in fe.associations if values.exists(L(j))])
-    res = res[np.linalg.norm(res, axis=1) < inlier_m]
-    sigma = float(np.sqrt(np.mean(res ** 2)))
+    rows = [(j, values.atPose3(X(k)).transformTo(values.atPoint3(L(j)))[:2] - p)
+            for k, j, p, _ in fe.associations if values.exists(L(j))]
+    res = np.array([r for _, r in rows])
+    keep = np.linalg.norm(res, axis=1) < inlier_m
+    trees = np.array([j for j, _ in rows])[keep]
+    counts = np.unique(trees, return_counts=True)[1]
+    seen = counts[counts >= 2]  # a tree seen once fits its sighting exactly: no information on the noise
+    ss = float(np.sum(res[keep][np.isin(trees, np.unique(trees)[counts >= 2])] ** 2))
+    sigma = float(np.sqrt(ss / (2 * seen.sum() - 2 * len(seen))))
     return sigma ** 2 / float(np.median(vp.obs_cov[:, 0, 0])), sigma
 
 
@@ -186,7 +194,7 @@ def main() -> None:
     elif not a.file_noise:
         scale, sigma = calibrate_obs_scale(vp, drift)
         print(f"sighting noise: file sigma {np.sqrt(np.median(vp.obs_cov[:, 0, 0])):.3f} m; id-free calibration (icnn, "
-              f"first 600 poses, inlier RMS) {sigma:.3f} m -> covariance x {scale:.3f}")
+              f"first 600 poses, inlier scatter over its degrees of freedom) {sigma:.3f} m -> covariance x {scale:.3f}")
     print(f"gate probability {a.gate}")
     ref = gtsam_reference(path, vp.pose_ids[:n])
     given_xy, given_fe, _, _ = run_frontend(vp, "given", n, drift, scale, a.gate)
