@@ -38,10 +38,22 @@ def _scan(prior, pose: gtsam.Pose3, t: float, rng) -> LidarScan:
     return LidarScan(t=t, points=pts)
 
 
+def _gap_blocks():
+    """The same street with no buildings from x = 45 to x = 200 (a park): past the scans' 40 m range,
+    80 m of it with no facade in sight."""
+    out = []
+    for x0 in (-20.0, 12.0, 200.0, 232.0, 265.0):
+        w = 24.0 + (x0 % 7)
+        out.append(shapely.box(x0, 7.0, x0 + w, 25.0))
+        out.append(shapely.box(x0 + 6.0, -26.0, x0 + 6.0 + w, -8.0))
+    return out
+
+
 def _run(use_lines: bool, shift=(1.5, -1.0), rot_deg=0.0, mode="point_to_line", rounds=4, gnss_after=True,
-         track=True, yaw_drift=0.006, scale=1.03, building_sigma=None):
+         track=True, yaw_drift=0.006, scale=1.03, building_sigma=None, blocks=None, n=60, recover_max=None,
+         lateral=0.0):
     rng = np.random.default_rng(0)
-    blocks = _blocks()
+    blocks = _blocks() if blocks is None else blocks
     true_prior = prior_from_polygons(blocks, DATUM)
     pub = [affinity.translate(affinity.rotate(b, rot_deg, origin=(50, 0)), *shift) for b in blocks]
     cfg = BuildingLinesConfig()
@@ -49,10 +61,11 @@ def _run(use_lines: bool, shift=(1.5, -1.0), rot_deg=0.0, mode="point_to_line", 
     if building_sigma is not None:
         cfg.factor.building_sigma = building_sigma
     cfg.association.track_corrections = track
+    if recover_max is not None:
+        cfg.association.track_recover_max_distance = recover_max
     ctx = FrontendContext(datum=DATUM, prior=prior_from_polygons(pub, DATUM))
     fe = BuildingLinesFrontend(cfg, ctx)
     pg = PoseGraph()
-    n = 60
     truth = [gtsam.Pose3(gtsam.Rot3.Yaw(0.02 * np.sin(k / 9)), gtsam.Point3(-10 + 2.0 * k, 0.5 * np.sin(k / 7), 0)) for k in range(n)]
     est = truth[0]
     odo = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 5e-3, 0.08, 0.05, 1e-3]))
@@ -60,7 +73,7 @@ def _run(use_lines: bool, shift=(1.5, -1.0), rot_deg=0.0, mode="point_to_line", 
         if k:
             d = truth[k - 1].between(truth[k])
             # biased odometry: 3 % scale and a slow yaw drift, so dead reckoning wanders off
-            d = gtsam.Pose3(d.rotation().compose(gtsam.Rot3.Yaw(yaw_drift)), d.translation() * scale)
+            d = gtsam.Pose3(d.rotation().compose(gtsam.Rot3.Yaw(yaw_drift)), d.translation() * scale + np.array([0, lateral, 0]))
             est = est.compose(d)
             pg.add_keyframe(float(k), est)
             pg.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), d, odo), "lidar")
@@ -194,3 +207,24 @@ def test_sequential_matching_holds_an_outage_batch_matching_loses():
     s = fe.summary()
     assert s["matches"]["tracking: keyframes corrected"] >= 50
     assert s["keyframes_with_factor"] == 60
+
+
+def test_tracking_recovers_the_walls_after_a_gap_with_a_wider_gate():
+    # 155 m of park with no facade (80 m of it with none in the scans' range) while the odometry slips 3 cm
+    # sideways per 2 m step: the walls that come back are 4-5 m off, past the fixed 2.5 m distance gate.
+    # The tracker's gate (3 sigma of its grown prediction along each edge's normal) finds them again, and
+    # narrows by itself once they correct it.
+    kw = dict(gnss_after=False, yaw_drift=0.0005, lateral=0.06, blocks=_gap_blocks(), n=140)
+    fe, _, _, err, _ = _run(True, **kw)
+    fe0, _, _, err0, _ = _run(True, recover_max=2.5, **kw)  # the fixed gate only
+    after = slice(110, 140)  # x >= 210: back among buildings
+
+    def rms(e):
+        return float(np.sqrt(np.mean(e ** 2)))
+
+    m, m0 = fe.summary()["matches"], fe0.summary()["matches"]
+    assert rms(err0[after]) > 3.0 and m0["distance gate"] > 100  # measured 4.94 m, 173 segments refused
+    assert rms(err[after]) < 1.0 and np.abs(err[after]).max() < 1.2  # measured 0.65 / 0.72 m
+    assert m.get("distance gate", 0) == 0
+    widened = m["tracking: keyframes matched with a widened gate"]
+    assert 5 <= widened < 0.25 * m["tracking: keyframes corrected"]  # wide at the gap's end only (27 of 306)

@@ -90,6 +90,11 @@ class AssociationConfig(_Model):
     track_gate_chi2: float = Field(16.27, gt=0.0, description="tracking: a correction past this Mahalanobis "
                                                               "distance (3 dof; 16.27 = 99.9 %) from the "
                                                               "prediction is refused")
+    track_recover_max_distance: float = Field(8.0, gt=0.0, description="tracking: each edge's distance gate is 3 "
+                                                                       "sigma of the prediction along its normal, "
+                                                                       "from max_distance up to this, m (about a "
+                                                                       "street's half width: past it the other "
+                                                                       "side's facades come into reach)")
     seed_from_tracking: bool = Field(True, description="batch, first round: start the next optimisation from the "
                                                        "tracked poses (a drifted estimate is too far for the "
                                                        "robust line factors to pull back on their own)")

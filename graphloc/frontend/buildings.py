@@ -227,7 +227,8 @@ class BuildingLinesFrontend(Frontend):
             pred = tr.predict(T)
             kf = self.keyframes.get(i)
             if kf is not None and (kf.matches is None or self.cfg.reassociate):
-                changed |= self._match_keyframe(pg, i, values, insert_into=values, pose=pred)
+                gates = lambda nrm: tr.edge_gates(nrm, ac.max_distance, ac.track_recover_max_distance)  # noqa: E731
+                changed |= self._match_keyframe(pg, i, values, insert_into=values, pose=pred, edge_gates=gates)
             t0 = time.perf_counter()
             m = self.measurements(kf) if kf is not None else None
             if m is not None:
@@ -237,7 +238,7 @@ class BuildingLinesFrontend(Frontend):
                 offs = [self._offset(values, a) for a in areas] if self.cfg.offset.enabled else []
                 centres = np.stack([self._area_centre[a] for a in areas])
                 robust_k = fc.robust_k if fc.robust != "none" else None
-                if not tr.update(T, offs, centres, mm, robust_k, ac.max_distance):
+                if not tr.update(T, offs, centres, mm, robust_k, tr.step_limit(ac.max_distance, ac.track_recover_max_distance)):
                     self.match_counts["tracking: alignment refused or ill-posed"] += 1
                 self.timing_s["tracking"] += time.perf_counter() - t0
                 self.n_timed["tracking"] += 1
@@ -326,8 +327,9 @@ class BuildingLinesFrontend(Frontend):
         return out, area
 
     def _match_keyframe(self, pg: PoseGraph, i: int, values: gtsam.Values, insert_into: Optional[gtsam.Values],
-                        pose: Optional[gtsam.Pose3] = None) -> bool:
-        """(Re)match keyframe i at ``pose`` (default: its estimate in ``values``); swap its factor if the matches changed."""
+                        pose: Optional[gtsam.Pose3] = None, edge_gates=None) -> bool:
+        """(Re)match keyframe i at ``pose`` (default: its estimate in ``values``); swap its factor if the matches changed.
+        ``edge_gates(normals) -> (K,)``: each candidate edge's distance gate (the tracker's, wide after a gap)."""
         kf = self.keyframes[i]
         prior = self.prior
         if prior is None or not values.exists(X(i)):
@@ -342,7 +344,16 @@ class BuildingLinesFrontend(Frontend):
         sensor = M[:2, 3]
         cand = prior.edges_within(sensor, self.cfg.association.search_radius + self.cfg.offset.prior_sigma)
         ew, _ = self._edges_in_world(cand, values)
-        res = associate(a_w, b_w, sensor, ew, cand, self.cfg.association)
+        ac = self.cfg.association
+        limits = None
+        if edge_gates is not None and len(ew):
+            d = ew[:, 2:] - ew[:, :2]
+            limits = edge_gates(np.column_stack([d[:, 1], -d[:, 0]]) / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)[:, None])
+            if np.all(limits <= ac.max_distance):
+                limits = None
+            else:
+                self.match_counts["tracking: keyframes matched with a widened gate"] += 1
+        res = associate(a_w, b_w, sensor, ew, cand, ac, max_distance=limits)
         self.timing_s["association"] += time.perf_counter() - t0
         self.n_timed["association"] += 1
         old = kf.matches

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
 
@@ -48,12 +49,13 @@ def _empty(counts: Counter) -> AssociationResult:
 
 
 def associate(a_w: np.ndarray, b_w: np.ndarray, sensor_xy: np.ndarray, edges_w: np.ndarray,
-              edge_ids: np.ndarray, cfg: AssociationConfig) -> AssociationResult:
+              edge_ids: np.ndarray, cfg: AssociationConfig, max_distance: Optional[np.ndarray] = None) -> AssociationResult:
     """Match world-frame segments (end points ``a_w``, ``b_w``: (S, 2)) to candidate edges.
 
     ``edges_w`` (K, 4) are the candidate prior edges already moved into the world frame (map offset
     applied), material on the left so the outward normal is (dy, -dx); ``edge_ids`` (K,) their
-    indices in the prior, which the result reports.
+    indices in the prior, which the result reports. ``max_distance`` (K,) replaces the fixed
+    distance gate per edge (a tracker's gate, wider where its prediction is unsure).
     """
     counts: Counter = Counter()
     S, K = len(a_w), len(edges_w)
@@ -76,7 +78,7 @@ def associate(a_w: np.ndarray, b_w: np.ndarray, sensor_xy: np.ndarray, edges_w: 
     da = np.einsum("skj,kj->sk", a_w[:, None, :] - ea[None], en)
     db = np.einsum("skj,kj->sk", b_w[:, None, :] - ea[None], en)
     dist = np.maximum(np.abs(da), np.abs(db))
-    ok_dist = dist <= cfg.max_distance
+    ok_dist = dist <= (cfg.max_distance if max_distance is None else np.asarray(max_distance, float)[None, :])
     facing = (((np.asarray(sensor_xy)[None, :] - ea) * en).sum(1) > 0)[None, :]
     ok_face = np.broadcast_to(facing, (S, K)) if cfg.check_facing else np.ones((S, K), bool)
     ta = np.einsum("skj,kj->sk", a_w[:, None, :] - ea[None], eu)

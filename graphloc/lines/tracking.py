@@ -17,7 +17,14 @@ The state is a planar correction ``C`` (world frame, applied as ``C * T_i`` to t
   prior, with Cauchy weights (a wrong match is down-weighted, not trusted). In a straight canyon the
   lines fix only the cross-street position and the yaw; the along-street axis keeps the prediction.
   A correction the prediction does not allow (Mahalanobis distance past ``gate_chi2``, 3 dof) is
-  refused and counted: one wrong match under an arcade must not turn the heading by ten degrees.
+  refused and counted: one wrong match under an arcade must not turn the heading by ten degrees;
+- recovery after a gap: after a stretch with no facade (a park, a square) the drift may exceed the
+  association's fixed distance gate, and the walls that come back would all be refused. Each
+  candidate edge's gate is therefore 3 sigma of the prediction along that edge's normal (never
+  below the fixed gate, capped): wide after a gap, narrow again by itself once corrections shrink
+  the covariance, and wide only across the directions the walls have not pinned (a corridor's
+  along-street axis does not widen the gate of its side walls). The ambiguity and facing tests, not
+  the gate, keep a wide gate from matching the wrong facade.
 
 The map offset variables are held at their current values here; the smoother estimates them.
 """
@@ -69,6 +76,22 @@ class LineTracker:
             self.P = 0.5 * (P + P.T)
         self._last_xy = xy
         return pred
+
+    def edge_gates(self, normals: np.ndarray, base: float, cap: float) -> np.ndarray:
+        """Distance gate per candidate edge (``normals`` (K, 2) unit): 3 sigma of the predicted position along
+        the edge's normal, between ``base`` and ``cap``. Before the first correction the start's sigma is
+        the map offset's, which the offset variable carries: the gate stays ``base``."""
+        normals = np.asarray(normals, dtype=np.float64).reshape(-1, 2)
+        if self.updates == 0:
+            return np.full(len(normals), base)
+        var = np.einsum("ki,ij,kj->k", normals, self.P[:2, :2], normals)
+        return np.clip(3.0 * np.sqrt(np.maximum(var, 0.0)), base, max(base, cap))
+
+    def step_limit(self, base: float, cap: float) -> float:
+        """The largest position correction one update may make: the widest gate any edge could have."""
+        if self.updates == 0:
+            return base
+        return float(np.clip(3.0 * np.sqrt(np.linalg.eigvalsh(self.P[:2, :2]).max()), base, max(base, cap)))
 
     def update(self, T: gtsam.Pose3, offsets: Sequence[gtsam.Pose2], centres: np.ndarray, m: LineMeasurements,
                robust_k: Optional[float], max_step: float) -> bool:
