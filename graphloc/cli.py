@@ -5,14 +5,11 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Optional
+from typing import Optional
 
 import typer
 from rich.console import Console
 from rich.table import Table
-
-if TYPE_CHECKING:  # the run's folder type, for hints only: the library is imported inside the commands
-    from .run_outputs import RunFolder
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Factor-graph localization with OpenStreetMap building priors.")
@@ -82,11 +79,9 @@ def _gt_datum(text: Optional[str]):
 
 def _read_reference(gt: Path, gt_datum):
     """The reference trajectory with its datum: its own record, the simulator's manifest.json beside it, --gt-datum."""
-    from .eval.frames import with_reference_datum
-    from .io.trajectory_files import read_trajectory
+    from .optimise_run import read_reference
 
-    ref, _source = with_reference_datum(read_trajectory(gt), gt, gt_datum)
-    return ref
+    return read_reference(gt, gt_datum)
 
 
 def _print_relations(res: dict) -> None:
@@ -222,70 +217,26 @@ def _print_topics_and_mounts(log: Path, src, frames: dict[str, str]) -> None:
 
 
 def _open_log(log: Path, cfg):
-    from .io.source import open_source
+    """The log's reader as ``graphloc optimise`` opens it (kept here for the benches that reuse it)."""
+    from .optimise_run import open_log
 
-    opts = dict(cfg.input.options)
-    if cfg.input.topics.as_dict():
-        opts["topics"] = cfg.input.topics.as_dict()
-    return open_source(log, cfg.input.format, **opts)
+    return open_log(log, cfg)
 
 
 def _kinds_in(log: Path, cfg, head: int = 20000, geodetic: Optional[list] = None,
               frames: Optional[dict] = None, span: Optional[list] = None) -> set[str]:
-    """Message kinds of a log from its first messages: cheap, and the log is then streamed, not held.
-    ``geodetic``: a list that gets True appended when a geodetic GNSS fix (one that sets a datum) is among them;
-    ``frames``: a dict that gets the frame id of each kind's first message that has one (its sensor's frame);
-    ``span``: a list that gets the earliest and latest stamp among them (where the log starts, in time)."""
-    from .types import GnssFix
+    """Message kinds of a log from its first messages (:func:`graphloc.optimise_run.kinds_in`)."""
+    from .optimise_run import kinds_in
 
-    kinds: set[str] = set()
-    for i, m in enumerate(_open_log(log, cfg)):
-        kinds.add(m.kind)
-        if span is not None:
-            span[:] = [m.t, m.t] if not span else [min(span[0], m.t), max(span[1], m.t)]
-        if frames is not None and m.frame_id and m.kind not in frames:
-            frames[m.kind] = m.frame_id.strip("/")
-        if geodetic is not None and not geodetic and isinstance(m, GnssFix):
-            geodetic.append(True)
-        if i >= head:
-            break
-    return kinds
+    return kinds_in(log, cfg, head, geodetic=geodetic, frames=frames, span=span)
 
 
 def _log_extrinsics(log: Path, cfg, sensors: list[str], frames: dict[str, str], src=None):
-    """Sensor mounts the config leaves open, from the log's /tf_static (``frames``: each kind's frame id, from
-    ``_kinds_in``); each one's source said on the console. ``src``: the log already open, else it is opened."""
-    from .frontend.registry import apply_log_extrinsics
+    """Sensor mounts the config leaves open, from the log's /tf_static, each one's source said on this console
+    (:func:`graphloc.optimise_run.log_extrinsics`)."""
+    from .optimise_run import log_extrinsics
 
-    tf = (src if src is not None else _open_log(log, cfg)).static_transforms()
-    cfg, mounts = apply_log_extrinsics(cfg, sensors, frames, tf)
-    for c in (tf.conflicts if tf is not None else []):
-        err_console.print(f"[yellow]warning:[/] {log.name} /tf_static: {c}", highlight=False)
-    for name, m in mounts.items():
-        if m["source"].startswith("log"):
-            console.print(f"{name} mount from {m['source']}: {m['base_frame']}_T_{m['frame']} xyz "
-                          f"{', '.join(f'{v:.3f}' for v in m['xyz'])} m", highlight=False)
-        elif m["source"] == "default":
-            err_console.print(f"[yellow]warning:[/] {name} mount: {m['why']} and none in the config; using the "
-                              f"default {m['value']} (set sensors.{name} in -c)", highlight=False)
-    return cfg, mounts
-
-
-def _streamed(src, prog, task):
-    for i, m in enumerate(src):
-        if i % 1000 == 0:
-            prog.update(task, completed=i)
-        yield m
-
-
-def _span(times) -> str:
-    return f"{times[0]:.3f} .. {times[-1]:.3f} s" if len(times) else "no poses"
-
-
-def _overlaps(t0: float, t1: float, ref, slack: float) -> bool:
-    """Whether [t0, t1] and the reference's time span meet (within ``slack``: the ATE's pairing tolerance)."""
-    r = ref.timestamps
-    return bool(len(r)) and t0 <= float(r.max()) + slack and t1 >= float(r.min()) - slack
+    return log_extrinsics(log, cfg, sensors, frames, src, console=console, err_console=err_console)
 
 
 @app.command("optimise")
@@ -309,138 +260,51 @@ def optimise_cmd(
                                            "frame, when neither its file nor a manifest.json beside it records one"),
 ) -> None:
     """Batch fusion of a whole log into one optimised trajectory, with report and rejections."""
-    from .config import ConfigError, load_config
-    from .core.rejections import LogReadError
-    from .run_outputs import ATE_MAX_DT_S, OutputFolderError, RunFolder
+    from .optimise_run import OptimiseError, optimise_log
 
-    ref_datum = _gt_datum(gt_datum)
     try:
-        cfg = load_config(config)
-        geodetic: list = []
-        frames: dict[str, str] = {}
-        head_span: list = []
-        present = _kinds_in(log, cfg, geodetic=geodetic, frames=frames, span=head_span)
-        reference = _read_reference(gt, ref_datum) if gt is not None else None  # a bad file fails before the run
-    except (ConfigError, LogReadError, ValueError) as exc:
+        optimise_log(log, out, config=config, prior=prior, sensors=sensors, gt=gt, gt_datum=gt_datum,
+                     overwrite=overwrite, console=console, err_console=err_console)
+    except OptimiseError as exc:
+        _fail(exc.message, exc.code)
+
+
+@app.command("optimise-many")
+def optimise_many_cmd(
+    logs: list[Path] = typer.Argument(..., help="sensor logs (files or folders), each run as `graphloc optimise`"),
+    out: Path = typer.Option(..., "-o", "--out", help="fleet folder: OUT/<log name>/ per log (the log's name up "
+                             "to its first dot; clashing names get their parent folders prefixed), fleet.json "
+                             "(the resume ledger), fleet.csv and fleet.html"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML config for every log"),
+    config_for: list[str] = typer.Option([], "--config-for", help="PATTERN=CONFIG.yaml: logs whose path matches "
+                                         "the fnmatch PATTERN use CONFIG (first match wins; repeatable)"),
+    prior: Optional[Path] = typer.Option(None, "--prior", help="building prior file for every log"),
+    sensors: Optional[str] = typer.Option(None, help="comma list, as for optimise (default: all each log has)"),
+    gt_beside: Optional[str] = typer.Option(None, "--gt-beside", help="a ground-truth file name looked for in each "
+                                            "log's own folder (e.g. ground_truth.tum): the ATE where it exists"),
+    gt_datum: Optional[str] = typer.Option(None, "--gt-datum", help="LAT,LON,ALT of those ground truths' frame"),
+    address: Optional[str] = typer.Option(None, "--address", help="an existing Ray cluster (ray://host:10001 or "
+                                          "auto); default: a local Ray started for this command and shut down after"),
+    cpus_per_log: float = typer.Option(1.0, "--cpus-per-log", help="CPUs Ray reserves for each log's task"),
+    local_cpus: Optional[int] = typer.Option(None, "--local-cpus", help="CPUs of the local Ray (default: all)"),
+) -> None:
+    """Many logs on Ray, one task each; a rerun skips logs already done from the same inputs and config."""
+    from .fleet import FleetError, run_fleet
+
+    try:
+        res = run_fleet(logs, out, config=config, config_for=config_for, prior=prior, sensors=sensors,
+                        gt_beside=gt_beside, gt_datum=gt_datum, address=address, cpus_per_log=cpus_per_log,
+                        num_cpus=local_cpus, console=err_console)
+    except FleetError as exc:
         _fail(str(exc))
-    if reference is not None and head_span and not _overlaps(head_span[0], float("inf"), reference, ATE_MAX_DT_S):
-        _fail(f"{gt}: no time overlap with {log}: the ground truth spans {_span(reference.timestamps)}, the log starts "
-              f"at {head_span[0]:.3f} s (both must be on one clock); nothing was run or written")
-    try:
-        folder = RunFolder(out, overwrite)  # the inputs read, the output folder next: all before the run
-    except OutputFolderError as exc:
-        _fail(str(exc))
-    try:
-        _optimise(log, out, folder, cfg, prior, sensors, gt, reference, present, geodetic, frames, head_span)
-    finally:  # an error, a refusal, Ctrl-C: the staging folder (and any parent made for it) goes
-        folder.discard()
-
-
-def _optimise(log: Path, out: Path, folder: RunFolder, cfg, prior: Optional[Path], sensors: Optional[str], gt: Optional[Path],
-              reference, present: set[str], geodetic: list, frames: dict[str, str], head_span: list) -> None:
-    """``graphloc optimise`` once its inputs are read and its output folder is staged: every check that can be
-    made before the run is made before it; the folder is committed only when every file is written."""
-    from .core.rejections import LogReadError
-    from .frontend.registry import SENSOR_KINDS, SENSOR_NAMES, with_prior_lines
-    from .pipeline import OfflinePipeline
-    from .run_outputs import ATE_MAX_DT_S, write_run_outputs
-
-    wanted = [s.strip() for s in sensors.split(",")] if sensors else list(cfg.sensors.default)
-    unknown = [s for s in wanted if s not in SENSOR_NAMES]
-    if unknown:
-        _fail(f"unknown sensor(s) {', '.join(unknown)}; known: {', '.join(SENSOR_NAMES)}")
-    missing = [s for s in wanted if not set(SENSOR_KINDS[s]) & present]
-    if sensors and missing:
-        err_console.print(f"[yellow]warning:[/] the log has no messages for {', '.join(missing)}")
-    use = [s for s in wanted if set(SENSOR_KINDS[s]) & present]
-    if not use:
-        _fail(f"{log}: no usable sensor messages (log has {', '.join(sorted(present)) or 'nothing'})")
-    try:
-        cfg, mounts = _log_extrinsics(log, cfg, use, frames)
-    except LogReadError as exc:
-        _fail(str(exc))
-    datum = None
-    buildings = []
-    if prior is not None:
-        try:
-            from priors import load_prior
-
-            pr = load_prior(prior)
-            datum = pr.datum
-            buildings = pr.outline_rings()
-        except Exception as exc:  # a bad prior file is a clear error, not a traceback
-            _fail(f"{prior}: cannot load prior ({exc})")
-    if reference is not None and reference.datum is None and (prior is not None or ("gnss" in use and geodetic)):
-        _fail(f"{gt}: records no datum (no datum comment or sidecar, no manifest.json beside it), and this run "
-              "will be in ENU at a datum (the prior's or its first GNSS fix's): give --gt-datum LAT,LON,ALT")
-    try:
-        if prior is not None:
-            use = with_prior_lines(use, cfg)
-        pipe = OfflinePipeline(cfg, use, datum=datum)
-        if prior is not None:
-            pipe.ctx.prior = pr
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-        src = _open_log(log, cfg)
-        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed} messages"),
-                      TimeElapsedColumn(), console=err_console, transient=True) as prog:
-            task = prog.add_task(f"fusing {', '.join(use)} from {log.name}", total=None)
-            result = pipe.run(_streamed(src, prog, task))
-    except (ValueError, LogReadError) as exc:
-        _fail(str(exc))
-    if reference is not None:
-        times = result.dense_trajectory().timestamps
-        if not len(times) or not _overlaps(float(times.min()), float(times.max()), reference, ATE_MAX_DT_S):
-            _fail(f"{gt}: no time overlap with the run: its poses span {_span(times)}, the ground truth "
-                  f"{_span(reference.timestamps)} (both must be on one clock); nothing written")
-    extra = {"log": str(log), "sensors": use, "extrinsics": mounts,
-             "reader": {"counts": dict(src.counts), "rejected": dict(src.rejections.counts)}}
-    if hasattr(src, "read_report"):  # a damaged bag: the chunks skipped, what they held, when
-        extra["reader"]["damage"] = src.read_report()
-    header = ("graphloc optimise: the resolved config of this run, every field (defaults and 'auto' choices as the\n"
-              f"run made them; sensors.default = the sensors it fused). Repeat it with\n"
-              f"  graphloc optimise {log} -c config.yaml{f' --prior {prior}' if prior is not None else ''} -o OUT\n"
-              "(the log and a --prior are not part of a config)")
-    kw = dict(extra=extra, buildings=buildings, config=pipe.cfg, sensors=use, config_header=header, folder=folder)
-    from .eval.frames import FrameError
-
-    try:
-        summary = write_run_outputs(result, out, reference=reference, **kw)
-    except FrameError as exc:  # the ground truth cannot be related to the run's frame: the run is still written
-        write_run_outputs(result, out, **kw)
-        folder.commit()
-        _fail(f"{exc} (outputs in {out}/ written without the ATE)")
-    except ValueError as exc:  # e.g. too few poses paired in time with the ground truth: checked before writing
-        _fail(f"{gt}: {exc}; nothing written")
-    folder.commit()
-    fp = summary["final_position_enu"]
-    console.print(f"{summary['n_keyframes']} keyframes ({summary['n_poses']} poses in trajectory.tum), "
-                  f"final position ({fp[0]:.3f}, {fp[1]:.3f}, {fp[2]:.3f}) m")
-    for source, reasons in summary["rejected"].items():
-        for reason, n in reasons.items():
-            console.print(f"  rejected {source}: {reason} x{n}")
-    for reason, n in src.rejections.counts.items():
-        console.print(f"  rejected reader: {reason} x{n}")
-    for a, b in getattr(src, "lost_time_ranges", []):
-        err_console.print(f"[yellow]warning:[/] log damaged: messages received {a:.3f}..{b:.3f} s (bag clock) "
-                          f"were lost; the run reads on past them")
-    lost = [f for f in summary.get("config_not_round_tripped", [])
-            if not f.startswith("sensors.") or f.split(".")[1] in use or f.split(".")[1] == "default"]
-    if lost:
-        err_console.print(f"[yellow]warning:[/] config.yaml cannot hold {', '.join(lost)} as this run had it: "
-                          "a run from it may differ", highlight=False)
-    if "ate" in summary:
-        from .eval.evaluate import ate_lines
-
-        for label, value in ate_lines(summary["ate"]):
-            console.print(f"{label}: {value}" if not label.startswith("  ") else f"  {label.strip()}: {value}",
-                          highlight=False)
-        if summary["ate"]["frames"]["estimate_re_expressed_in_reference_datum"]:
-            console.print("  (the trajectory re-expressed in the ground truth's datum before comparing)", highlight=False)
-        elif summary["ate"]["frames"]["reason"]:
-            console.print(f"  ({summary['ate']['frames']['reason']})", highlight=False)
-    console.print(f"outputs in {out}/ (trajectory.tum at every scan, keyframes.tum, trajectory.kitti, config.yaml, "
-                  "summary.json, report.html)")
+    for e in res.entries:
+        if e["status"] == "failed":
+            err_console.print(f"[red]failed[/] {e['name']}: {e['reason']}", highlight=False, soft_wrap=True)
+    console.print(f"{res.count('ok')} run, {res.count('skipped')} skipped, {res.count('failed')} failed in "
+                  f"{res.wall_s:.1f} s (Ray start {res.ray_init_s:.1f} s); {res.files['csv']}, {res.files['html']}",
+                  highlight=False)
+    if res.count("failed"):
+        raise typer.Exit(1)
 
 
 @app.command("demo")

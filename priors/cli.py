@@ -56,6 +56,11 @@ def ingest(
         None, "--overpass-url", help="Overpass API base URL for --bbox/--place (default: osmnx's, overpass-api.de)"),
     nominatim_url: Optional[str] = typer.Option(
         None, "--nominatim-url", help="Nominatim base URL for --place (default: osmnx's)"),
+    tile_size: Optional[float] = typer.Option(
+        None, "--tile-size", help="cut SRC into square tiles of this many metres (one grid at the datum), ingested "
+        "in parallel on Ray; -o is then a folder (index.json + one prior per tile) and a run loads the tiles it needs"),
+    address: Optional[str] = typer.Option(None, "--address", help="with --tile-size: an existing Ray cluster"),
+    local_cpus: Optional[int] = typer.Option(None, "--local-cpus", help="with --tile-size: CPUs of the local Ray"),
 ) -> None:
     """Build a prior file from an OSM file or an online query."""
     from .ingest import IngestParams, ingest_file, ingest_online
@@ -65,6 +70,18 @@ def ingest(
             raise ValueError("give exactly one of SRC, --bbox or --place")
         params = IngestParams(rdp_eps=rdp_eps, spacing=spacing, default_height=default_height, level_height=level_height)
         dat = Datum.parse(datum) if datum else None
+        if tile_size is not None:
+            if src is None:
+                raise ValueError("--tile-size cuts a file: give SRC, not --bbox or --place")
+            from .tiles import ingest_tiled
+
+            with _err.status("ingesting tiles") as status:
+                idx = ingest_tiled(src, output, tile_size, params, dat, address, local_cpus, status.update)
+            c = idx["counts"]
+            typer.echo(f"wrote {output}/: {c['tiles']} tiles of {idx['tile_size_m']:g} m ({c['footprints']} footprints, "
+                       f"{c['edges']} edges, {c['points']} points; margin {idx['margin_m']:.0f} m) in "
+                       f"{idx['timing_s']['total']:.1f} s")
+            return
         with _err.status("ingesting") as status:
             progress = lambda step: status.update(step)  # noqa: E731
             if src is not None:
