@@ -214,6 +214,11 @@ def _optimise(log: Path, out: Path, folder: RunFolder, cfg, prior: Optional[Path
     if sensors and missing:
         err_console.print(f"[yellow]warning:[/] the log has no messages for {', '.join(missing)}")
     use = [s for s in wanted if set(SENSOR_KINDS[s]) & present]
+    if not sensors and "raw_gnss" in use and "gnss" in use:
+        # raw pseudoranges and the receiver's own fixes are one sensor twice: the raw path weighs each
+        # satellite (and drops the blocked ones), so it is the default; `--sensors ...,gnss` keeps the fixes
+        use.remove("gnss")
+        console.print("GNSS: raw pseudoranges and Doppler (raw_gnss) in place of the receiver's fixes")
     if not use:
         raise OptimiseError(f"{log}: no usable sensor messages (log has {', '.join(sorted(present)) or 'nothing'})")
     try:

@@ -23,9 +23,9 @@ from .wheel import WheelOdometryConfig
 
 __all__ = ["SensorsConfig", "GraphlocConfig", "SensorName", "DEFAULT_SENSORS"]
 
-SensorName = Literal["lidar", "odom", "imu", "gnss", "buildings", "landmarks", "map"]
+SensorName = Literal["lidar", "odom", "imu", "gnss", "buildings", "landmarks", "map", "raw_gnss"]
 # what a run fuses when nobody says: the sensors most logs carry (a log lacking one simply has no messages for it)
-DEFAULT_SENSORS: tuple[str, ...] = ("lidar", "odom", "imu", "gnss")
+DEFAULT_SENSORS: tuple[str, ...] = ("lidar", "odom", "imu", "gnss", "raw_gnss")
 
 
 class SensorsConfig(Section):

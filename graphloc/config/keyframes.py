@@ -14,7 +14,7 @@ __all__ = ["KeyframeConfig"]
 class KeyframeConfig(Section):
     """When a new pose variable is made: on messages of ``trigger`` kind, at most every ``min_interval_s``."""
 
-    trigger: Literal["auto", "lidar", "odom", "gnss", "imu"] = "auto"
+    trigger: Literal["auto", "lidar", "odom", "gnss", "imu", "raw_gnss"] = "auto"
     also_on: list[Literal["gnss", "odom", "lidar"]] = Field(
         default_factory=list, description="also make a keyframe at each message of these kinds (e.g. gnss: fixes land exactly on a pose)")
     min_interval_s: float = Field(0.0, ge=0.0)
