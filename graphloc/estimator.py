@@ -86,7 +86,7 @@ class GraphBuilder:
             if want not in self._by_kind:
                 raise ValueError(f"keyframes.trigger={want!r} but that sensor is not enabled")
             return want
-        for kind in ("lidar", "odom", "imu", "gnss"):
+        for kind in ("lidar", "odom", "imu", "gnss", "raw_gnss"):
             if kind in self._by_kind:
                 return kind
         raise ValueError("no sensor can trigger keyframes")
