@@ -3,6 +3,8 @@
 Figures: Kuemmerle relation error on ACES (aces.relations), end-to-start distance on Intel (the robot
 ends 0.07 m from its start). Reference (issue): wheel odometry 0.549 ± 2.67 m; KISS-ICP with the odometry
 prior 0.10-0.25 m; a plain two-source Pose2 graph 0.13-0.21 m. Goal 0.10 m or less.
+Loop closing is on by default (config section ``loops``), so these runs close loops; bench_loop_closure.py
+prints each log with and without.
 Run: .venv/bin/python bench/bench_carmen.py [path/to/radish_2d_laser]
 """
 

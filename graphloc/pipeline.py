@@ -21,6 +21,7 @@ from .geo import Datum
 from .graph.pose_graph import PoseGraph
 from .graph.smoother import BatchSmoother
 from .io.source import TimeOrderGuard
+from .loops import close_loops, keyframe_scans, merge_summaries
 from .types import Stamped, Trajectory
 
 __all__ = ["OfflinePipeline", "PipelineResult"]
@@ -35,6 +36,7 @@ class PipelineResult:
     stream_rejections: Rejections
     timings: dict[str, float] = field(default_factory=dict)
     smoother: dict[str, Any] = field(default_factory=dict)
+    loops: Optional[dict[str, Any]] = None  # loop closing's counts and edges (LoopClosureResult.summary), if it ran
 
     def dense_trajectory(self) -> Trajectory:
         """A pose for every scan or odometry message where a frontend can place them (``dense_poses``: the
@@ -50,11 +52,13 @@ class PipelineResult:
         out = {"stream": dict(self.stream_rejections.counts)}
         for kind, fe in self.frontends.items():
             out[kind] = dict(fe.rejections.counts)
+        if self.loops is not None:
+            out["loops"] = dict(self.loops["rejected"])
         return out
 
     def summary(self) -> dict[str, Any]:
         p = self.trajectory.positions[-1]
-        return {
+        out = {
             "n_keyframes": len(self.graph),
             "factors": self.graph.count_by_tag(),
             "final_position_enu": [float(v) for v in p],
@@ -64,6 +68,9 @@ class PipelineResult:
             "timings_s": self.timings,
             "datum": self.trajectory.datum.to_dict() if self.trajectory.datum is not None else None,
         }
+        if self.loops is not None:
+            out["loops"] = self.loops
+        return out
 
 
 class OfflinePipeline:
@@ -76,6 +83,9 @@ class OfflinePipeline:
         self.ctx = self.builder.ctx
         self.frontends = self.builder.frontends
         self.pg = self.builder.pg
+        # extra loop candidates (ref keyframe, query keyframe, 4x4 ref_T_query guess), verified like the found ones:
+        # how a bench or test shows that a wrong candidate leaves the map as it was
+        self.loop_injections: list[tuple[int, int, Any]] = []
 
     # -- run ---------------------------------------------------------------------------------
 
@@ -115,6 +125,21 @@ class OfflinePipeline:
                 break
             res = smoother.optimise(self.pg, res.values)
             cov = None
+        loops = None
+        t_loops = time.perf_counter()
+        scans = keyframe_scans(sorted(self.frontends.values(), key=lambda f: f.hint_rank), res.values) \
+            if self.cfg.loops.enabled else None
+        for r in range(self.cfg.loops.rounds if scans is not None else 0):
+            # a round on the closed estimate: its local maps are straighter and its distance candidates nearer
+            if cov is None and self.cfg.smoother.marginals and self.cfg.loops.distance_candidates:
+                cov = smoother.pose_covariances(self.pg, res.values)
+            closed = close_loops(self.cfg, self.pg, res.values, scans, smoother, cov,
+                                 self.loop_injections if r == 0 else ())
+            loops = closed.summary() if loops is None else merge_summaries(loops, closed.summary())
+            if closed.smoother is None:
+                break
+            res, cov = closed.smoother, None
+        t_loops = time.perf_counter() - t_loops
         if cov is None and self.cfg.smoother.marginals:
             cov = smoother.pose_covariances(self.pg, res.values)
         t_end = time.perf_counter()
@@ -122,7 +147,8 @@ class OfflinePipeline:
         return PipelineResult(
             traj, self.pg, res.values, self.frontends, stream_rej,
             timings={"frontends_s": t_front - t_start, "optimise_s": t_end - t_front, "total_s": t_end - t_start,
-                     "messages": n},
+                     "loops_s": t_loops, "messages": n},
             smoother={"initial_error": res.initial_error, "final_error": res.final_error,
                       "iterations": res.iterations, "gating_rounds_changed": rounds},
+            loops=loops,
         )

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..types import Trajectory
 
-__all__ = ["plot_error_map", "plot_tracks"]
+__all__ = ["loop_closure_figure", "plot_error_map", "plot_tracks"]
 
 
 def _pyplot():
@@ -71,3 +71,28 @@ def plot_tracks(tracks: Sequence[tuple[str, np.ndarray]], path: str | Path, titl
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def loop_closure_figure(before_xy: np.ndarray, after_xy: np.ndarray, edges: Sequence[Sequence]):
+    """Before and after closing loops, side by side, with the closure edges (green: accepted, red: removed by
+    the graph's gate) drawn between the keyframes they join at the closed poses: where a map was corrected and why."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.5), sharex=True, sharey=True)
+    axes[0].plot(before_xy[:, 0], before_xy[:, 1], color="0.35", lw=1)
+    axes[0].set_title("before loop closing", fontsize=10)
+    axes[1].plot(after_xy[:, 0], after_xy[:, 1], color="tab:blue", lw=1)
+    n_ok = n_bad = 0
+    for e in edges:
+        status, xa, ya, xb, yb = e[2], e[3], e[4], e[5], e[6]
+        ok = status == "accepted"
+        n_ok += ok
+        n_bad += not ok
+        axes[1].plot([xa, xb], [ya, yb], color="tab:green" if ok else "tab:red", lw=0.8 if ok else 1.2, alpha=0.8)
+    axes[1].set_title(f"after: {n_ok} closures accepted (green), {n_bad} removed by the gate (red)", fontsize=10)
+    for ax in axes:
+        ax.set_aspect("equal", adjustable="box")  # shared axes allow only "box"
+        ax.set_xlabel("x [m]")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("y [m]")
+    fig.tight_layout()
+    return fig

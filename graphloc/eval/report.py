@@ -150,6 +150,20 @@ def write_report(path: Path, summary: dict[str, Any], trajectory: Trajectory, re
     parts.append(f"<h2>Route</h2><img src='data:image/png;base64,{_png(_route_figure(tracks, buildings, fixes))}'/>")
     if errors is not None:
         parts.append(f"<h2>Error along the route</h2><img src='data:image/png;base64,{_png(_error_figure(*errors))}'/>")
+    loops = summary.get("loops")
+    if loops and loops.get("before_xy"):
+        from .plots import loop_closure_figure
+
+        parts.append("<h2>Loop closures</h2><table>")
+        cands = loops.get("candidates", {})
+        for label, value in (("local maps", loops.get("local_maps")), ("candidates", cands),
+                             ("verified by registration", loops.get("verified")),
+                             ("accepted by the graph", loops.get("accepted")), ("rejected", loops.get("rejected"))):
+            parts.append(f"<tr><th>{label}</th><td>{html.escape(str(value))}</td></tr>")
+        parts.append("</table>")
+        before = np.asarray(loops["before_xy"], dtype=float)
+        fig = loop_closure_figure(before, trajectory.positions[:, :2], loops.get("edges", []))
+        parts.append(f"<img src='data:image/png;base64,{_png(fig)}'/>")
     if residuals:
         parts.append(f"<h2>Residuals</h2><img src='data:image/png;base64,{_png(_residual_figure(residuals))}'/>")
     parts.append("<h2>Rejected measurements</h2><table><tr><th>source</th><th>reason</th><th>count</th></tr>")
