@@ -102,7 +102,8 @@ def test_config_yaml_repeats_the_run_bit_for_bit(real_data, tmp_path, monkeypatc
 # --- B: a pose at every scan ----------------------------------------------------------------------
 
 def test_trajectory_at_every_scan_scores_as_the_bench(real_data, tmp_path):
-    """`graphloc eval OUT/trajectory.tum aces.relations` is bench_carmen's figure (laser + wheel 0.0951 m)."""
+    """`graphloc eval OUT/trajectory.tum aces.relations` is the bench's figure (laser + wheel with its loops closed,
+    bench/bench_loop_closure.py: 0.0612 m; 0.0951 m without the closures)."""
     d = real_data / "radish_2d_laser"
     out = tmp_path / "aces"
     r = runner.invoke(app, ["optimise", str(d / "aces.clf.bz2"), "-c", str(CARMEN), "--sensors", "lidar,odom", "-o", str(out)])
@@ -116,8 +117,10 @@ def test_trajectory_at_every_scan_scores_as_the_bench(real_data, tmp_path):
     assert r.exit_code == 0, r.output
     res = json.loads((tmp_path / "r.json").read_text())
     assert res["n_used"] == 1279 and res["n_missing"] == 0
-    assert abs(res["translation_abs"]["mean"] - 0.0951) < 0.0005  # bench/bench_carmen.py on the dense trajectory
-    assert "0.0951 ±" in r.output
+    # bench/bench_loop_closure.py on the dense trajectory: 0.0612 m; KISS-ICP's threads make it vary by ~1e-4
+    assert abs(res["translation_abs"]["mean"] - 0.0612) < 0.002
+    assert f"{res['translation_abs']['mean']:.4f} ±" in r.output
+    assert s["loops"]["accepted"] >= 15
     # the keyframes alone miss most relations: why trajectory.tum holds every scan
     assert evaluate_relations(kf, d / "aces.relations")["n_used"] < 100
 
