@@ -70,6 +70,7 @@ def main() -> None:
     ap.add_argument("--layouts", default="all", help="comma list of layout names, or all")
     ap.add_argument("--out", type=Path, default=REPO / "out" / "bench_cone_layouts")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--reuse", action="store_true", help="score a layout's earlier run in --out instead of running it again")
     a = ap.parse_args()
     names = sorted(p.stem for p in LAYOUTS.glob("*.csv")) if a.layouts == "all" else a.layouts.split(",")
     hdr = (f"{'layout':22s} {'held out':8s} {'kf':>5s} {'pose mm':>8s} {'p95':>6s} {'cone mm':>8s} {'once':>9s} "
@@ -87,8 +88,11 @@ def main() -> None:
             print(f"{name:22s} simulate failed: {row['reason']}", flush=True)
             rows.append(row)
             continue
-        rc, log, opt_s = _run([*CLI, "optimise", str(d / "bag"), "--sensors", "odom,landmarks", "--gt",
-                               str(d / "ground_truth.tum"), "-o", str(d / "run"), "--overwrite"])
+        if a.reuse and (d / "run" / "summary.json").exists():
+            rc, log, opt_s = 0, "", float("nan")
+        else:
+            rc, log, opt_s = _run([*CLI, "optimise", str(d / "bag"), "--sensors", "odom,landmarks", "--gt",
+                                   str(d / "ground_truth.tum"), "-o", str(d / "run"), "--overwrite"])
         if rc != 0:
             row.update(status="optimise failed", reason=log.strip().splitlines()[-1] if log.strip() else "")
             print(f"{name:22s} optimise failed: {row['reason']}", flush=True)
