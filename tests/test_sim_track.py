@@ -172,3 +172,12 @@ def test_cone_mesh_is_round(sides, round_to_mm):
         assert abs(err.mean()) < round_to_mm * 1e-3, err.mean()
     else:
         assert err.mean() > 0.4e-3, err.mean()  # the faces lie inside the round cone: hits come late
+
+
+def test_an_open_layout_is_refused_with_its_reason():
+    from graphloc.core.rejections import LogReadError
+    from graphloc.sim.cones import centre_line
+
+    with pytest.raises(LogReadError, match=r"an open layout, not a closed track: its blue boundary ends 65\.0 m"):
+        centre_line(read_layout(EUFS / "acceleration.csv"))
+    assert len(centre_line(read_layout(EUFS / "skidpad.csv"))) > 50  # a figure eight still closes

@@ -171,8 +171,19 @@ def centre_line(layout: ConeLayout, spacing: float = 0.5, smoothing: float = 1.5
     else:
         start = 0.5 * (blue[0] + yellow[cKDTree(yellow).query(blue[0])[1]])
         heading = np.array([1.0, 0.0])
-    bl = shapely.LinearRing(_order_loop(blue, start, heading))
-    yl = shapely.LinearRing(_order_loop(yellow, start, heading))
+    ob, oy = _order_loop(blue, start, heading), _order_loop(yellow, start, heading)
+    for name, o in (("blue", ob), ("yellow", oy)):
+        # a closed boundary returns to its first cone within a few cone spacings (a skidpad's figure eight,
+        # chained nearest-first, within six); a strip (acceleration, a straight) ends its whole length away,
+        # and laps of it would drive through its cones
+        step = np.linalg.norm(np.diff(o, axis=0), axis=1)
+        close = float(np.linalg.norm(o[-1] - o[0]))
+        if close > 8.0 * float(np.median(step)) + 2.0:
+            raise LogReadError(layout.source, f"an open layout, not a closed track: its {name} boundary ends "
+                                              f"{close:.1f} m from where it starts (cone spacing "
+                                              f"{float(np.median(step)):.1f} m); laps need a loop", field="tag")
+    bl = shapely.LinearRing(ob)
+    yl = shapely.LinearRing(oy)
     n = max(50, int(bl.length / spacing))
     pb = np.array([bl.interpolate(f, normalized=True).coords[0] for f in np.linspace(0, 1, n, endpoint=False)])
     py = np.array([yl.interpolate(yl.project(shapely.Point(p))).coords[0] for p in pb])
