@@ -176,7 +176,6 @@ def test_cone_mesh_is_round(sides, round_to_mm):
 
 def test_an_open_layout_is_refused_with_its_reason():
     from graphloc.core.rejections import LogReadError
-    from graphloc.sim.cones import centre_line
 
     with pytest.raises(LogReadError, match=r"an open layout, not a closed track: its blue boundary ends 65\.0 m"):
         centre_line(read_layout(EUFS / "acceleration.csv"))
