@@ -37,10 +37,14 @@ def simulate(layout: str, laps: int, out: Path) -> Path:
 
 
 def run(d: Path, layout: str, lidar: str, method: str, odom: tuple[float, float] | None = None,
-        marginals: bool = False, wheel_calibration: bool = False) -> dict:
+        marginals: bool = False, wheel_calibration: bool = False, camera: bool | None = False,
+        lidar_intensity: bool = True) -> dict:
+    """One pipeline run scored against the layout. ``camera``: ``landmarks.colour.camera`` (None: the camera
+    frames in the bag colour the cones; False: not read); ``lidar_intensity``: the intensity classifier."""
     from graphloc.config import GraphlocConfig
     from graphloc.io.rosbag import RosbagSource
     from graphloc.io.trajectory_files import read_trajectory
+    from graphloc.landmarks import CLASSES
     from graphloc.pipeline import OfflinePipeline
     from graphloc.sim.cones import read_layout
 
@@ -51,6 +55,8 @@ def run(d: Path, layout: str, lidar: str, method: str, odom: tuple[float, float]
     cfg.sensors.odom.calibration = wheel_calibration
     lm = cfg.sensors.landmarks
     lm.association.method = method
+    lm.colour.camera = camera
+    lm.colour.lidar_intensity = lidar_intensity
     if marginals:  # gate with iSAM2 marginals and fresh candidate positions (long laps, big drift)
         lm.association.use_marginals = True
         lm.association.refresh_candidates = True
@@ -66,6 +72,8 @@ def run(d: Path, layout: str, lidar: str, method: str, odom: tuple[float, float]
         topics["imu"], sensors = "/imu/data", ["odom", "imu", "landmarks"]
         cfg.sensors.imu.extrinsic.xyz = tuple(TrackSimConfig().imu.mount.xyz)
         cfg.sensors.imu.gyro_between = "off"
+    if camera is not False:
+        topics["camera"] = "/camera/image_raw"
     msgs = list(RosbagSource(d / "bag", topics=topics))
     t0 = time.perf_counter()
     res = OfflinePipeline(cfg, sensors).run(msgs)
@@ -89,13 +97,20 @@ def run(d: Path, layout: str, lidar: str, method: str, odom: tuple[float, float]
         p = gt_T[k] @ np.array([xy[0], xy[1], 0.0, 1.0])
         wrong += int(tree.query(p[:2])[1] != lm_true.get(int(jl), -1))
     s = fe.summary()
+    # colour of each matched map cone (argmax of its evidence; orange and big orange as one colour)
+    pred = np.array([CLASSES[int(np.argmax(p))] if np.sum(p) > 0 else "unknown" for p in cm.probs], dtype=object)
+    pred = np.where(pred == "big_orange", "orange", pred)
+    truth = np.where(lay.tags[j] == "big_orange", "orange", lay.tags[j]).astype(object)
+    colour_acc = {c: [int((ok & (truth == c) & (pred == c)).sum()), int((ok & (truth == c)).sum())]
+                  for c in ("blue", "yellow", "orange")}
+    colour_acc["all"] = [int((ok & (pred == truth)).sum()), int(ok.sum())]
     return {"layout": layout, "lidar": lidar, "method": method, "keyframes": len(res.trajectory),
             "pose_err_mean_mm": 1e3 * float(e.mean()), "pose_err_p95_mm": 1e3 * float(np.percentile(e, 95)),
             "cone_err_mean_mm": 1e3 * float(dist[ok].mean()) if ok.any() else None,
             "landmarks": len(cm), "true_cones": len(lay.xy), "cones_found": len(set(j[ok])), "spurious": int((~ok).sum()),
             "factors": len(fe.associations), "wrong_associations": wrong, "jcbb_runs": s["association"].get("jcbb_runs", 0),
             "update_ms_p50": s["latency_ms"]["update_p50"], "update_ms_p99": s["latency_ms"]["update_p99"],
-            "wall_s": wall}
+            "wall_s": wall, "colour_accuracy": colour_acc, "camera": s.get("camera")}
 
 
 def main() -> None:

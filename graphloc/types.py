@@ -381,3 +381,20 @@ class RawGnssEpoch(Stamped):
         rows = {f.name: getattr(self, f.name)[keep] for f in dataclasses.fields(self)
                 if isinstance(getattr(self, f.name), np.ndarray) and f.name != "receiver_ecef"}
         return dataclasses.replace(self, **rows)
+
+
+@dataclass(frozen=True)
+class CameraFrame(Stamped):
+    """One camera image with what is needed to project into it.
+
+    ``image`` is (height, width, 3) uint8 RGB; ``K`` the 3x3 pinhole intrinsics of the CameraInfo
+    published beside it (None when the log has none yet); ``body_T_camera`` the 4x4 pose of the
+    image's frame (``frame_id``, the optical frame: z forward, x right, y down) in the vehicle frame,
+    from the log's /tf_static (None when the log does not give it: the consumer's config must).
+    """
+
+    image: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3), dtype=np.uint8))
+    K: Optional[np.ndarray] = None
+    body_T_camera: Optional[np.ndarray] = None
+
+    kind: ClassVar[str] = "camera"

@@ -120,6 +120,16 @@ class ColourConfig(_M):
     planar_bright_threshold: float = Field(100.0, ge=0.0, description="2D scan: brighter than this are blue or "
                                            "orange (white stripe); in between: unknown")
     min_confidence: float = Field(0.6, ge=0.0, le=1.0, description="class probabilities below this count as unknown")
+    camera: Optional[bool] = Field(None, description="colour LiDAR detections with the camera CNN as well (fused with "
+                                   "the intensity classifier): None: whenever the log has camera frames and the "
+                                   "weights load; False: never; True: the same, and a missing weights file is an error")
+    camera_mount: Optional[Extrinsic] = Field(None, description="body_T_camera of the image's (optical: z forward, x "
+                                              "right, y down) frame; None: from the log's /tf_static")
+    camera_max_frame_dt_s: float = Field(0.25, gt=0.0, description="a detection is coloured by the nearest frame "
+                                         "within this of its time, moved there by the odometry: a 5 Hz camera's period "
+                                         "and a margin, since the frame after a sweep is often not in yet when the "
+                                         "sweep's keyframe is processed")
+    camera_min_window_px: float = Field(8.0, gt=0.0, description="windows smaller than this (far cones) are not classified")
 
 
 class LandmarkConfig(_M):

@@ -263,18 +263,28 @@ class RouteConfig(_Model):
 
 
 class CameraConfig(_Model):
-    """A pinhole camera that cuts square patches around visible cones (for a colour classifier)."""
+    """A pinhole camera: full frames with their CameraInfo, and square patches around the true cones.
 
-    width: int = Field(1280, ge=16)
-    height: int = Field(720, ge=16)
-    fx: float = Field(900.0, gt=0)
-    fy: float = Field(900.0, gt=0)
-    rate_hz: float = Field(10.0, gt=0, le=60)
+    640x360 at 5 Hz (70 degrees across, as the 1280x720 / fx 900 it replaces): a raw rgb8 frame is
+    0.69 MB, so 3.5 MB per second of bag; a cone inside the 2D LiDAR's 10 m detection range is at
+    least 1.4 x 0.325 x 450 / 10 = 20 px tall, and at 5 Hz every sweep has a frame within 0.1 s.
+    """
+
+    width: int = Field(640, ge=16)
+    height: int = Field(360, ge=16)
+    fx: float = Field(450.0, gt=0)
+    fy: float = Field(450.0, gt=0)
+    rate_hz: float = Field(5.0, gt=0, le=60)
     patch_size: int = Field(32, ge=8, le=256)
     max_range: float = Field(20.0, gt=0)
     pixel_noise_sigma: float = Field(3.0, ge=0, description="0..255 units")
     sun_direction: tuple[float, float, float] = (0.3, 0.2, 0.93)
     mount: Extrinsic = Field(default_factory=lambda: Extrinsic(xyz=(0.5, 0.0, 1.0)))
+    frames: bool = Field(True, description="publish full frames (image_topic) and their CameraInfo (info_topic)")
+    image_topic: str = "/camera/image_raw"
+    info_topic: str = "/camera/camera_info"
+    optical_frame: str = Field("camera_optical", description="frame id of the frames: z forward, x right, y down "
+                               "(ROS REP 103), child of the mount's frame 'camera' (x forward) in /tf_static")
     enabled: bool = True
 
 

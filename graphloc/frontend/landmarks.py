@@ -4,6 +4,9 @@ What it does per keyframe, and which room of ``graphloc.landmarks`` does it:
 
 1. Detections (from LiDAR scans via ``detection``, or LandmarkObservation messages from an upstream
    detector) become body-frame points at their own time (``observation``).
+   With camera frames in the log (``colour.camera``), each detection is also projected into the
+   nearest frame, cut and classified by the camera CNN, its colour fused with the intensity
+   classifier's when its keyframe comes (``camera_colour``; what could not be cut is counted).
 2. They wait until the keyframe after their own time exists, then are moved into the frame of the
    keyframe before it, by where inside that step each was made (``placement``: the step the new
    keyframe's odometry factor predicts, followed inside the step as the raw odometry moved, from the
@@ -48,7 +51,7 @@ from ..landmarks.matcher import KeyframeMatcher
 from ..landmarks.observation import Obs, ObservationIntake
 from ..landmarks.placement import StepPlacement
 from ..landmarks.sightings import SightingModel
-from ..types import LandmarkObservation, LidarScan, Stamped
+from ..types import CameraFrame, LandmarkObservation, LidarScan, Stamped
 from .base import Export, Frontend, FrontendContext
 
 __all__ = ["LandmarkFrontend"]
@@ -63,7 +66,9 @@ class LandmarkFrontend(Frontend):
     def __init__(self, cfg: LandmarkConfig, context: FrontendContext) -> None:
         super().__init__(context)
         self.cfg = cfg
-        self.kinds = tuple(cfg.inputs)
+        self.kinds = tuple(cfg.inputs) + (("camera",) if cfg.colour.camera is not False and "lidar" in cfg.inputs else ())
+        self.camera = None  # CameraColour, made at the first frame (torch and the CNN load then)
+        self._camera_failed = False
         self.is_absolute = cfg.mode == "localize"
         self.stats: Counter = Counter()
         self.map: Optional[ConeMap] = read_cone_map(cfg.map_path) if cfg.mode == "localize" else None
@@ -97,6 +102,10 @@ class LandmarkFrontend(Frontend):
             self.det_ms.append(dt)
             self._det_acc += dt
             self.accepted += 1
+        elif isinstance(msg, CameraFrame) and "camera" in self.kinds:
+            cam = self._camera_colour()
+            if cam is not None and cam.push(msg):
+                self.accepted += 1
         elif isinstance(msg, LandmarkObservation) and "landmark" in self.kinds:
             o = self.intake.from_message(msg)
             if o is not None:
@@ -115,6 +124,9 @@ class LandmarkFrontend(Frontend):
         ti = pg.times[i]
         ready = [o for o in self.pending if o.t < ti]
         self.pending = [o for o in self.pending if o.t >= ti]
+        if self.camera is not None and ready:
+            self.camera.colour(ready, self.hints.motion_many)
+            self.camera.forget_before(min(o.t for o in ready))
         groups: dict[int, list[Obs]] = {}
         for o in ready:
             k = bisect.bisect_right(pg.times, o.t) - 1
@@ -168,6 +180,8 @@ class LandmarkFrontend(Frontend):
             self.estimate.ensure_pose(pg, n - 1, covered)
         rest = self.pending
         self.pending = []
+        if self.camera is not None and rest:
+            self.camera.colour(rest, self.hints.motion_many)
         groups: dict[int, list[Obs]] = {}
         for o in rest:
             if not n or o.t - pg.times[-1] > self.cfg.max_keyframe_dt_s:
@@ -179,6 +193,28 @@ class LandmarkFrontend(Frontend):
         self.estimate.update()
         self.book.drop_tentative()
         self.estimate.write_back(pg, self.book)
+
+    def _camera_colour(self):
+        """The camera colouring, built at the first frame: None (counted once) when its weights do not load,
+        unless ``colour.camera`` is True, which makes that an error."""
+        if self.camera is None and not self._camera_failed:
+            from ..landmarks.camera_classifier import DEFAULT_CAMERA_WEIGHTS, CameraConeClassifier
+            from ..landmarks.camera_colour import CameraColour
+
+            cc = self.cfg.colour
+            try:
+                clf = CameraConeClassifier(cc.camera_weights or DEFAULT_CAMERA_WEIGHTS)
+            except (FileNotFoundError, RuntimeError) as exc:
+                if cc.camera:
+                    raise
+                self._camera_failed = True
+                self.rejections.add("camera_classifier_not_loaded", str(exc))
+                return None
+            big = self.cfg.big_cone.height if self.cfg.big_cone is not None else None
+            self.camera = CameraColour(clf, self.cfg.cone.height, big,
+                                       cc.camera_mount.matrix() if cc.camera_mount is not None else None,
+                                       cc.camera_max_frame_dt_s, cc.camera_min_window_px, cc.min_confidence)
+        return self.camera
 
     def _load_map(self, pg: PoseGraph) -> None:
         floor = self.cfg.map_sigma_floor_m
@@ -350,5 +386,6 @@ class LandmarkFrontend(Frontend):
                            "detect_p50": float(np.percentile(det, 50)), "detect_p99": float(np.percentile(det, 99)),
                            "updates": len(self.update_ms)},
             "cone_map": self.cone_map().to_records(),
+            "camera": {k: int(v) for k, v in sorted(self.camera.counts.items())} if self.camera is not None else None,
         })
         return out

@@ -1,7 +1,7 @@
 """ROS 1 bags and ROS 2 bags (sqlite3 or MCAP, directory or bare file) as one time-ordered stream.
 
 rosbags' ``AnyReader`` does the container and CDR/ROS1 deserialisation; this module only maps
-the four message types graphloc uses onto its Stamped types:
+the message types graphloc uses onto its Stamped types:
 
 ===========================  ===============  ==============================================
 ROS type                     graphloc type    notes
@@ -11,7 +11,15 @@ sensor_msgs/LaserScan        LidarScan        planar: z = 0, ranges/angles, per-
 sensor_msgs/NavSatFix        GnssFix          status -1 rejected as ``no_fix``
 sensor_msgs/Imu              ImuSample        orientation kept unless cov[0] == -1
 nav_msgs/Odometry            WheelOdometry    pose 4x4, twist [v, w], ROS-order covariances
+sensor_msgs/Image            CameraFrame      rgb8 / bgr8; K from the CameraInfo beside it
 ===========================  ===============  ==============================================
+
+A camera is an Image topic with a sensor_msgs/CameraInfo topic in the same namespace
+(``/cam/image_raw`` + ``/cam/camera_info``): an image without intrinsics cannot be projected into,
+so other Image topics are not candidates; of several in one namespace, those named ``image*`` (the
+ROS camera drivers' image_raw / image_rect / image_color) win over the others (a debug strip, a mask). Each frame carries the latest
+CameraInfo's K read before it (None before the first, so the consumer counts it) and the pose of
+its frame id in ``base_frame`` from the bag's /tf_static.
 
 Clock: ``header.stamp`` of each message (the driver's time of measurement), because the bag's
 receive time adds transport latency that differs per topic (20-36 ms for the Husky IMU in
@@ -47,7 +55,7 @@ import numpy as np
 from ..core.ordering import StampOrder
 from ..core.rejections import LogReadError
 from ..rotations import matrix_from_xyzw
-from ..types import GnssFix, GnssStatus, ImuSample, LidarScan, Stamped, WheelOdometry
+from ..types import CameraFrame, GnssFix, GnssStatus, ImuSample, LidarScan, Stamped, WheelOdometry
 from .pointcloud2 import PointCloud2Error, decode_pointcloud2_msg
 from .ros1_chunks import DamagedChunk, TolerantRos1Reader
 from .source import LogSource, register_source
@@ -63,7 +71,9 @@ MSGTYPES: dict[str, str] = {
     "gnss": "sensor_msgs/msg/NavSatFix",
     "imu": "sensor_msgs/msg/Imu",
     "odom": "nav_msgs/msg/Odometry",
+    "camera": "sensor_msgs/msg/Image",
 }
+CAMERAINFO = "sensor_msgs/msg/CameraInfo"
 # Per-point time field names, first match wins: Ouster `t` (uint32 ns offset), Velodyne `time`
 # (float32 s offset), Hesai `timestamp` (float64 absolute s), Livox `offset_time` (uint32 ns).
 # A 2D scanner (sensor_msgs/LaserScan) also feeds "lidar": chosen when named in ``topics`` or
@@ -143,11 +153,13 @@ class RosbagSource(LogSource):
         reorder_window_s: float = 0.5,
         gbas_status: GnssStatus = GnssStatus.RTK_FLOAT,
         lidar_frame: Optional[str] = None,
+        base_frame: str = "base_link",
     ) -> None:
         super().__init__(path)
         self.reorder_window_s = float(reorder_window_s)
         self.gbas_status = GnssStatus(gbas_status)
         self.lidar_frame = lidar_frame
+        self.base_frame = base_frame
         self.notes: list[str] = []
         self.stamp_fallbacks: Counter = Counter()
         self.per_topic: Counter = Counter()
@@ -213,8 +225,16 @@ class RosbagSource(LogSource):
         out = {}
         for kind, msgtype in MSGTYPES.items():
             cands = sorted(
-                ((n, t) for t, (ty, n) in self._available.items() if ty == msgtype), key=lambda x: (-x[0], x[1])
+                ((n, t) for t, (ty, n) in self._available.items() if ty == msgtype
+                 and (kind != "camera" or self._info_topic(t) is not None)), key=lambda x: (-x[0], x[1])
             )
+            if kind == "camera" and len(cands) > 1:
+                # ROS camera drivers name the frames beside their CameraInfo image_raw / image_rect / image_color
+                named = [c for c in cands if c[1].rsplit("/", 1)[-1].startswith("image")]
+                if named and len(named) < len(cands):
+                    self.notes.append(f"camera: {', '.join(t for _, t in named)} (named image*) beside a CameraInfo; "
+                                      f"ignoring {', '.join(t for _, t in cands if (_, t) not in named)}")
+                    cands = named
             if not cands and kind == "lidar":
                 cands = sorted(((n, t) for t, (ty, n) in self._available.items() if ty == LASERSCAN),
                                key=lambda x: (-x[0], x[1]))
@@ -242,6 +262,12 @@ class RosbagSource(LogSource):
                 f"no usable topic (needs one of {', '.join(MSGTYPES.values())}); available: {self._available_text()}",
             )
         return out
+
+    def _info_topic(self, image_topic: str) -> Optional[str]:
+        """The CameraInfo topic in an image topic's namespace, or None."""
+        ns = image_topic.rsplit("/", 1)[0]
+        hits = sorted(t for t, (ty, _) in self._available.items() if ty == CAMERAINFO and t.rsplit("/", 1)[0] == ns)
+        return hits[0] if hits else None
 
     # -- sensor mounts ---------------------------------------------------------------------------
     def static_transforms(self) -> Optional[TfTree]:
@@ -340,6 +366,13 @@ class RosbagSource(LogSource):
 
     def _messages(self) -> Iterator[Stamped]:
         kind_of = {topic: kind for kind, topic in self.topics_used.items()}
+        info_of: dict[str, str] = {}  # CameraInfo topic -> its image topic
+        if "camera" in self.topics_used:
+            it = self._info_topic(self.topics_used["camera"])
+            if it is not None:
+                info_of[it] = self.topics_used["camera"]
+        self._camera_K: dict[str, np.ndarray] = {}
+        self._camera_mounts: dict[str, Optional[np.ndarray]] = {}
         window_ns = int(round(self.reorder_window_s * 1e9))
         order = StampOrder()  # per topic
         heap: list[tuple[int, int, Stamped]] = []
@@ -349,7 +382,7 @@ class RosbagSource(LogSource):
         self.per_topic.clear()  # record indices (origins) restart with every pass over the bag
         self.stamp_fallbacks.clear()
         with self._open() as reader:
-            conns = [c for c in reader.connections if c.topic in kind_of]
+            conns = [c for c in reader.connections if c.topic in kind_of or c.topic in info_of]
             for conn, recv_ns, raw in self._raw_records(reader, conns):
                 topic = conn.topic
                 idx = self.per_topic[topic]
@@ -359,6 +392,9 @@ class RosbagSource(LogSource):
                     msg = reader.deserialize(raw, conn.msgtype)
                 except Exception as exc:  # rosbags' serde errors: one bad record, not a dead run
                     self.rejections.add("deserialize_error", f"{origin}: {exc}")
+                    continue
+                if topic in info_of:
+                    self._camera_info(msg, info_of[topic], origin)
                     continue
                 ns = _stamp_ns(msg.header.stamp)
                 if ns == 0:
@@ -394,7 +430,37 @@ class RosbagSource(LogSource):
             return self._gnss(msg, t, origin)
         if kind == "imu":
             return self._imu(msg, t, origin)
+        if kind == "camera":
+            return self._image(msg, t, origin)
         return self._odom(msg, t, origin)
+
+    def _camera_info(self, msg: Any, image_topic: str, origin: str) -> None:
+        """Keep a CameraInfo's K for the frames that follow it; a K that is not a pinhole is counted."""
+        K = np.asarray(msg.k, dtype=np.float64).reshape(-1)
+        if K.shape != (9,) or not np.all(np.isfinite(K)) or K[0] <= 0 or K[4] <= 0 or K[8] != 1.0:
+            self.rejections.add("bad_camera_info", f"{origin}: K {K.tolist()}")
+            return
+        self._camera_K[image_topic] = K.reshape(3, 3)
+
+    def _camera_mount(self, frame: str) -> Optional[np.ndarray]:
+        if frame not in self._camera_mounts:
+            tf = self.static_transforms()
+            self._camera_mounts[frame] = tf.lookup(self.base_frame, frame) if (tf is not None and frame) else None
+        return self._camera_mounts[frame]
+
+    def _image(self, msg: Any, t: float, origin: str) -> CameraFrame:
+        enc = str(msg.encoding).lower()
+        if enc not in ("rgb8", "bgr8"):
+            raise _Reject("unsupported_image_encoding", enc)
+        h, w, step = int(msg.height), int(msg.width), int(msg.step)
+        data = np.asarray(msg.data, dtype=np.uint8).reshape(-1)
+        if h <= 0 or w <= 0 or step < 3 * w or len(data) < step * h:
+            raise _Reject("bad_image_size", f"{w}x{h} step {step}, {len(data)} bytes")
+        img = data[:step * h].reshape(h, step)[:, :3 * w].reshape(h, w, 3)
+        img = img[:, :, ::-1] if enc == "bgr8" else img
+        frame = str(msg.header.frame_id).strip("/")
+        return CameraFrame(t, frame, origin, np.ascontiguousarray(img), self._camera_K.get(self.topics_used["camera"]),
+                           self._camera_mount(frame))
 
     def _lidar(self, msg: Any, t: float, origin: str) -> LidarScan:
         try:

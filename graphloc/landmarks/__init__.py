@@ -3,6 +3,8 @@
 - ``detection``: LiDAR scans (2D and 3D) -> cone detections with a centroid and its covariance
 - ``colour``: class probabilities (blue, yellow, orange, big_orange) from the LiDAR intensity
   profile or a camera patch CNN (``camera_classifier``; torch is imported only where used)
+- ``camera_colour``: LiDAR detections projected into the nearest camera frame, cut, classified by the
+  camera CNN in one batch per frame and fused with the intensity colour; misses counted by reason
 - ``association``: ICNN, JCBB and the hybrid of the two, with colour as a constraint
 - ``observation``: sweeps and upstream observations -> body-frame detections with colour
 - ``placement``: where inside a keyframe step each detection was made

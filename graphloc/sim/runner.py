@@ -28,7 +28,8 @@ _ORDER = {"tf": 0, "imu": 1, "odom": 2, "gnss": 3, "lidar": 4, "scan": 5, "camer
 def run_sensors(cfg, sc, out: Path, outage: Optional[tuple[float, float, float]], progress,
                 elapsed: dict, camera=None, lidars: Optional[list] = None) -> tuple[dict, dict]:
     """``lidars``: list of (LidarConfig, topic, frame_id); default the config's one ``lidar``.
-    ``camera(t, world_T_camera) -> (rgb, labels)`` renders a frame (the cone track's patches)."""
+    ``camera(t, world_T_camera) -> CameraShot`` (graphloc.sim.camera.TrackCamera): the full frame, published
+    with its CameraInfo, and the strip of true-cone patches with their labels (the labels beside the bag)."""
     from .gnss import simulate_gnss
     from .imu import simulate_imu
     from .wheel import simulate_wheel
@@ -89,6 +90,12 @@ def run_sensors(cfg, sc, out: Path, outage: Optional[tuple[float, float, float]]
         frames["gnss"] = cfg.gnss.mount.matrix()
         if camera is not None:
             frames["camera"] = cfg.camera.mount.matrix()
+            if cfg.camera.frames:
+                from .camera import _BODY_T_OPT
+
+                opt = np.eye(4)
+                opt[:3, :3] = _BODY_T_OPT
+                frames[cfg.camera.optical_frame] = frames["camera"] @ opt  # base_link_T_optical
         bw.tf_static(topics["tf_static"], to_ns(T0), "base_link", frames)
         av = cfg.imu.accel_noise_density ** 2 * cfg.imu.rate_hz
         gv = cfg.imu.gyro_noise_density ** 2 * cfg.imu.rate_hz
@@ -109,10 +116,13 @@ def run_sensors(cfg, sc, out: Path, outage: Optional[tuple[float, float, float]]
             elif kind == "camera":
                 t = i / cfg.camera.rate_hz
                 P = drive.sensor_poses(np.array([t]), cfg.camera.mount.matrix())[0]
-                rgb, labels = camera(t, P)
-                if rgb is not None:
-                    bw.image(topics["camera"], ns, "camera", rgb)
-                    cam_labels.append({"stamp_ns": ns, "patches": labels})
+                shot = camera(t, P)
+                if cfg.camera.frames:
+                    _camera_info(bw, cfg.camera, ns, camera.K)
+                    bw.image(cfg.camera.image_topic, ns, cfg.camera.optical_frame, shot.frame)
+                if shot.strip is not None:
+                    bw.image(topics["camera"], ns, "camera", shot.strip)
+                    cam_labels.append({"stamp_ns": ns, "patches": shot.labels})
             else:
                 j = int(kind[1:])
                 m, lc, topic, frame, n, rng = models[j]
@@ -161,3 +171,16 @@ def run_sensors(cfg, sc, out: Path, outage: Optional[tuple[float, float, float]]
 
         files["camera_labels"] = write_json(out / "camera_patches.json", {"topic": topics["camera"], "frames": cam_labels})
     return stats, files
+
+
+def _camera_info(bw: SimBagWriter, cc, stamp_ns: int, K: np.ndarray) -> None:
+    """sensor_msgs/CameraInfo of a distortion-free pinhole (K, P = [K | 0], R = I), logged with each frame
+    and before it, as camera drivers publish it."""
+    T = bw.ts.types
+    P = np.hstack([K, np.zeros((3, 1))])
+    msg = T["sensor_msgs/msg/CameraInfo"](
+        header=bw._header(stamp_ns, cc.optical_frame), height=cc.height, width=cc.width, distortion_model="plumb_bob",
+        d=np.zeros(5), k=K.reshape(-1).astype(np.float64), r=np.eye(3).reshape(-1), p=P.reshape(-1).astype(np.float64),
+        binning_x=0, binning_y=0,
+        roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
+    bw._write(cc.info_topic, "sensor_msgs/msg/CameraInfo", msg, stamp_ns)

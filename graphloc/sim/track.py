@@ -3,7 +3,8 @@
 Layout CSV -> cones (FS sizes and colours, striped) on gently uneven tarmac -> centre line (midpoint
 of the blue and yellow boundaries) driven ``laps`` times at racing speeds (lateral acceleration,
 acceleration and braking limits of a FS car) -> a 2D RPLidar-class scanner (``/scan``,
-sensor_msgs/LaserScan), a 3D LiDAR (``/points``), camera cone patches (``/camera/cone_patches``),
+sensor_msgs/LaserScan), a 3D LiDAR (``/points``), camera frames (``/camera/image_raw`` with
+``/camera/camera_info``; the patches around the true cones on ``/camera/cone_patches``, for training),
 IMU, wheel odometry and GNSS -> bag, TUM ground truth, cone map (GeoJSON, WGS84), manifest.
 """
 
@@ -61,7 +62,7 @@ def simulate_track(out_dir: Path | str, layout: Path | str, config: Optional[Tra
                    progress=_noop) -> SimResult:
     """Simulate ``config.laps`` laps and write ``out_dir``/{bag/, ground_truth.tum, cones.geojson,
     camera_patches.json, manifest.json}."""
-    from .camera import ConeCamera
+    from .camera import TrackCamera
     from .outputs import write_json
     from .runner import run_sensors
 
@@ -82,12 +83,13 @@ def simulate_track(out_dir: Path | str, layout: Path | str, config: Optional[Tra
     cam = None
     if cfg.camera.enabled:
         z = sc.terrain.height(lay.xy)
-        cam = ConeCamera(cfg.camera, sc.world, np.column_stack([lay.xy, z]), lay.tags, heights, rng_for(cfg.seed, "camera"))
+        cam = TrackCamera(cfg.camera, sc.world, np.column_stack([lay.xy, z]), lay.tags, heights, sc.terrain.height,
+                          rng_for(cfg.seed, "camera"))
     stats, files = run_sensors(cfg, sc, out, None, progress, elapsed, camera=cam, lidars=lidars)
     stats["world"] = sc.info
     stats["rejections"] = sc.rejections.to_dict()
     if cam is not None:
-        stats["camera"] = {"cones_too_small_skipped": cam.skipped_small}
+        stats["camera"] = {"cones_too_small_skipped": cam.skipped_small, "cone_windows_rendered": cam.cone_windows}
     lla = sc.datum.to_geodetic(lay.xy[:, 0], lay.xy[:, 1], sc.terrain.height(lay.xy))
     feats = [{"type": "Feature", "geometry": {"type": "Point", "coordinates": [round(float(lo), 9), round(float(la), 9)]},
               "properties": {"cone": i, "tag": str(t), "x": float(x), "y": float(y)}}
