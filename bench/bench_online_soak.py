@@ -1,20 +1,33 @@
-"""Soak: the Husky bag replayed back to back (time-shifted) faster than real time; RSS and latency p99 per interval.
+"""Soak: the Husky bag replayed back to back (time-shifted) faster than real time; per interval, the daemon's own
+CPU time per message, the wall-clock latency, the VM's steal share and resident memory.
 
-    .venv/bin/python bench/bench_online_soak.py [--duration 3600] [--interval 60] [--rate 0]
+    .venv/bin/python bench/bench_online_soak.py [--minutes 60] [--interval 300] [--rate 2 --loop-s 300] [--foxglove]
 
-Bounded by --duration (wall seconds) and --max-loops; loopback only. Prints one row per interval:
-wall time, messages acknowledged, server and estimator resident memory, and the receipt-to-pose
-p99 of that interval alone by kind (``iv99_*``: the difference of two scrapes of the latency
-histogram, as Prometheus' ``histogram_quantile(0.99, rate(...[5m]))``), next to the sliding-window
-summary's p99 (``p99_*``: the newest 20 000 samples of each kind, which at the Husky's rates spans
-several intervals); beside them the machine's own state over the interval: ``probe_p50_ms``
-(identical work, one IMU frame decoded, timed 10 times a second beside the daemon) and the VM's
-``steal_pct`` and ``busy_pct`` from /proc/stat. Steal is what to read the p99 against: a vCPU
-taken away 1 % of an interval in slices of milliseconds lands on the messages of that 1 %, which is
-the p99's own tail (a 30-min run here: r = 0.97 between an interval's steal and its p99, which
-rose from 4.5 to 10.8 ms as steal went from 0.1 to 10 % and fell back with it). At the end,
-the spread of each after the first interval (warm-up) as a percentage of its mean: the daemon is
-flat if memory and the interval p99 stay within 10 %.
+Why CPU time per message: a wall-clock p99 over thousands of samples follows the VM's steal time (below),
+which is the machine's, not the daemon's; the CPU time the OS charges to the daemon's own processes
+(psutil's per-process ``cpu_times``, user + system, of the server and of its estimator process) is not
+inflated by steal, so it says whether the daemon's work per message stays flat over the hour.
+
+Goals, checked at the end over the intervals after the first (warm-up; with two intervals or fewer all of
+them, and the output says which): CPU time per message and resident memory flat within 10 %
+(spread = (max - min) / mean); wall p99 <= 40 ms in every interval whose steal is under 1 %. The goals'
+verdicts and a table of the intervals close the output.
+
+Bounded by --minutes (or --duration, wall seconds) and --max-loops; loopback only. One row per interval:
+wall time, ``messages`` (journal records added in the interval: the messages acknowledged, rejections
+included), ``cpu_us_per_msg_{server,estimator,total}`` (CPU microseconds per such message), server and
+estimator resident memory, and the receipt-to-pose p50 and p99 of that interval alone by kind
+(``iv50_*``, ``iv99_*``: the difference of two scrapes of the latency histogram, as Prometheus'
+``histogram_quantile(0.99, rate(...[5m]))``), next to the sliding-window summary's p99 (``p99_*``: the
+newest 20 000 samples of each kind); beside them the machine's own state over the interval:
+``probe_p50_ms`` (identical work, one IMU frame decoded, timed 10 times a second beside the daemon) and the
+VM's ``steal_pct`` and ``busy_pct`` from /proc/stat. Steal is what to read the p99 against: a vCPU taken
+away 1 % of an interval in slices of milliseconds lands on the messages of that 1 %, which is the p99's own
+tail (a 30-min run here: r = 0.97 between an interval's steal and its p99, which rose from 4.5 to 10.8 ms as
+steal went from 0.1 to 10 % and fell back with it). ``busy_pct`` near 100 means the machine had no idle
+time: other work ran beside the daemon, and its wall figures say as much about that work as about it.
+``--foxglove`` serves the Foxglove view with a client subscribed to every topic and adds the view's time per
+round and the estimator's snapshot cost: run with and without it to see what the view costs per message.
 """
 
 from __future__ import annotations
@@ -183,6 +196,46 @@ class SpeedProbe:
         self._stop.set()
 
 
+class DaemonCpu:
+    """CPU seconds (user + system) the OS charged to the server process and to its estimator process(es) since
+    the last call. An estimator restarted mid-run is a new pid: its time counts from zero, the dead one's last
+    reading stays counted."""
+
+    def __init__(self, server_pid: int) -> None:
+        import psutil
+
+        self.server = psutil.Process(server_pid)
+        self._last: dict[int, float] = {}
+        self.take()
+
+    def _estimators(self) -> list:
+        import psutil
+
+        out = []
+        for c in self.server.children(recursive=True):
+            try:
+                if "spawn_main" in " ".join(c.cmdline()):
+                    out.append(c)
+            except psutil.Error:
+                continue
+        return out
+
+    def take(self) -> dict[str, float]:
+        import psutil
+
+        got = {"server": 0.0, "estimator": 0.0}
+        for role, procs in (("server", [self.server]), ("estimator", self._estimators())):
+            for p in procs:
+                try:
+                    t = p.cpu_times()
+                except psutil.Error:
+                    continue
+                now = float(t.user + t.system)
+                got[role] += now - self._last.get(p.pid, 0.0)
+                self._last[p.pid] = now
+        return got
+
+
 def scrape(d: Daemon, prev_hist: dict) -> dict:
     """One row: memory, sliding p99, and the p99 since the previous scrape (``prev_hist`` is updated)."""
     txt = d.get("/metrics").text
@@ -192,6 +245,7 @@ def scrape(d: Daemon, prev_hist: dict) -> dict:
         before = prev_hist.get(kind)
         delta = counts - before if before is not None else counts
         if delta.sum() > 0:
+            row["iv50_" + kind + "_ms"] = histogram_quantile(0.50, LATENCY_BUCKETS, delta) * 1e3
             row["iv99_" + kind + "_ms"] = histogram_quantile(0.99, LATENCY_BUCKETS, delta) * 1e3
             row["n_" + kind] = int(delta.sum())
     new_gc: dict = {}
@@ -218,8 +272,9 @@ def scrape(d: Daemon, prev_hist: dict) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--duration", type=float, default=3600.0)
-    ap.add_argument("--interval", type=float, default=60.0)
+    ap.add_argument("--minutes", type=float, default=60.0, help="how long to soak (wall minutes)")
+    ap.add_argument("--duration", type=float, default=None, help="the same in seconds (overrides --minutes)")
+    ap.add_argument("--interval", type=float, default=300.0, help="seconds per row (the goals are per 5 minutes)")
     ap.add_argument("--rate", type=float, default=0.0, help="x real time; 0 = as fast as acknowledged")
     ap.add_argument("--max-loops", type=int, default=200)
     ap.add_argument("--pin", action="store_true",
@@ -228,8 +283,14 @@ def main() -> None:
     ap.add_argument("--loop-s", type=float, default=None,
                     help="loop only the first this many seconds of the bag (it is 395 s); interval x rate makes every "
                          "interval hold the same drive once, so intervals differ only by what the daemon does")
+    ap.add_argument("--foxglove", action="store_true",
+                    help="serve the Foxglove view too (--foxglove-port) with a client subscribed to every topic: run "
+                         "with and without it to see what the view costs the daemon per message")
     ap.add_argument("--out", type=Path, default=REPO / "out" / "bench_online" / "soak")
     a = ap.parse_args()
+    a.duration = a.duration if a.duration is not None else 60.0 * a.minutes
+    if not a.duration > 0 or not a.interval > 0:
+        ap.error("--minutes/--duration and --interval must be positive")
     if a.out.exists():
         shutil.rmtree(a.out)
     msgs = open_source(REPO / "data" / "bags" / "husky_test1.bag").read_all()
@@ -237,10 +298,17 @@ def main() -> None:
         msgs = [m for m in msgs if m.t < msgs[0].t + a.loop_s]
     seam = loop_transform(msgs)
     print(json.dumps({"seam": {"yaw_deg": round(math.degrees(seam[0]), 2), "shift_m": np.round(seam[1], 2).tolist()}}), flush=True)
-    d = Daemon(a.out / "state", "--config", str(REPO / "data" / "configs" / "husky.yaml"), "--sensors", "odom,imu,gnss").start()
+    fox_args = ["--foxglove-port", str(_free_port())] if a.foxglove else []
+    d = Daemon(a.out / "state", "--config", str(REPO / "data" / "configs" / "husky.yaml"), "--sensors", "odom,imu,gnss",
+               *fox_args).start()
     if a.pin:
         pin_processes(d.proc.pid)
     stop = threading.Event()
+    viewer = {}
+    if a.foxglove:
+        viewer["thread"] = threading.Thread(target=_watch, args=(int(fox_args[1]), stop, viewer, a.duration + 300),
+                                            daemon=True)
+        viewer["thread"].start()
     res = {}
 
     def run():
@@ -253,6 +321,8 @@ def main() -> None:
     client_gc = GcPauses()  # the replay client runs in this process: its pauses delay sends, then burst them
     prev_client = client_gc.snapshot()
     probe = SpeedProbe().start()
+    cpu = DaemonCpu(d.proc.pid)
+    acked_before = 0
     ticks = cpu_ticks()
     t0 = time.monotonic()
     th.start()
@@ -267,12 +337,25 @@ def main() -> None:
             row["gc2_client_longest_ms"] = snap["longest_s"][2] * 1e3
             prev_client = snap
             row.update(probe.take())
+            used = cpu.take()
+            n_iv = row.get("acked", acked_before) - acked_before
+            acked_before = row.get("acked", acked_before)
+            row["messages"] = n_iv
+            if n_iv > 0:
+                for role, sec in used.items():
+                    row[f"cpu_us_per_msg_{role}"] = 1e6 * sec / n_iv
+                row["cpu_us_per_msg_total"] = 1e6 * sum(used.values()) / n_iv
             now = cpu_ticks()
             if ticks and now:
                 total = sum(now[k] - ticks[k] for k in now) or 1
                 row["steal_pct"] = 100.0 * (now["steal"] - ticks["steal"]) / total
                 row["busy_pct"] = 100.0 * (now["busy"] - ticks["busy"]) / total
             ticks = now
+            if a.foxglove:
+                fox = d.get("/health").json().get("foxglove", {})
+                row["foxglove_publish_ms_mean"] = fox.get("publish_ms_mean")
+                row["foxglove_scene_build_ms"] = fox.get("scene_build_ms")
+                row["foxglove_messages"] = sum(v for k, v in fox.get("published", {}).items() if k != "errors")
             rows.append(row)
             print(json.dumps({k: (round(v, 2) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
         stop.set()
@@ -282,7 +365,7 @@ def main() -> None:
         d.stop()
     steady = rows[1:] if len(rows) > 2 else rows
     summary = {}
-    for key in sorted({k for r in steady for k in r if k.startswith(("rss_", "p99_", "iv99_", "probe_"))}):
+    for key in sorted({k for r in steady for k in r if k.startswith(("rss_", "p99_", "iv50_", "iv99_", "probe_", "cpu_"))}):
         vals = [r[key] for r in steady if key in r]
         mean = sum(vals) / len(vals)
         summary[key] = {"first": round(vals[0], 2), "last": round(vals[-1], 2), "mean": round(mean, 2),
@@ -294,9 +377,84 @@ def main() -> None:
         summary["p99_vs_steal"] = {"pearson_r": round(float(np.corrcoef(st, p99)[0, 1]), 3),
                                    "ms_at_no_steal": round(float(icpt), 2), "ms_per_steal_pct": round(float(slope), 3),
                                    "steal_pct_range": [round(float(st.min()), 2), round(float(st.max()), 2)]}
-    out = {"rows": rows, "summary": summary, "messages_acked": rows[-1].get("acked") if rows else 0}
+    goals = check_goals(steady, summary, warm_up_left_out=len(steady) < len(rows))
+    if a.foxglove:
+        viewer["thread"].join(timeout=10)
+        summary["foxglove_viewer"] = {k: v for k, v in viewer.items() if k != "thread"}
+    out = {"rows": rows, "summary": summary, "goals": goals, "messages_acked": rows[-1].get("acked") if rows else 0,
+           "wall_s": round(time.monotonic() - t0, 1)}
     (a.out / "soak.json").write_text(json.dumps(out, indent=2))
     print(json.dumps({"summary": summary}, indent=1))
+    print(table(rows))
+    print(json.dumps({"goals": goals}, indent=1))
+    print("note: wall-clock figures (p50, p99) are the machine's as much as the daemon's; read them beside steal_pct "
+          "and busy_pct (other work on the machine shows in busy_pct)")
+
+
+FLAT_PCT = 10.0  # CPU time per message and resident memory: (max - min) / mean across the steady intervals
+P99_GOAL_MS = 40.0  # in every interval whose steal is under LOW_STEAL_PCT
+LOW_STEAL_PCT = 1.0
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _watch(port: int, stop: threading.Event, out: dict, timeout: float) -> None:
+    """A Foxglove client subscribed to every topic, decoding what comes until ``stop`` (tests' own client)."""
+    from test_foxglove_view import collect
+
+    from graphloc.io.mcap_results import TOPICS
+
+    try:
+        got = asyncio.run(collect(f"ws://127.0.0.1:{port}/", list(TOPICS.values()), lambda g: stop.is_set(),
+                                  timeout=timeout))
+        out["received"] = {k: len(v) for k, v in got.items()}
+    except Exception as exc:  # noqa: BLE001 - the viewer's failure is reported, the soak goes on
+        out["error"] = f"{type(exc).__name__}: {exc}"
+
+
+def check_goals(steady: list[dict], summary: dict, warm_up_left_out: bool) -> dict:
+    """Each goal with its figure and verdict; a goal with nothing to judge says so instead of passing."""
+    out: dict = {"intervals_judged": len(steady), "first_interval_left_out_as_warm_up": warm_up_left_out}
+    for key in ("cpu_us_per_msg_total", "cpu_us_per_msg_server", "cpu_us_per_msg_estimator",
+                "rss_server_mb", "rss_estimator_mb"):
+        if key in summary and len(steady) >= 2:
+            sp = summary[key]["spread_pct"]
+            out[f"{key}_flat"] = {"spread_pct": sp, "goal_pct": FLAT_PCT, "met": bool(sp <= FLAT_PCT)}
+        else:
+            out[f"{key}_flat"] = {"met": None, "why": "fewer than two steady intervals"}
+    low = [r for r in steady if r.get("steal_pct", 100.0) < LOW_STEAL_PCT and "iv99_all_ms" in r]
+    if low:
+        worst = max(r["iv99_all_ms"] for r in low)
+        out["wall_p99_low_steal"] = {"intervals": len(low), "worst_ms": round(worst, 2), "goal_ms": P99_GOAL_MS,
+                                     "met": bool(worst <= P99_GOAL_MS)}
+    else:
+        out["wall_p99_low_steal"] = {"intervals": 0, "met": None, "why": f"no interval had steal under {LOW_STEAL_PCT} %"}
+    return out
+
+
+def table(rows: list[dict]) -> str:
+    """The intervals as a Markdown table: what the goals read, and the machine's state beside it."""
+    cols = [("wall_s", "wall s"), ("messages", "messages"), ("cpu_us_per_msg_server", "server CPU us/msg"),
+            ("cpu_us_per_msg_estimator", "estimator CPU us/msg"), ("cpu_us_per_msg_total", "daemon CPU us/msg"),
+            ("iv50_all_ms", "wall p50 ms"), ("iv99_all_ms", "wall p99 ms"), ("steal_pct", "steal %"),
+            ("busy_pct", "busy %"), ("rss_server_mb", "server RSS MB"), ("rss_estimator_mb", "estimator RSS MB")]
+    if any("foxglove_publish_ms_mean" in r for r in rows):
+        cols += [("foxglove_publish_ms_mean", "view ms/round"), ("foxglove_scene_build_ms", "snapshot ms"),
+                 ("foxglove_messages", "view messages")]
+    lines = ["| " + " | ".join(h for _, h in cols) + " |", "|" + " --- |" * len(cols)]
+    for r in rows:
+        cells = []
+        for k, _ in cols:
+            v = r.get(k)
+            cells.append("" if v is None else (f"{v:.2f}" if isinstance(v, float) else str(v)))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

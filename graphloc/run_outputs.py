@@ -4,7 +4,8 @@
   there is no LiDAR; the keyframes when neither: ``PipelineResult.dense_trajectory``), with its datum;
 - ``keyframes.tum``: the graph's keyframe poses alone;
 - ``config.yaml``: the resolved config the run used, every field (``-c`` it to repeat the run);
-- ``summary.json`` and ``report.html``; with a reference, the absolute and the SE3-aligned ATE.
+- ``summary.json`` and ``report.html``; with a reference, the absolute and the SE3-aligned ATE;
+- ``results.mcap`` when asked (``mcap=True``): the same run with Foxglove's schemas (``io/mcap_results.py``).
 
 A run owns its folder (:class:`RunFolder`): everything is written into a fresh hidden sibling and swapped in
 whole at the end, so no file of an earlier run survives beside the new one (an odometry-frame
@@ -247,9 +248,10 @@ def _reference_for_route(traj: Trajectory, reference: Trajectory, fig: dict) -> 
 def write_run_outputs(result, out: Path, extra: Optional[dict[str, Any]] = None,
                       reference: Optional[Trajectory] = None, buildings=(), config=None,
                       sensors: Optional[Sequence[str]] = None, config_header: str = "",
-                      folder: Optional[RunFolder] = None, overwrite: bool = False) -> dict[str, Any]:
+                      folder: Optional[RunFolder] = None, overwrite: bool = False, mcap: bool = False) -> dict[str, Any]:
     """Trajectory (TUM, KITTI, GeoJSON when a datum exists) at every scan, keyframes.tum, config.yaml (when
-    ``config`` is given: the run's resolved config), summary.json, report.html.
+    ``config`` is given: the run's resolved config), summary.json, report.html; with ``mcap``, ``results.mcap``
+    too (``graphloc.io.mcap_results``: the same run with Foxglove's schemas, for Foxglove or Lichtblick).
 
     With a ``reference`` (carrying its datum: ``graphloc.eval.frames.with_reference_datum``), the dense
     trajectory is put into the reference's frame and scored: absolute and SE3-aligned ATE. A reference that
@@ -264,14 +266,16 @@ def write_run_outputs(result, out: Path, extra: Optional[dict[str, Any]] = None,
     traj = result.dense_trajectory()
     fig = ate_figures(traj, reference, max_dt=ATE_MAX_DT_S) if reference is not None else None
     if folder is not None:
-        return _write_into(folder, result, traj, fig, extra, reference, buildings, config, sensors, config_header)
+        return _write_into(folder, result, traj, fig, extra, reference, buildings, config, sensors, config_header,
+                           mcap)
     with RunFolder(out, overwrite) as own:
-        return _write_into(own, result, traj, fig, extra, reference, buildings, config, sensors, config_header)
+        return _write_into(own, result, traj, fig, extra, reference, buildings, config, sensors, config_header,
+                           mcap)
 
 
 def _write_into(folder: RunFolder, result, traj: Trajectory, fig: Optional[dict[str, Any]],
                 extra: Optional[dict[str, Any]], reference: Optional[Trajectory], buildings, config,
-                sensors: Optional[Sequence[str]], config_header: str) -> dict[str, Any]:
+                sensors: Optional[Sequence[str]], config_header: str, mcap: bool = False) -> dict[str, Any]:
     """Every file of the run into ``folder.path`` (empty: nothing of an earlier run is there to go stale)."""
     out = folder.path
     keyframes = result.trajectory
@@ -303,6 +307,11 @@ def _write_into(folder: RunFolder, result, traj: Trajectory, fig: Optional[dict[
         summary.update(got.summary)
         if got.report.get("fixes") is not None:
             fixes = got.report["fixes"]
+    if mcap:  # after the frontends' exports: the map, matched lines and cones are read from them
+        from .io.mcap_results import scene_from_run, write_results_mcap
+
+        files["mcap"] = str(out / "results.mcap")
+        summary["mcap_messages"] = write_results_mcap(scene_from_run(result, out, buildings), out / "results.mcap")
     fronts = {}
     for name, fe in result.frontends.items():
         try:

@@ -60,6 +60,17 @@ class OnlineConfig(BaseModel):
         "fsync to disk before each ack (every), every 0.2 s in the background (batch), or never (none)")
     latency_window: int = Field(20000, ge=100, description="latency samples kept for the quantiles")
     trajectory_keep: int = Field(200_000, ge=100, description="published keyframe poses kept for /map and the page")
+    foxglove_rate_hz: float = Field(
+        10.0, gt=0.0, le=100.0, description="`serve --foxglove-port`: how often the view publishes the newest poses "
+        "(a bounded rate read from the state the HTTP side reads, never a hook on the pose path)")
+    foxglove_scene_every_s: float = Field(
+        1.0, gt=0.0, description="`serve --foxglove-port`: the period of the slower layers (keyframe trajectory, "
+        "rejections, fixes, local map, matched lines, cones); the estimator builds its snapshot in its idle time")
+    foxglove_map_points: int = Field(40_000, ge=100, description="points in the view's local map, at most")
+    foxglove_map_keyframes: int = Field(20, ge=1, description="newest keyframe clouds the view's local map is made of")
+    foxglove_trajectory_poses: int = Field(
+        500, ge=2, description="newest keyframe poses in the view's trajectory, sent every scene period (built on "
+        "the server's event loop, so bounded; the whole run's are in /map and the MCAP export)")
 
 
 def load_daemon_config(path: Optional[str | Path]) -> tuple[GraphlocConfig, OnlineConfig]:

@@ -81,10 +81,11 @@ def create_app(settings: DaemonSettings):
         return daemon.map_json(step)
 
     @app.post("/map/export")
-    def map_export(request: Request):
+    def map_export(request: Request, mcap: bool = False):
+        """``?mcap=true``: results.mcap too (Foxglove's schemas, docs/foxglove.md)."""
         guard(request)
         try:
-            return {"folder": str(daemon.export_map())}
+            return {"folder": str(daemon.export_map(mcap=mcap))}
         except ValueError as exc:
             raise HTTPException(409, str(exc)) from None
 

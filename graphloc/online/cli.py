@@ -33,6 +33,10 @@ def serve_cmd(
     state_dir: Path = typer.Option(Path("out/daemon"), "--state", help="journal folder (resume after a restart)"),
     token: Optional[str] = typer.Option(None, "--token", envvar="GRAPHLOC_TOKEN", help="shared secret (>= 16 chars)"),
     log_level: str = typer.Option("warning", help="uvicorn log level"),
+    foxglove_port: Optional[int] = typer.Option(
+        None, "--foxglove-port", help="also serve a Foxglove WebSocket view on this port (docs/foxglove.md)"),
+    foxglove_host: str = typer.Option("127.0.0.1", "--foxglove-host",
+                                      help="the Foxglove view's bind address; anything but loopback needs --token"),
 ) -> None:
     """Serve sensor fusion: WebSocket /ws for frames, /health /pose /metrics /map and the live page at /."""
     from ..config import ConfigError
@@ -50,7 +54,8 @@ def serve_cmd(
         _fail(str(exc))
     s = DaemonSettings(host=host, port=port, token=token, config=str(config) if config else None,
                        prior=str(prior) if prior else None, map=str(map_dir) if map_dir else None,
-                       state_dir=str(state_dir), sensors=[x.strip() for x in sensors.split(",") if x.strip()] if sensors else None)
+                       state_dir=str(state_dir), sensors=[x.strip() for x in sensors.split(",") if x.strip()] if sensors else None,
+                       foxglove_port=foxglove_port, foxglove_host=foxglove_host)
     try:
         s.check()  # the port's range, a token off loopback
         # the Daemon takes the state folder's lock here: a second daemon on one --state stops now, with the
@@ -60,6 +65,9 @@ def serve_cmd(
         _fail(str(exc))
     err.print(f"graphloc daemon on http://{host}:{port}/ (ws /ws), journal {state_dir}/, "
               f"mode {'localization' if map_dir else 'mapping'}, pid {os.getpid()}")
+    fox = web.state.daemon.foxglove
+    if fox is not None:
+        err.print(f"Foxglove view on ws://{foxglove_host}:{fox.port}/" + (" (token required)" if token else ""))
     try:
         serve_app(web, log_level=log_level)
     except (LogReadError, ValueError) as exc:

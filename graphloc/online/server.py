@@ -63,12 +63,23 @@ class DaemonSettings:
     map: Optional[str] = None
     state_dir: str = "out/daemon"
     sensors: Optional[list[str]] = None  # None: the config's online.sensors
+    foxglove_port: Optional[int] = None  # a Foxglove WebSocket view (foxglove_view.py); 0: a free port
+    foxglove_host: str = "127.0.0.1"
 
     def check(self) -> None:
         if isinstance(self.port, bool) or not isinstance(self.port, int) or not 1 <= self.port <= 65535:
             raise ValueError(f"port {self.port!r} is not a TCP port (1..65535)")
         if not is_loopback(self.host) and not self.token:
             raise ValueError(f"binding {self.host} (not loopback) needs a token: --token or GRAPHLOC_TOKEN")
+        if self.foxglove_port is not None:
+            fp = self.foxglove_port
+            if isinstance(fp, bool) or not isinstance(fp, int) or not 0 <= fp <= 65535:
+                raise ValueError(f"foxglove port {fp!r} is not a TCP port (1..65535)")
+            if fp and fp == self.port:
+                raise ValueError(f"the Foxglove view needs a port of its own, not the daemon's ({fp})")
+            if not is_loopback(self.foxglove_host) and not self.token:
+                raise ValueError(f"a Foxglove view on {self.foxglove_host} (not loopback) needs a token: "
+                                 "--token or GRAPHLOC_TOKEN")
         if self.token is not None and len(self.token) < 16:
             raise ValueError("token must be at least 16 characters")
 
@@ -127,6 +138,7 @@ class Daemon:
         self.trajectory = TrajectoryLog(self.online.trajectory_keep)
         self.accepted: dict[str, int] = {}
         self.last_pose: Optional[PoseOut] = None
+        self.last_imu_pose: Optional[PoseOut] = None  # the newest IMU-rate answer (the Foxglove view's pose_imu)
         self.worker_status: dict[str, Any] = {}
         self.worker_rejected: dict[str, dict[str, int]] = {}
         self.worker_errors: list[str] = []
@@ -142,12 +154,27 @@ class Daemon:
         self.space.set()
         self.prior_rings: list[list[list[float]]] = []
         self.datum: Optional[dict] = None
+        self.scene: Optional[dict] = None  # the estimator's latest snapshot for the Foxglove view
+        self._scenes = 0
+        # every fix the snapshots carried (the estimator forgets them with its window), for the MCAP export
+        self.fix_log: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {"fixes_used": [], "fixes_rejected": []}
+        self.foxglove = None
         self._proc = None
         self._in_q = self._out_q = None
         self._loop: Optional[asyncio.AbstractEventLoop] = None
         self._reader: Optional[threading.Thread] = None
         self._tasks: list[asyncio.Task] = []
         self._load_map_layers()
+        if settings.foxglove_port is not None:  # started here: a port in use fails `serve` before it says it serves
+            from .foxglove_view import FoxgloveView
+
+            o = self.online
+            try:
+                self.foxglove = FoxgloveView(self, settings.foxglove_host, settings.foxglove_port, settings.token,
+                                             o.foxglove_rate_hz, o.foxglove_scene_every_s,
+                                             o.foxglove_trajectory_poses).start()
+            except RuntimeError as exc:  # the SDK's error for a port it cannot bind
+                raise OSError(f"foxglove port {settings.foxglove_host}:{settings.foxglove_port}: {exc}") from None
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -169,6 +196,8 @@ class Daemon:
         self._spawn_worker()
         self._tasks.append(asyncio.create_task(self._fsync_loop()))
         self._tasks.append(asyncio.create_task(self._watch_worker()))
+        if self.foxglove is not None:
+            self.foxglove.run_in(self._tasks)
 
     def _spawn_worker(self) -> None:
         from .worker import worker_main
@@ -178,7 +207,10 @@ class Daemon:
         # hands the write to a feeder thread, which needs the GIL, and the estimator holds it through the
         # iSAM2 update that follows a keyframe's early pose: that pose then left only after the update
         self._in_q, self._out_q = ctx.Queue(), ctx.SimpleQueue()
-        self._proc = ctx.Process(target=worker_main, args=(self._in_q, self._out_q, self.settings.spec()),
+        spec = self.settings.spec()
+        if self.foxglove is not None:
+            spec["scene_every_s"] = self.online.foxglove_scene_every_s
+        self._proc = ctx.Process(target=worker_main, args=(self._in_q, self._out_q, spec),
                                  name="graphloc-estimator", daemon=True)
         self._proc.start()
         self._reader = threading.Thread(target=self._read_results, args=(self._out_q,), daemon=True)
@@ -251,6 +283,8 @@ class Daemon:
             self._proc.join(timeout=5)
             if self._proc.is_alive():
                 self._proc.terminate()
+        if self.foxglove is not None:
+            self.foxglove.stop()
         self.journal.close()
         self.gc.close()
         self.lock.release()
@@ -345,6 +379,10 @@ class Daemon:
             if self.state == "starting":
                 self.state = "ok"
             self.ready.set()
+        elif op == "scene":
+            self._scenes += 1
+            self.scene = dict(item[1], id=self._scenes)
+            self._keep_fixes(self.scene)
         elif op == "stats":
             self.worker_status, self.worker_rejected, self.worker_gc = item[1], item[2], item[3]
         elif op == "error":
@@ -354,6 +392,21 @@ class Daemon:
             if m is not None:
                 last = item[1].strip().splitlines()[-1] if item[1].strip() else "?"
                 self._quarantine(int(m.group(1)), f"estimator raised: {last}"[:200])
+
+    def _keep_fixes(self, sc: dict) -> None:
+        """Append the snapshot's fixes newer than those kept (each once), at most ``trajectory_keep`` of each."""
+        for key, log in self.fix_log.items():
+            rows = sc.get(key)
+            if rows is None or not len(rows):
+                continue
+            cov = sc.get(key + "_cov")
+            last = max((float(r[-1, 0]) for r, _ in log if len(r)), default=-np.inf)
+            new = rows[:, 0] > last
+            if new.any():
+                c = cov[new] if cov is not None and len(cov) == len(rows) else np.full((int(new.sum()), 3, 3), np.nan)
+                log.append((rows[new], c))
+            while sum(len(r) for r, _ in log) > self.online.trajectory_keep and len(log) > 1:
+                log.pop(0)
 
     def _publish(self, pose: dict, rec: Optional[tuple[float, str]]) -> None:
         text = json.dumps(pose, separators=(",", ":"))
@@ -422,7 +475,7 @@ class Daemon:
             p = self.propagator.add(fr.msg)
             if p is not None:
                 p.seq = seq
-                self.last_pose = p
+                self.last_pose = self.last_imu_pose = p
                 self._publish(p.to_json(), (t_recv, "imu"))
         if self.in_flight >= self.online.queue_max + max(0, self.replay_left):
             self.space.clear()
@@ -447,7 +500,8 @@ class Daemon:
                 "estimator_alive": alive, "last_seq": self.journal.last_seq, "journal_records": self.journal.records,
                 "recovering_left": max(0, self.replay_left), "uptime_s": round(time.time() - self.started, 3),
                 "quarantined": len(self.quarantined), "relocalizations": self.relocalizations,
-                "estimator": self.worker_status, "errors": self.worker_errors[-3:]}
+                "estimator": self.worker_status, "errors": self.worker_errors[-3:],
+                **({"foxglove": self.foxglove.stats()} if self.foxglove is not None else {})}
 
     def all_rejections(self) -> dict[str, dict[str, int]]:
         out = {"server": dict(self.rejections.counts)}
@@ -521,8 +575,11 @@ class Daemon:
                 "latency_ms": {k: {str(q): round(v * 1e3, 3) for q, v in self.latency.quantiles(k).items()}
                                for k in sorted(self.latency.samples)}}
 
-    def export_map(self) -> Path:
-        """Write the causal trajectory + datum as a folder ``--map`` (localization mode) can load.
+    def export_map(self, mcap: bool = False) -> Path:
+        """Write the causal trajectory + datum as a folder ``--map`` (localization mode) can load; with ``mcap``,
+        ``results.mcap`` beside it (``io.mcap_results``: the published keyframe poses, the prior's outlines, the
+        rejection counts, and with a Foxglove view on, every fix the estimator's snapshots carried and the local map,
+        lines and cones of its last one).
 
         Checked first, then written whole (``run_outputs.RunFolder``: a hidden sibling swapped in for
         ``map_export/``): a refused export (too few keyframes) leaves nothing behind, not an empty folder that
@@ -531,12 +588,34 @@ class Daemon:
         from ..io.trajectory_files import write_trajectory
         from ..run_outputs import RunFolder
 
-        datum = Datum.from_dict(self.datum) if self.datum else None  # self.datum is Datum.to_dict()
+        d = self.datum or (self.scene or {}).get("datum")  # a prior's or map's; else the first fix's
+        datum = Datum.from_dict(d) if d else None  # Datum.to_dict() form
         traj = self.trajectory.trajectory(datum)
         if len(traj) < 2:
             raise ValueError(f"only {len(traj)} keyframe poses published: nothing to export yet")
         with RunFolder(self.state_dir / "map_export", overwrite=True) as folder:  # the daemon's own folder
             write_trajectory(traj, folder.path / "trajectory.tum")
-            (folder.path / "summary.json").write_text(json.dumps({"datum": self.datum, "n_keyframes": len(traj),
-                                                                  "source": "graphloc serve /map/export"}, indent=2))
+            summary: dict[str, Any] = {"datum": d, "n_keyframes": len(traj), "source": "graphloc serve /map/export"}
+            if mcap:
+                summary["mcap_messages"] = self._export_mcap(traj, datum, folder.path / "results.mcap")
+            (folder.path / "summary.json").write_text(json.dumps(summary, indent=2))
         return folder.final
+
+    def _export_mcap(self, traj, datum, path: Path) -> dict[str, int]:
+        from ..io.mcap_results import RunScene, write_results_mcap
+
+        sc = self.scene or {}
+        scene = RunScene(traj.timestamps, traj.poses, datum=datum, keyframe_times=traj.timestamps,
+                         keyframe_poses=traj.poses, outlines=[np.asarray(r, float) for r in self.prior_rings],
+                         rejections=self.all_rejections())
+        for key, log in self.fix_log.items():
+            if log:
+                setattr(scene, key, np.vstack([r for r, _ in log]))
+                setattr(scene, key + "_cov", np.vstack([c for _, c in log]))
+        for key in ("points", "segments", "edges", "cones"):
+            if sc.get(key) is not None:
+                setattr(scene, key, np.asarray(sc[key], float))
+        scene.cone_colours = list(sc.get("cone_colours") or [])
+        if self.foxglove is None:
+            scene.notes.append("no Foxglove view on: the estimator sent no fixes, map, lines or cones to export")
+        return write_results_mcap(scene, path)

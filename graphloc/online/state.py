@@ -90,6 +90,16 @@ class TrajectoryLog:
     def __len__(self) -> int:
         return len(self._t) + len(self._buf)
 
+    def tail(self, n: int) -> np.ndarray:
+        """The newest ``n`` rows (t, xyz, quaternion), without joining the whole log: a viewer polling at 10 Hz
+        must not copy an hour of keyframes each time."""
+        n = max(0, int(n))
+        buf = np.asarray(self._buf[-n:]).reshape(-1, 8) if self._buf and n else np.zeros((0, 8))
+        k = n - len(buf)
+        old = (np.column_stack([self._t[-k:], self._pq[-k:].astype(np.float64)])
+               if k > 0 and len(self._t) else np.zeros((0, 8)))
+        return np.vstack([old, buf])
+
     def trajectory(self, datum=None) -> Trajectory:
         a = self.array()
         T = np.tile(np.eye(4), (len(a), 1, 1))

@@ -10,7 +10,8 @@ queue, FIFO so the estimator sees messages in journal order):
 
 Output items: ("ready", status), ("early", seq, pose dict, replay) (a keyframe's odometry pose before its
 smoother update), ("done", seq, [pose dicts], replay, (t_start, t_end)), ("stats", status, rejected, gc pauses),
-("error", text). Nothing a message does can end the loop: an exception is counted and reported.
+("error", text), ("scene", dict) (with a Foxglove view: foxglove_view.estimator_scene, in idle time).
+Nothing a message does can end the loop: an exception is counted and reported.
 """
 
 from __future__ import annotations
@@ -83,13 +84,32 @@ def worker_main(in_q, out_q, spec: dict[str, Any]) -> None:
     import os
     import queue
 
+    scene_every = spec.get("scene_every_s")  # a Foxglove view is on: send it what only the estimator knows
+    next_scene = 0.0
+
+    def scene() -> None:
+        nonlocal next_scene
+        now = time.monotonic()
+        if scene_every and now >= next_scene and in_q.empty():
+            from .foxglove_view import estimator_scene
+
+            next_scene = now + scene_every
+            try:
+                sc = estimator_scene(est, est.online.foxglove_map_points, est.online.foxglove_map_keyframes)
+            except Exception as exc:  # noqa: BLE001 - a viewer's snapshot never ends the estimator
+                key = f"scene_exception:{type(exc).__name__}"
+                errors[key] = errors.get(key, 0) + 1
+                return
+            out_q.put(("scene", sc))
+
     parent = os.getppid()
     while True:
         try:
-            item = in_q.get(timeout=1.0)
+            item = in_q.get(timeout=min(1.0, scene_every or 1.0))
         except queue.Empty:
             if os.getppid() != parent:  # the server was killed (kill -9): an orphan must not linger
                 return
+            scene()
             continue
         op = item[0]
         if op == "stop":
@@ -138,6 +158,7 @@ def worker_main(in_q, out_q, spec: dict[str, Any]) -> None:
                 rej["worker"] = dict(errors)
             out_q.put(("stats", est.status(), rej, gc_pauses.snapshot()))
             last_stats = now
+        scene()  # after the message and the deferred work, and only while nothing waits
     rej = est.rejected()
     if errors:
         rej["worker"] = dict(errors)
