@@ -258,13 +258,15 @@ def optimise_cmd(
                                       "after it ends, else before anything is written)"),
     gt_datum: Optional[str] = typer.Option(None, "--gt-datum", help="LAT,LON,ALT of the ground truth's local ENU "
                                            "frame, when neither its file nor a manifest.json beside it records one"),
+    mcap: bool = typer.Option(False, "--mcap", help="also write results.mcap (Foxglove schemas: poses, fixes, map, "
+                              "building lines, cones; opens with docs/foxglove_layout.json)"),
 ) -> None:
     """Batch fusion of a whole log into one optimised trajectory, with report and rejections."""
     from .optimise_run import OptimiseError, optimise_log
 
     try:
         optimise_log(log, out, config=config, prior=prior, sensors=sensors, gt=gt, gt_datum=gt_datum,
-                     overwrite=overwrite, console=console, err_console=err_console)
+                     overwrite=overwrite, console=console, err_console=err_console, mcap=mcap)
     except OptimiseError as exc:
         _fail(exc.message, exc.code)
 

@@ -154,7 +154,7 @@ def _overlaps(t0: float, t1: float, ref, slack: float) -> bool:
 def optimise_log(log: Path, out: Path, *, config: Optional[Path] = None, prior: Optional[Path] = None,
                  sensors: Optional[str] = None, gt: Optional[Path] = None, gt_datum: Optional[str] = None,
                  overwrite: bool = False, console: Optional[Console] = None,
-                 err_console: Optional[Console] = None) -> dict[str, Any]:
+                 err_console: Optional[Console] = None, mcap: bool = False) -> dict[str, Any]:
     """``graphloc optimise LOG -o OUT``: read the inputs, stage the output folder, run, write, commit.
 
     Returns the run's summary (what summary.json holds). Raises :class:`OptimiseError` with the one line the
@@ -191,14 +191,14 @@ def optimise_log(log: Path, out: Path, *, config: Optional[Path] = None, prior: 
         raise OptimiseError(str(exc)) from None
     try:
         return _optimise(log, out, folder, cfg, prior, sensors, gt, reference, present, geodetic, frames,
-                         *_consoles(console, err_console))
+                         *_consoles(console, err_console), mcap=mcap)
     finally:  # an error, a refusal, Ctrl-C: the staging folder (and any parent made for it) goes
         folder.discard()
 
 
 def _optimise(log: Path, out: Path, folder: RunFolder, cfg, prior: Optional[Path], sensors: Optional[str],
               gt: Optional[Path], reference, present: set[str], geodetic: list, frames: dict[str, str],
-              console: Console, err_console: Console) -> dict[str, Any]:
+              console: Console, err_console: Console, mcap: bool = False) -> dict[str, Any]:
     """The run once its inputs are read and its output folder is staged: every check that can be made before
     the run is made before it; the folder is committed only when every file is written."""
     from .core.rejections import LogReadError
@@ -271,7 +271,8 @@ def _optimise(log: Path, out: Path, folder: RunFolder, cfg, prior: Optional[Path
               f"run made them; sensors.default = the sensors it fused). Repeat it with\n"
               f"  graphloc optimise {log} -c config.yaml{f' --prior {prior}' if prior is not None else ''} -o OUT\n"
               "(the log and a --prior are not part of a config)")
-    kw = dict(extra=extra, buildings=buildings, config=pipe.cfg, sensors=use, config_header=header, folder=folder)
+    kw = dict(extra=extra, buildings=buildings, config=pipe.cfg, sensors=use, config_header=header, folder=folder,
+              mcap=mcap)
     from .eval.frames import FrameError
 
     try:

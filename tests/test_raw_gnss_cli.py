@@ -36,3 +36,17 @@ def test_optimise_a_phone_log_fuses_its_pseudoranges_by_default(tmp_path):
     # the phone's own WLS baseline in this file is 2.52 m off on average (ground truth at 0.1 m); the raw graph
     # (pseudorange + Doppler) measured 0.71 m through optimise: bound halfway between the two
     assert err.mean() < 1.6, err
+
+
+def test_optimise_mcap_flag_writes_the_run_as_mcap(tmp_path):
+    from graphloc.io.mcap_results import TOPICS, read_results_mcap
+
+    out = tmp_path / "run"
+    r = runner.invoke(app, ["optimise", str(RAW / "gsdc2022_device_gnss.csv"), "-o", str(out), "--mcap"])
+    assert r.exit_code == 0, r.output
+    s = json.loads((out / "summary.json").read_text())
+    msgs, _ = read_results_mcap(out / "results.mcap")
+    assert len(msgs[TOPICS["pose"]]) == s["n_poses"] == 6 and s["mcap_messages"][TOPICS["pose"]] == 6
+    tr = read_trajectory(out / "trajectory.tum")
+    p = msgs[TOPICS["pose"]][-1][1].pose.position
+    assert np.allclose([p.x, p.y, p.z], tr.positions[-1], atol=1e-6)
