@@ -18,11 +18,11 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
-from typing import Iterator, Optional, Sequence
+from typing import Iterator
 
 from ..core.rejections import LogReadError
 from ..types import Stamped
-from .raw_gnss_common import epochs_from_navdata, load_ephemeris
+from .raw_gnss_common import EphemerisSource, epochs_from_navdata
 from .source import LogSource, register_source
 
 __all__ = ["GsdcDeviceGnss", "GsdcDerived2021", "AndroidGnssLoggerRaw", "CODE_FILTERS"]
@@ -93,19 +93,13 @@ class GsdcDerived2021(LogSource):
 
 
 @register_source("android_raw")
-class AndroidGnssLoggerRaw(LogSource):
+class AndroidGnssLoggerRaw(EphemerisSource):
     """GnssLogger text ``Raw`` records; satellite states NaN (no ephemeris offline).
 
     gnss-lib-py's measurement filters (``CODE_FILTERS``) drop bad records; how many is counted as
     ``gnss_lib_py_measurement_filter`` (the file is parsed once more unfiltered to know).
     Old GnssLogger files without ``CodeType`` (v2, 2020) are refused by gnss-lib-py: a clear LogReadError.
     """
-
-    clock = "utc"
-
-    def __init__(self, path: str | Path, nav: Optional[Sequence[str | Path]] = None) -> None:
-        super().__init__(path)
-        self.ephemeris = load_ephemeris(self.path, nav)
 
     @classmethod
     def can_open(cls, path: Path) -> bool:

@@ -15,8 +15,9 @@ import numpy as np
 from ..core.ordering import StampOrder
 from ..core.rejections import LogReadError, Rejections
 from ..types import RawGnssEpoch
+from .source import LogSource
 
-__all__ = ["epochs_from_navdata", "gps_millis_to_unix_s", "load_ephemeris"]
+__all__ = ["EphemerisSource", "epochs_from_navdata", "gps_millis_to_unix_s", "load_ephemeris"]
 
 
 def load_ephemeris(path: Path, nav: Optional[Sequence[str | Path]]):
@@ -108,3 +109,14 @@ def epochs_from_navdata(nav, path: Path, rejections: Rejections, *, unix_s: Opti
         yield RawGnssEpoch(t=float(t_unix[i0]), origin=where, gps_time_s=float(g) / 1000.0,
                            receiver_ecef=r if np.all(np.isfinite(r)) else None,
                            clock_discontinuity=int(d) if np.isfinite(d) else None, **kw)
+
+
+class EphemerisSource(LogSource):
+    """A raw-GNSS log whose records carry no satellite states: they come from RINEX navigation files
+    beside it (or ``nav``), read once when the log is opened."""
+
+    clock = "utc"
+
+    def __init__(self, path: str | Path, nav: Optional[Sequence[str | Path]] = None) -> None:
+        super().__init__(path)
+        self.ephemeris = load_ephemeris(self.path, nav)

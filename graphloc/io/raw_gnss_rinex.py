@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
-from typing import Iterator, Optional, Sequence
+from typing import Iterator
 
 import numpy as np
 
@@ -25,8 +25,8 @@ from ..core.ordering import StampOrder
 from ..core.rejections import LogReadError
 from ..rawgnss.constants import C
 from ..types import RawGnssEpoch, Stamped
-from .raw_gnss_common import gps_millis_to_unix_s, load_ephemeris
-from .source import LogSource, register_source
+from .raw_gnss_common import EphemerisSource, gps_millis_to_unix_s
+from .source import register_source
 
 __all__ = ["RinexObs3", "CODE_PRIORITY"]
 
@@ -45,14 +45,8 @@ _GPS_EPOCH = np.datetime64("1980-01-06T00:00:00", "ns")
 
 
 @register_source("rinex_obs")
-class RinexObs3(LogSource):
+class RinexObs3(EphemerisSource):
     """A RINEX 3 observation file (``.rnx``, ``.??o``) through georinex."""
-
-    clock = "utc"
-
-    def __init__(self, path: str | Path, nav: Optional[Sequence[str | Path]] = None) -> None:
-        super().__init__(path)
-        self.ephemeris = load_ephemeris(self.path, nav)
 
     @classmethod
     def can_open(cls, path: Path) -> bool:
