@@ -55,6 +55,19 @@ def bavaria_drive(out: Path, length: float, columns: int = 450):
     return simulate_urban(out, osm=REPO / "data" / "sim" / "bavaria_small.osm", config=cfg)
 
 
+def sim_urban_config():
+    """The default config with the urban simulator's own mounts (LiDAR, IMU, GNSS antenna) and IMU preintegration."""
+    from graphloc.config import GraphlocConfig
+
+    cfg = GraphlocConfig()
+    cfg.sensors.lidar.extrinsic.xyz = (0.0, 0.0, 1.9)
+    cfg.sensors.imu.extrinsic.xyz = (0.8, 0.2, 0.6)
+    cfg.sensors.imu.orientation = "none"
+    cfg.sensors.imu.preintegration = True
+    cfg.sensors.gnss.lever_arm = (0.3, 0.0, 1.7)
+    return cfg
+
+
 SMALL_TRACK = REPO / "data" / "sim" / "small_track.csv"
 
 

@@ -282,21 +282,15 @@ def test_daemon_replay_reaches_foxglove(tmp_path):
 
 
 def _sim_estimator(tmp_path):
-    from conftest import bavaria_drive
+    from conftest import bavaria_drive, sim_urban_config
 
-    from graphloc.config import GraphlocConfig
     from graphloc.io.source import open_source
     from graphloc.online.estimator import OnlineEstimator
     from priors import load_prior
 
     drive = bavaria_drive(tmp_path / "sim", 80.0)
     prior = load_prior(drive.files["map_published_prior"])
-    cfg = GraphlocConfig()
-    cfg.sensors.lidar.extrinsic.xyz = (0.0, 0.0, 1.9)
-    cfg.sensors.imu.extrinsic.xyz = (0.8, 0.2, 0.6)
-    cfg.sensors.imu.orientation = "none"
-    cfg.sensors.imu.preintegration = True
-    cfg.sensors.gnss.lever_arm = (0.3, 0.0, 1.7)
+    cfg = sim_urban_config()
     est = OnlineEstimator(cfg, ["lidar", "imu", "gnss", "buildings"], datum=prior.datum, prior=prior)
     for m in open_source(drive.bag):
         est.push(m)

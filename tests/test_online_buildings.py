@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import pytest
-from conftest import bavaria_drive
+from conftest import bavaria_drive, sim_urban_config
 
-from graphloc.config import GraphlocConfig
 from graphloc.eval import metrics as M
 from graphloc.io.source import open_source
 from graphloc.io.trajectory_files import read_trajectory
@@ -18,12 +17,7 @@ def drive(tmp_path_factory):
 
 
 def _run(drive, prior, sensors, checks=None):
-    cfg = GraphlocConfig()
-    cfg.sensors.lidar.extrinsic.xyz = (0.0, 0.0, 1.9)
-    cfg.sensors.imu.extrinsic.xyz = (0.8, 0.2, 0.6)
-    cfg.sensors.imu.orientation = "none"
-    cfg.sensors.imu.preintegration = True
-    cfg.sensors.gnss.lever_arm = (0.3, 0.0, 1.7)
+    cfg = sim_urban_config()
     est = OnlineEstimator(cfg, sensors, datum=prior.datum, prior=prior)
     n_kf = 0
     for m in open_source(drive.bag):
