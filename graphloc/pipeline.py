@@ -83,9 +83,6 @@ class OfflinePipeline:
         self.ctx = self.builder.ctx
         self.frontends = self.builder.frontends
         self.pg = self.builder.pg
-        # extra loop candidates (ref keyframe, query keyframe, 4x4 ref_T_query guess), verified like the found ones:
-        # how a bench or test shows that a wrong candidate leaves the map as it was
-        self.loop_injections: list[tuple[int, int, Any]] = []
 
     # -- run ---------------------------------------------------------------------------------
 
@@ -129,12 +126,11 @@ class OfflinePipeline:
         t_loops = time.perf_counter()
         scans = keyframe_scans(sorted(self.frontends.values(), key=lambda f: f.hint_rank), res.values) \
             if self.cfg.loops.enabled else None
-        for r in range(self.cfg.loops.rounds if scans is not None else 0):
+        for _ in range(self.cfg.loops.rounds if scans is not None else 0):
             # a round on the closed estimate: its local maps are straighter and its distance candidates nearer
             if cov is None and self.cfg.smoother.marginals and self.cfg.loops.distance_candidates:
                 cov = smoother.pose_covariances(self.pg, res.values)
-            closed = close_loops(self.cfg, self.pg, res.values, scans, smoother, cov,
-                                 self.loop_injections if r == 0 else ())
+            closed = close_loops(self.cfg, self.pg, res.values, scans, smoother, cov)
             loops = closed.summary() if loops is None else merge_summaries(loops, closed.summary())
             if closed.smoother is None:
                 break

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..types import Trajectory
 
-__all__ = ["write_report", "factor_residuals"]
+__all__ = ["write_report", "factor_residuals", "residual_rms_per_dof"]
 
 
 def factor_residuals(pg, values) -> dict[str, np.ndarray]:

@@ -37,9 +37,15 @@ def build_cone_net(width: int = 8, size: int = PATCH):
 def to_tensor(patches: np.ndarray, size: int = PATCH):
     """(n, H, W, 3) uint8 -> (n, 3, size, size) float in [0, 1], resized (bilinear) if needed."""
     import torch
-    import torch.nn.functional as F
 
     x = torch.as_tensor(np.ascontiguousarray(patches), dtype=torch.float32).permute(0, 3, 1, 2) / 255.0
+    return _resized(x, size)
+
+
+def _resized(x, size: int):
+    """An (n, 3, H, W) tensor at (n, 3, size, size): antialiased bilinear, unchanged when already that size."""
+    import torch.nn.functional as F
+
     if x.shape[-1] != size or x.shape[-2] != size:
         x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
     return x
@@ -66,9 +72,6 @@ class CameraConeClassifier:
     def predict_tensor(self, x) -> np.ndarray:
         """Probabilities (n, 4) for an (n, 3, S, S) float tensor in [0, 1] (resized to the input size if needed)."""
         import torch
-        import torch.nn.functional as F
 
-        if x.shape[-1] != self.size or x.shape[-2] != self.size:
-            x = F.interpolate(x, size=(self.size, self.size), mode="bilinear", align_corners=False, antialias=True)
         with torch.no_grad():
-            return torch.softmax(self.net(x), dim=1).numpy()
+            return torch.softmax(self.net(_resized(x, self.size)), dim=1).numpy()

@@ -56,7 +56,7 @@ def window_boxes(uv: np.ndarray, z: np.ndarray, heights: np.ndarray, fy: float) 
 
 
 def cut_patches(image: np.ndarray, boxes: np.ndarray, size: int) -> np.ndarray:
-    """(n, size, size, 3) float32 RGB in [0, 1]: each window sampled bilinearly at ``size`` x ``size``
+    """(n, 3, size, size) float32 torch tensor, RGB in [0, 1]: each window sampled bilinearly at ``size`` x ``size``
     pixel centres, one torch ``grid_sample`` call for all of them (the rays of ConeCamera's patches
     go through the same points of the window)."""
     import torch
@@ -126,7 +126,7 @@ class CameraColour:
                  max_frame_dt_s: float, min_window_px: float, min_confidence: float, keep_s: float = 2.0) -> None:
         self.clf = classifier
         self.classes = tuple(classifier.meta.get("classes", ("blue", "yellow", "orange", "none")))
-        self.size = int(classifier.meta.get("input_size", 128))
+        self.size = classifier.size
         self.h_small = cone_height
         self.h_big = big_cone_height if big_cone_height is not None else cone_height
         self.mount = mount

@@ -65,6 +65,12 @@ class PreparedMap:
     tree: object  # small_gicp.KdTree
     kdtree: cKDTree
     coarse: tuple  # (PointCloud, KdTree) at COARSE_VOXELS x the resolution, for the coarse stage
+    tree_xy: Optional[cKDTree] = None  # over the points' xy: a planar registration's covariance, built at first use
+
+    def planar_tree(self) -> cKDTree:
+        if self.tree_xy is None:
+            self.tree_xy = cKDTree(self.points[:, :2])
+        return self.tree_xy
 
 
 #: the coarse stage's voxel, in fine voxels: its correspondence distance is coarse_factor times the fine one, and
@@ -141,7 +147,7 @@ def verify(ref: Optional[PreparedMap], query: Optional[PreparedMap], guess: np.n
         return Verification(False, "high_residual", T, ov, rms)
     geo = point_to_plane_information(src, T, ref.points, k=s.cov_neighbours, max_points=s.cov_max_points,
                                      max_distance=4.0 * s.resolution, sigma_floor=s.cov_sigma_floor, planar=s.planar,
-                                     map_tree=cKDTree(ref.points[:, :2]) if s.planar else ref.kdtree)
+                                     map_tree=ref.planar_tree() if s.planar else ref.kdtree)
     if geo.n_used < 6:
         return Verification(False, "degenerate_registration", T, ov, rms)
     return Verification(True, "accepted", T, ov, rms, geo.covariance())

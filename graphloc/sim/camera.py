@@ -20,27 +20,36 @@ import numpy as np
 
 from ..config.sim import CameraConfig
 
-__all__ = ["ConeCamera", "TrackCamera", "CameraShot", "intrinsics"]
+__all__ = ["ConeCamera", "TrackCamera", "CameraShot", "intrinsics", "optical_mount"]
 
 # optical frame (z forward, x right, y down) from the camera body frame (x forward, y left, z up)
 _BODY_T_OPT = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 _SKY = np.array([150.0, 185.0, 230.0])
 
 
-class ConeCamera:
-    def __init__(self, cfg: CameraConfig, world, cone_xyz: np.ndarray, cone_tags: np.ndarray, cone_heights: np.ndarray,
+def optical_mount(body_T_camera: np.ndarray) -> np.ndarray:
+    """body_T_optical of a camera mounted at ``body_T_camera`` (camera body frame: x forward)."""
+    out = np.array(body_T_camera, dtype=np.float64)
+    out[:3, :3] = out[:3, :3] @ _BODY_T_OPT
+    return out
+
+
+class _CameraScene:
+    """What both cameras share: the scene, the cones, the sun, and where each cone centre falls in the image."""
+
+    def __init__(self, cfg: CameraConfig, world, cone_xyz: np.ndarray, cone_heights: np.ndarray,
                  rng: np.random.Generator) -> None:
         self.cfg = cfg
         self.world = world
         self.xyz = cone_xyz
-        self.tags = cone_tags
         self.h = cone_heights
         self.rng = rng
         s = np.asarray(cfg.sun_direction, dtype=np.float64)
         self.sun = s / np.linalg.norm(s)
-        self.skipped_small = 0
 
-    def __call__(self, t: float, world_T_cam: np.ndarray):
+    def _view(self, world_T_cam: np.ndarray):
+        """world_R_optical, the camera position, and each cone centre's pixel (u, v), depth z and window side
+        (px, 1.4 cone heights); ``ok``: in front of the camera and within max_range (u, v, side only valid there)."""
         cfg = self.cfg
         R = world_T_cam[:3, :3] @ _BODY_T_OPT  # world_R_optical
         p = world_T_cam[:3, 3]
@@ -48,9 +57,31 @@ class ConeCamera:
         c_opt = (centre - p) @ R  # optical coordinates
         z = c_opt[:, 2]
         ok = (z > 0.5) & (z < cfg.max_range)
-        u = cfg.fx * c_opt[:, 0] / np.where(ok, z, 1) + cfg.width / 2
-        v = cfg.fy * c_opt[:, 1] / np.where(ok, z, 1) + cfg.height / 2
-        side = 1.4 * self.h * cfg.fy / np.where(ok, z, 1)
+        zs = np.where(ok, z, 1.0)
+        u = cfg.fx * c_opt[:, 0] / zs + cfg.width / 2
+        v = cfg.fy * c_opt[:, 1] / zs + cfg.height / 2
+        side = 1.4 * self.h * cfg.fy / zs
+        return R, p, u, v, z, side, ok
+
+    def _cast(self, p: np.ndarray, D: np.ndarray) -> np.ndarray:
+        """(n, 3) float RGB of rays ``D`` from ``p``: the material hit, shaded by the sun, or the sky."""
+        hits = self.world.cast(np.broadcast_to(p, D.shape), D)
+        col = self.world.colour(hits.material)
+        nrm = hits.normal * np.sign(-np.einsum("ij,ij->i", hits.normal, D))[:, None]
+        shade = 0.35 + 0.65 * np.clip(nrm @ self.sun, 0.0, 1.0)
+        return np.where(hits.hit[:, None], col * shade[:, None], _SKY)
+
+
+class ConeCamera(_CameraScene):
+    def __init__(self, cfg: CameraConfig, world, cone_xyz: np.ndarray, cone_tags: np.ndarray, cone_heights: np.ndarray,
+                 rng: np.random.Generator) -> None:
+        super().__init__(cfg, world, cone_xyz, cone_heights, rng)
+        self.tags = cone_tags
+        self.skipped_small = 0
+
+    def __call__(self, t: float, world_T_cam: np.ndarray):
+        cfg = self.cfg
+        R, p, u, v, z, side, ok = self._view(world_T_cam)
         ok &= (u - side / 2 >= 0) & (u + side / 2 < cfg.width) & (v - side / 2 >= 0) & (v + side / 2 < cfg.height)
         small = ok & (side < 8)
         self.skipped_small += int(small.sum())
@@ -67,12 +98,7 @@ class ConeCamera:
             d_opt = np.column_stack([(pu - cfg.width / 2) / cfg.fx, (pv - cfg.height / 2) / cfg.fy, np.ones(n * n)])
             d = d_opt @ R.T
             rays_d.append(d / np.linalg.norm(d, axis=1, keepdims=True))
-        D = np.vstack(rays_d)
-        hits = self.world.cast(np.broadcast_to(p, D.shape), D)
-        col = self.world.colour(hits.material)
-        nrm = hits.normal * np.sign(-np.einsum("ij,ij->i", hits.normal, D))[:, None]
-        shade = 0.35 + 0.65 * np.clip(nrm @ self.sun, 0.0, 1.0)
-        rgb = np.where(hits.hit[:, None], col * shade[:, None], _SKY)
+        rgb = self._cast(p, np.vstack(rays_d))
         if cfg.pixel_noise_sigma > 0:
             rgb = rgb + self.rng.standard_normal(rgb.shape) * cfg.pixel_noise_sigma
         rgb = np.clip(np.round(rgb), 0, 255).astype(np.uint8).reshape(len(idx), n, n, 3)
@@ -98,7 +124,7 @@ def intrinsics(cfg: CameraConfig) -> np.ndarray:
     return np.array([[cfg.fx, 0.0, cfg.width / 2], [0.0, cfg.fy, cfg.height / 2], [0.0, 0.0, 1.0]])
 
 
-class TrackCamera:
+class TrackCamera(_CameraScene):
     """Full frames of the cone track at CameraConfig's size, plus the patch strip of :class:`ConeCamera`.
 
     Why not ray-cast every pixel: a 640x360 frame is 230k rays, 30 ms of Embree a frame, and almost
@@ -111,15 +137,13 @@ class TrackCamera:
 
     def __init__(self, cfg: CameraConfig, world, cone_xyz: np.ndarray, cone_tags: np.ndarray, cone_heights: np.ndarray,
                  ground_height, rng: np.random.Generator, strip: bool = True) -> None:
-        self.cfg = cfg
-        self.world = world
-        self.xyz = cone_xyz
-        self.h = cone_heights
+        super().__init__(cfg, world, cone_xyz, cone_heights, rng)
         self.ground_height = ground_height
-        self.rng = rng
         self.patches = ConeCamera(cfg, world, cone_xyz, cone_tags, cone_heights, rng) if strip else None
-        s = np.asarray(cfg.sun_direction, dtype=np.float64)
-        self.sun = s / np.linalg.norm(s)
+        from .meshes import material
+
+        # the background's ground colour: the cast ground's shading with its normal straight up
+        self._ground_rgb = world.colour(np.array([material("asphalt")]))[0] * (0.35 + 0.65 * max(self.sun[2], 0.0))
         u, v = np.meshgrid(np.arange(cfg.width) + 0.5, np.arange(cfg.height) + 0.5, indexing="xy")
         d = np.stack([(u - cfg.width / 2) / cfg.fx, (v - cfg.height / 2) / cfg.fy, np.ones_like(u)], axis=-1)
         self._rays_opt = (d / np.linalg.norm(d, axis=-1, keepdims=True)).reshape(-1, 3)
@@ -137,26 +161,15 @@ class TrackCamera:
     def frame(self, world_T_cam: np.ndarray) -> np.ndarray:
         """The (height, width, 3) uint8 RGB image seen from ``world_T_cam`` (camera body frame: x forward)."""
         cfg = self.cfg
-        R = world_T_cam[:3, :3] @ _BODY_T_OPT
-        p = world_T_cam[:3, 3]
+        R, p, u, v, _, side, ok = self._view(world_T_cam)
         D = self._rays_opt @ R.T
         zg = float(np.asarray(self.ground_height(p[None, :2])).reshape(-1)[0])
         down = D[:, 2] < -1e-6
         s = np.where(down, (zg - p[2]) / np.where(down, D[:, 2], -1.0), np.inf)
         ground = down & (s < 500.0)
-        from .meshes import material
-
-        g = self.world.colour(np.array([material("asphalt")]))[0] * (0.35 + 0.65 * max(self.sun[2], 0.0))
-        rgb = np.where(ground[:, None], g, _SKY).reshape(cfg.height, cfg.width, 3)
+        rgb = np.where(ground[:, None], self._ground_rgb, _SKY).reshape(cfg.height, cfg.width, 3)
         # windows around the cones in view, ray-cast at full resolution
-        centre = self.xyz + np.column_stack([np.zeros((len(self.xyz), 2)), 0.5 * self.h])
-        c_opt = (centre - p) @ R
-        z = c_opt[:, 2]
-        ok = (z > 0.5) & (z < cfg.max_range)
-        zs = np.where(ok, z, 1.0)
-        u = cfg.fx * c_opt[:, 0] / zs + cfg.width / 2
-        v = cfg.fy * c_opt[:, 1] / zs + cfg.height / 2
-        half = 0.7 * self.h * cfg.fy / zs
+        half = side / 2
         ok &= (u + half > 0) & (u - half < cfg.width) & (v + half > 0) & (v - half < cfg.height)
         mask = np.zeros((cfg.height, cfg.width), dtype=bool)
         for i in np.where(ok)[0]:
@@ -166,12 +179,7 @@ class TrackCamera:
         self.cone_windows += int(ok.sum())
         flat = mask.ravel()
         if flat.any():
-            Dm = D[flat]
-            hits = self.world.cast(np.broadcast_to(p, Dm.shape), Dm)
-            col = self.world.colour(hits.material)
-            nrm = hits.normal * np.sign(-np.einsum("ij,ij->i", hits.normal, Dm))[:, None]
-            shade = 0.35 + 0.65 * np.clip(nrm @ self.sun, 0.0, 1.0)
-            rgb.reshape(-1, 3)[flat] = np.where(hits.hit[:, None], col * shade[:, None], _SKY)
+            rgb.reshape(-1, 3)[flat] = self._cast(p, D[flat])
         if cfg.pixel_noise_sigma > 0:
             rgb = rgb + self.rng.standard_normal(rgb.shape, dtype=np.float32) * cfg.pixel_noise_sigma
         return np.clip(np.round(rgb), 0, 255).astype(np.uint8)

@@ -91,11 +91,9 @@ def run_sensors(cfg, sc, out: Path, outage: Optional[tuple[float, float, float]]
         if camera is not None:
             frames["camera"] = cfg.camera.mount.matrix()
             if cfg.camera.frames:
-                from .camera import _BODY_T_OPT
+                from .camera import optical_mount
 
-                opt = np.eye(4)
-                opt[:3, :3] = _BODY_T_OPT
-                frames[cfg.camera.optical_frame] = frames["camera"] @ opt  # base_link_T_optical
+                frames[cfg.camera.optical_frame] = optical_mount(frames["camera"])  # base_link_T_optical
         bw.tf_static(topics["tf_static"], to_ns(T0), "base_link", frames)
         av = cfg.imu.accel_noise_density ** 2 * cfg.imu.rate_hz
         gv = cfg.imu.gyro_noise_density ** 2 * cfg.imu.rate_hz
