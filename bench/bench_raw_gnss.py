@@ -93,9 +93,9 @@ def _gsdc(name: str, epochs: list, gt_t: np.ndarray, gt_ecef: np.ndarray, fixes:
             wls_vs_base.append(float(np.linalg.norm((ep.enu - frame.to_enu(raw.receiver_ecef))[:2])))
         rows["our single-epoch WLS"].append(err(ep.t, ep.enu))
     for label, (f, _, v) in results.items():
+        f_frame = EnuFrame(f.context.datum)
         for ep in f.attached():
-            rows[label].append(err(ep.t, frame.to_enu(EnuFrame(f.context.datum).to_ecef(
-                v.atPose3(X(ep.key_index)).translation()))))
+            rows[label].append(err(ep.t, frame.to_enu(f_frame.to_ecef(v.atPose3(X(ep.key_index)).translation()))))
     for t, ecef in fixes.items():
         # fixes are stamped on whole seconds, the ground truth at .442: the nearest within 0.5 s (the phone stands still)
         rows["phone's own fixes (loosely coupled input)"].append(err(t, frame.to_enu(ecef), tol=0.5))

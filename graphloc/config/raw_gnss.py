@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from .base import RobustName, Section, Vec3
+from .base import Section, Vec3
 
 __all__ = ["RawGnssConfig"]
 
@@ -31,7 +31,7 @@ class RawGnssConfig(Section):
     elevation_weighting: bool = Field(True, description="sigma / sin(elevation): low satellites carry more multipath")
     doppler: bool = Field(True, description="add range-rate factors (velocity and clock drift) where the source has them")
     range_rate_sigma_floor_mps: float = Field(0.5, gt=0.0)
-    robust: RobustName = "huber"
+    robust: Literal["none", "huber", "cauchy"] = Field("huber", description="per-satellite kernel (inside the factor)")
     robust_k: float = Field(1.5, gt=0.0, description="kernel width in sigmas, per satellite")
     # receiver clock and motion model
     clock_bias_rw_mps: float = Field(10.0, gt=0.0, description="random walk of the clock bias around drift*dt [m/sqrt(s)]")

@@ -34,8 +34,8 @@ from ..core.ordering import StampOrder
 from ..geo import Datum
 from ..graph.pose_graph import PoseGraph, V, X
 from ..rawgnss import line_of_sight as los
-from ..rawgnss.factors import clock_factor, cv_position_factor, pseudorange_factor, range_rate_factor
-from ..rawgnss.frames import EnuFrame, ecef_to_geodetic
+from ..rawgnss.factors import clock_factor, cv_position_factor, pseudorange_error, pseudorange_factor, range_rate_factor
+from ..rawgnss.frames import EnuFrame
 from ..rawgnss.screening import ScreenedEpoch, screen_epoch
 from ..types import RawGnssEpoch, Stamped
 from .base import Export, Frontend, FrontendContext
@@ -128,8 +128,7 @@ class RawGnssFrontend(Frontend):
             self.rejections.add("epoch_no_satellite_left", msg.origin)
             return
         if self.context.datum is None:
-            lat, lon, h = ecef_to_geodetic(scr.position_ecef)
-            self.context.datum = Datum(float(lat), float(lon), float(h))
+            self.context.datum = EnuFrame.at_ecef(scr.position_ecef).datum
         if self._frame is None or self._frame.datum != self.context.datum:
             self._frame = EnuFrame(self.context.datum)
         ep = _Epoch(msg.t, self._n_epochs, scr, msg.origin)
@@ -257,7 +256,7 @@ class RawGnssFrontend(Frontend):
         ep.factor = pg.add(pseudorange_factor(X(ep.key_index), bkeys, ep.sat_enu[idx], ep.scr.rho_m[idx], ep.sigma[idx],
                                               col, ep.lever, c.robust, c.robust_k), self.tag, t=ep.t, origin=ep.origin,
                            satellites=int(len(idx)))
-        self._add_doppler(pg, ep, ep.key_index, ep.lever, _drift_key(ep.index))
+        self._add_doppler(pg, ep)
 
     def _drift_guess(self, ep: _Epoch, prev: Optional[_Epoch]) -> float:
         if prev is None or not prev.bias0 or not ep.bias0:
@@ -268,8 +267,9 @@ class RawGnssFrontend(Frontend):
         g = sorted(common)[0]
         return (ep.bias0[g] - prev.bias0[g]) / max(ep.t - prev.t, 1e-3)
 
-    def _add_doppler(self, pg: PoseGraph, ep: _Epoch, k: int, lever: np.ndarray, dkey: int) -> None:
+    def _add_doppler(self, pg: PoseGraph, ep: _Epoch) -> None:
         c = self.cfg
+        k = ep.key_index
         ep.doppler_factor = None
         rr = ep.scr.epoch.range_rate_mps
         idx = np.flatnonzero(ep.used & np.isfinite(rr) & np.all(np.isfinite(ep.scr.epoch.sat_vel_ecef), axis=1))
@@ -294,8 +294,8 @@ class RawGnssFrontend(Frontend):
         sig = np.maximum(sig, c.range_rate_sigma_floor_mps) * np.where(ep.decision[idx] == los.NLOS, c.nlos_sigma_scale, 1.0)
         # satellite clock drift is added to the measured rate, as the satellite clock is to the range
         rr_c = rr[idx] + np.where(np.isfinite(ep.scr.epoch.sat_clock_drift_mps[idx]), ep.scr.epoch.sat_clock_drift_mps[idx], 0.0)
-        ep.doppler_factor = pg.add(range_rate_factor(X(k), vkey, dkey, ep.sat_enu[idx], ep.sat_vel_enu[idx], rr_c, sig,
-                                                     lever, c.robust, c.robust_k), self.tag + "_doppler", t=ep.t,
+        ep.doppler_factor = pg.add(range_rate_factor(X(k), vkey, _drift_key(ep.index), ep.sat_enu[idx], ep.sat_vel_enu[idx],
+                                                     rr_c, sig, ep.lever, c.robust, c.robust_k), self.tag + "_doppler", t=ep.t,
                                    origin=ep.origin)
 
     def _add_clock(self, pg: PoseGraph, ep: _Epoch, prev: Optional[_Epoch], dkey: int) -> None:
@@ -443,8 +443,6 @@ class RawGnssFrontend(Frontend):
 
     def residuals(self, values: gtsam.Values) -> np.ndarray:
         """Per used satellite: pseudorange residual (m) at the estimate, all epochs concatenated."""
-        from ..rawgnss.factors import pseudorange_error
-
         out = []
         for ep in self.attached():
             idx = np.flatnonzero(ep.used)

@@ -97,7 +97,7 @@ class AndroidGnssLoggerRaw(EphemerisSource):
     """GnssLogger text ``Raw`` records; satellite states NaN (no ephemeris offline).
 
     gnss-lib-py's measurement filters (``CODE_FILTERS``) drop bad records; how many is counted as
-    ``gnss_lib_py_measurement_filter`` (the file is parsed once more unfiltered to know).
+    ``gnss_lib_py_measurement_filter`` (the rows before and after its filter step, in one parse).
     Old GnssLogger files without ``CodeType`` (v2, 2020) are refused by gnss-lib-py: a clear LogReadError.
     """
 
@@ -110,9 +110,16 @@ class AndroidGnssLoggerRaw(EphemerisSource):
         from gnss_lib_py.parsers.android import AndroidRawGnss
 
         self.rejections = self._new_rejections()
-        nav = _parse(self.path, AndroidRawGnss, filter_measurements=True, measurement_filters=CODE_FILTERS)
-        n_all = len(_parse(self.path, AndroidRawGnss, filter_measurements=False))
-        self.rejections.add("gnss_lib_py_measurement_filter", self.path.name, n_all - len(nav))
+        class Counted(AndroidRawGnss):
+            n_unfiltered = 0
+
+            def filter_raw_measurements(self, t_rx_secs):
+                self.n_unfiltered = len(self)
+                super().filter_raw_measurements(t_rx_secs)
+
+        Counted.__name__ = AndroidRawGnss.__name__  # what a parse error names
+        nav = _parse(self.path, Counted, filter_measurements=True, measurement_filters=CODE_FILTERS)
+        self.rejections.add("gnss_lib_py_measurement_filter", self.path.name, nav.n_unfiltered - len(nav))
         unix = nav["unix_millis"].astype(float) / 1000.0
         for ep in epochs_from_navdata(nav, self.path, self.rejections, unix_s=unix,
                                       range_rate="PseudorangeRateMetersPerSecond",

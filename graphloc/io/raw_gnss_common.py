@@ -20,7 +20,7 @@ from .source import LogSource
 __all__ = ["EphemerisSource", "epochs_from_navdata", "gps_millis_to_unix_s", "load_ephemeris"]
 
 
-def load_ephemeris(path: Path, nav: Optional[Sequence[str | Path]]):
+def load_ephemeris(nav: Optional[Sequence[str | Path]]):
     """Broadcast ephemeris from the user's local RINEX navigation files (None: none given); a bad one is a clear
     error naming it."""
     if not nav:
@@ -89,10 +89,11 @@ def epochs_from_navdata(nav, path: Path, rejections: Rejections, *, unix_s: Opti
     rx = np.stack([_row(nav, r, n) for r in receiver_rows], axis=1)
     disc = _row(nav, discontinuity, n) if discontinuity else np.full(n, np.nan)
     order = StampOrder()
-    _, first = np.unique(gms, return_index=True)
-    for k, i0 in enumerate(sorted(first)):
+    _, first, inverse, counts = np.unique(gms, return_index=True, return_inverse=True, return_counts=True)
+    rows_of = np.split(np.argsort(inverse.reshape(-1), kind="stable"), np.cumsum(counts)[:-1])  # per time, file order
+    for k, u in enumerate(np.argsort(first)):
+        i0, sel = first[u], rows_of[u]
         g = gms[i0]
-        sel = np.flatnonzero(gms == g)
         where = f"{path.name}:epoch{k}@gps_ms={g:.0f}"
         if not np.isfinite(g) or not np.isfinite(t_unix[i0]):
             rejections.add("bad_time", where)
@@ -119,4 +120,4 @@ class EphemerisSource(LogSource):
 
     def __init__(self, path: str | Path, nav: Optional[Sequence[str | Path]] = None) -> None:
         super().__init__(path)
-        self.ephemeris = load_ephemeris(self.path, nav)
+        self.ephemeris = load_ephemeris(nav)

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..core.ordering import StampOrder
 from ..core.rejections import LogReadError
-from ..rawgnss.constants import C
+from ..rawgnss.constants import SIGNAL_FREQ_HZ, C
 from ..types import RawGnssEpoch, Stamped
 from .raw_gnss_common import EphemerisSource, gps_millis_to_unix_s
 from .source import register_source
@@ -31,15 +31,15 @@ from .source import register_source
 __all__ = ["RinexObs3", "CODE_PRIORITY"]
 
 _SYS = {"G": "gps", "R": "glonass", "E": "galileo", "C": "beidou", "J": "qzss", "S": "sbas", "I": "irnss"}
-# (observation code, signal name, carrier Hz) in order of preference, primary band only
-CODE_PRIORITY: dict[str, tuple[tuple[str, str, float], ...]] = {
-    "G": (("C1C", "l1", 1575.42e6), ("C1W", "l1", 1575.42e6), ("C1P", "l1", 1575.42e6), ("C1X", "l1", 1575.42e6)),
-    "R": (("C1C", "g1", 1602.0e6), ("C1P", "g1", 1602.0e6)),
-    "E": (("C1C", "e1", 1575.42e6), ("C1X", "e1", 1575.42e6), ("C1B", "e1", 1575.42e6)),
-    "C": (("C2I", "b1i", 1561.098e6), ("C1P", "b1c", 1575.42e6), ("C1X", "b1c", 1575.42e6)),
-    "J": (("C1C", "j1", 1575.42e6), ("C1X", "j1", 1575.42e6)),
-    "S": (("C1C", "l1", 1575.42e6),),
-    "I": (("C5A", "i5", 1176.45e6),),
+# (observation code, signal name) in order of preference, primary band only; carriers from SIGNAL_FREQ_HZ
+CODE_PRIORITY: dict[str, tuple[tuple[str, str], ...]] = {
+    "G": (("C1C", "l1"), ("C1W", "l1"), ("C1P", "l1"), ("C1X", "l1")),
+    "R": (("C1C", "g1"), ("C1P", "g1")),
+    "E": (("C1C", "e1"), ("C1X", "e1"), ("C1B", "e1")),
+    "C": (("C2I", "b1i"), ("C1P", "b1c"), ("C1X", "b1c")),
+    "J": (("C1C", "j1"), ("C1X", "j1")),
+    "S": (("C1C", "l1"),),
+    "I": (("C5A", "i5"),),
 }
 _GPS_EPOCH = np.datetime64("1980-01-06T00:00:00", "ns")
 
@@ -73,6 +73,8 @@ class RinexObs3(EphemerisSource):
         if ds.attrs.get("rinextype") != "obs":
             raise LogReadError(self.path, f"not an observation file (georinex says {ds.attrs.get('rinextype')!r})")
         svs = [str(s) for s in ds["sv"].values]
+        obs = {str(v): np.asarray(ds[v].values) for v in ds.data_vars}  # (time, sv) each, read out of xarray once
+        codes = [a for v, a in obs.items() if v.startswith("C")]
         order = StampOrder()
         for k, tt in enumerate(ds["time"].values):
             gps_s = float((np.datetime64(tt, "ns") - _GPS_EPOCH) / np.timedelta64(1, "ns")) * 1e-9
@@ -80,17 +82,17 @@ class RinexObs3(EphemerisSource):
             rows = []
             for j, sv in enumerate(svs):
                 sys_ = sv[0]
-                for code, sig, f in CODE_PRIORITY.get(sys_, ()):
-                    if code in ds and np.isfinite(ds[code].values[k, j]):
+                for code, sig in CODE_PRIORITY.get(sys_, ()):
+                    if code in obs and np.isfinite(obs[code][k, j]):
                         dop = "D" + code[1:]
                         snr = "S" + code[1:]
-                        d = float(ds[dop].values[k, j]) if dop in ds else float("nan")
-                        s = float(ds[snr].values[k, j]) if snr in ds else float("nan")
-                        rows.append((_SYS.get(sys_, "unknown"), int(sv[1:]), sig, float(ds[code].values[k, j]),
-                                     -d * C / f, s))
+                        d = float(obs[dop][k, j]) if dop in obs else float("nan")
+                        s = float(obs[snr][k, j]) if snr in obs else float("nan")
+                        rows.append((_SYS.get(sys_, "unknown"), int(sv[1:]), sig, float(obs[code][k, j]),
+                                     -d * C / SIGNAL_FREQ_HZ[sig], s))
                         break
                 else:
-                    if any(np.isfinite(ds[v].values[k, j]) for v in ds.data_vars if v.startswith("C")):
+                    if any(np.isfinite(a[k, j]) for a in codes):
                         self.rejections.add("rinex_no_code", f"{where}:{sv}")
             if not rows:
                 continue

@@ -28,8 +28,8 @@ from ..core.ordering import StampOrder
 from ..core.rejections import LogReadError
 from ..rawgnss.constants import C, signal_frequency
 from ..types import RawGnssEpoch, Stamped
-from .raw_gnss_common import epochs_from_navdata, gps_millis_to_unix_s, load_ephemeris
-from .source import LogSource, register_source
+from .raw_gnss_common import EphemerisSource, epochs_from_navdata, gps_millis_to_unix_s
+from .source import register_source
 
 __all__ = ["UbxRawx", "SmartLocCsv", "UBX_GNSS", "ubx_signal"]
 
@@ -59,15 +59,12 @@ def _range_rate(doppler_hz: np.ndarray, signal: np.ndarray, glo_slot: np.ndarray
 
 
 @register_source("ubx")
-class UbxRawx(LogSource):
+class UbxRawx(EphemerisSource):
     """A u-blox binary log: one RawGnssEpoch per ``RXM-RAWX`` (other UBX/NMEA messages are skipped, counted)."""
 
-    clock = "utc"
-
     def __init__(self, path: str | Path, nav: Optional[Sequence[str | Path]] = None) -> None:
-        super().__init__(path)
+        super().__init__(path, nav)
         self.skipped: dict[str, int] = {}
-        self.ephemeris = load_ephemeris(self.path, nav)
 
     @classmethod
     def can_open(cls, path: Path) -> bool:
@@ -134,14 +131,11 @@ class UbxRawx(LogSource):
 
 
 @register_source("smartloc")
-class SmartLocCsv(LogSource):
+class SmartLocCsv(EphemerisSource):
     """smartLoc RAWX CSV (gnss-lib-py ``SmartLocRaw``), NLOS labels kept in ``nlos_labels``."""
 
-    clock = "utc"
-
     def __init__(self, path: str | Path, nav: Optional[Sequence[str | Path]] = None) -> None:
-        super().__init__(path)
-        self.ephemeris = load_ephemeris(self.path, nav)
+        super().__init__(path, nav)
         self.nlos_labels: dict[float, np.ndarray] = {}
         self.ground_truth: dict[float, tuple[float, float, float]] = {}  # t -> lat, lon, h (bench use only)
 
@@ -174,9 +168,14 @@ class SmartLocCsv(LogSource):
         rr = _range_rate(np.asarray(nav["doppler_hz"], dtype=np.float64), sig, slot)
         rr_sig = np.abs(_range_rate(np.asarray(nav["doppler_sigma_hz"], dtype=np.float64), sig, slot))
         gt = np.stack([np.asarray(nav[r], dtype=np.float64) for r in ("lat_rx_gt_deg", "lon_rx_gt_deg", "alt_rx_gt_m")], 1)
-        for ep in epochs_from_navdata(nav, self.path, self.rejections,
-                                      extra=lambda sel: {"range_rate_mps": rr[sel], "range_rate_sigma_mps": rr_sig[sel]}):
-            sel = np.flatnonzero(np.asarray(nav["gps_millis"], dtype=np.float64) == ep.gps_time_s * 1000.0)
+        rows: list[np.ndarray] = []  # the rows of the epoch being yielded, as epochs_from_navdata grouped them
+
+        def extra(sel: np.ndarray) -> dict:
+            rows[:] = [sel]
+            return {"range_rate_mps": rr[sel], "range_rate_sigma_mps": rr_sig[sel]}
+
+        for ep in epochs_from_navdata(nav, self.path, self.rejections, extra=extra):
+            sel = rows[0]
             self.nlos_labels[ep.t] = labels[sel]
             self.ground_truth[ep.t] = tuple(float(v) for v in gt[sel[0]])
             yield ep if self.ephemeris is None else self.ephemeris.fill(ep)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .constants import F_L1, OMEGA_E, C
+from .constants import F_L1, OMEGA_E
 
 __all__ = ["earth_rotation", "tropo_saastamoinen", "iono_single_layer"]
 
@@ -33,10 +33,6 @@ def earth_rotation(sat_ecef: np.ndarray, travel_time_s: np.ndarray) -> np.ndarra
     out[:, 0] = c * p[:, 0] + s * p[:, 1]
     out[:, 1] = -s * p[:, 0] + c * p[:, 1]
     return out
-
-
-def travel_time(pseudorange_m: np.ndarray, rx_clock_m: np.ndarray | float = 0.0) -> np.ndarray:
-    return (np.asarray(pseudorange_m, dtype=np.float64) - rx_clock_m) / C
 
 
 def tropo_saastamoinen(el_rad: np.ndarray, height_m: float, lat_rad: float, humidity: float = 0.5) -> np.ndarray:
@@ -59,5 +55,3 @@ def iono_single_layer(el_rad: np.ndarray, freq_hz: np.ndarray, zenith_l1_m: floa
     obliq = 1.0 / np.sqrt(1.0 - (_RE * np.cos(el) / (_RE + _SHELL)) ** 2)
     return zenith_l1_m * obliq * (F_L1 / np.asarray(freq_hz, dtype=np.float64)) ** 2
 
-
-__all__ += ["travel_time"]

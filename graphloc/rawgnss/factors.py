@@ -24,28 +24,14 @@ from typing import Sequence
 import gtsam
 import numpy as np
 
+from ..lines.factor import robust_residual
+
 __all__ = ["kernel_sqrt", "pseudorange_factor", "range_rate_factor", "clock_factor", "cv_position_factor",
            "pseudorange_error"]
 
 def kernel_sqrt(z: np.ndarray, kernel: str, k: float) -> tuple[np.ndarray, np.ndarray]:
-    """Robustified whitened residual and its derivative d e'/d z, per row."""
-    z = np.asarray(z, dtype=np.float64)
-    if kernel == "none":
-        return z, np.ones_like(z)
-    a = np.abs(z)
-    if kernel == "huber":
-        big = a > k
-        e = np.where(big, np.sign(z) * np.sqrt(np.maximum(2 * k * a - k * k, 0.0)), z)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            de = np.where(big, k / np.abs(e), 1.0)
-        return e, de
-    if kernel == "cauchy":
-        L = np.log1p((z / k) ** 2)
-        e = np.sign(z) * k * np.sqrt(L)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            de = np.where(a > 1e-9, z / (k * np.sqrt(L) * (1 + (z / k) ** 2)) * np.sign(z), 1.0)
-        return e, de
-    raise ValueError(f"robust kernel {kernel!r} not available per satellite: use none, huber or cauchy")
+    """Robustified whitened residual and its derivative d e'/d z, per row (the line factor's per-residual kernel)."""
+    return robust_residual(z, kernel, k)
 
 def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])

@@ -9,17 +9,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 from pyproj import Transformer
 
 from ..geo import Datum
 
-__all__ = ["EnuFrame", "geodetic_to_ecef", "ecef_to_geodetic"]
+__all__ = ["EnuFrame", "geodetic_to_ecef", "ecef_to_geodetic", "az_el"]
 
 
+@lru_cache(maxsize=1)
 def _cart() -> Transformer:
+    """Built once: screening converts every epoch's solution."""
     return Transformer.from_pipeline("+proj=cart +ellps=WGS84")
 
 
@@ -76,6 +78,3 @@ def az_el(rx_enu: np.ndarray, sat_enu: np.ndarray) -> tuple[np.ndarray, np.ndarr
     az = np.arctan2(d[:, 0], d[:, 1]) % (2 * np.pi)
     el = np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1]))
     return az, el
-
-
-__all__ += ["az_el"]

@@ -11,6 +11,7 @@ stands in, so a canyon epoch with two or three satellites still reaches the grap
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -20,7 +21,7 @@ from ..config.raw_gnss import RawGnssConfig
 from ..types import RawGnssEpoch
 from .constants import C, clock_group, signal_frequency
 from .corrections import earth_rotation, iono_single_layer, tropo_saastamoinen
-from .frames import EnuFrame, az_el, ecef_to_geodetic
+from .frames import EnuFrame, az_el
 from .wls import WlsResult, solve_wls
 
 __all__ = ["ScreenedEpoch", "screen_epoch", "REASONS"]
@@ -111,9 +112,8 @@ def screen_epoch(ep: RawGnssEpoch, cfg: RawGnssConfig, approx_ecef: Optional[np.
     vel_r = earth_rotation(vel, tau)
     az, el = az_el(np.zeros(3), frame.to_enu(sat_r))
     reason[(reason == "") & (el < np.radians(cfg.elevation_mask_deg))] = "below_elevation_mask"
-    lat, _, h = ecef_to_geodetic(pos)
     no_tropo = ~np.isfinite(tropo)
-    tropo[no_tropo] = tropo_saastamoinen(el[no_tropo], float(h), float(np.radians(lat)))
+    tropo[no_tropo] = tropo_saastamoinen(el[no_tropo], frame.datum.h0, math.radians(frame.datum.lat0))
     no_iono = ~np.isfinite(iono)
     iono[no_iono] = iono_single_layer(el[no_iono], signal_frequency(ep.signal[no_iono]), cfg.iono_zenith_l1_m)
     if cfg.elevation_weighting:
