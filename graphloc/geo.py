@@ -56,6 +56,15 @@ class Datum:
     def _forward(self) -> Transformer:
         return Transformer.from_pipeline(self.pipeline)
 
+    def ecef_R_enu(self) -> np.ndarray:
+        """Columns: the east, north and up axes of this ENU frame in ECEF (geodetic latitude, WGS84): what
+        turns a direction between two datums' frames, or a satellite's ECEF vector into this frame."""
+        la, lo = np.radians(self.lat0), np.radians(self.lon0)
+        sl, cl, so, co = np.sin(la), np.cos(la), np.sin(lo), np.cos(lo)
+        return np.array([[-so, -sl * co, cl * co],
+                         [co, -sl * so, cl * so],
+                         [0.0, cl, sl]])
+
     def to_enu(self, lat: Any, lon: Any, h: Any = 0.0) -> np.ndarray:
         """Degrees/metres -> local ENU metres, shape (..., 3)."""
         lat_a, lon_a, h_a = np.broadcast_arrays(

@@ -30,18 +30,9 @@ class FrameError(ValueError):
     """Two trajectories whose frames cannot be related (or a datum that contradicts a recorded one)."""
 
 
-def _ecef_R_enu(d: Datum) -> np.ndarray:
-    """Columns: the east, north and up axes of ``d``'s ENU frame in ECEF (geodetic latitude, WGS84)."""
-    la, lo = np.radians(d.lat0), np.radians(d.lon0)
-    sl, cl, so, co = np.sin(la), np.cos(la), np.sin(lo), np.cos(lo)
-    return np.array([[-so, -sl * co, cl * co],
-                     [co, -sl * so, cl * so],
-                     [0.0, cl, sl]])
-
-
 def enu_rotation(src: Datum, dst: Datum) -> np.ndarray:
     """R with v_dst = R v_src for a direction v given in ``src``'s ENU axes and wanted in ``dst``'s."""
-    return _ecef_R_enu(dst).T @ _ecef_R_enu(src)
+    return dst.ecef_R_enu().T @ src.ecef_R_enu()
 
 
 def same_datum(a: Optional[Datum], b: Optional[Datum]) -> bool:

@@ -7,7 +7,6 @@ the Datum's PROJ pipeline in the tests), cheap for every satellite of every epoc
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
@@ -49,9 +48,7 @@ class EnuFrame:
 
     @cached_property
     def R(self) -> np.ndarray:
-        lat, lon = math.radians(self.datum.lat0), math.radians(self.datum.lon0)
-        sl, cl, sp, cp = math.sin(lon), math.cos(lon), math.sin(lat), math.cos(lat)
-        return np.array([[-sl, cl, 0.0], [-sp * cl, -sp * sl, cp], [cp * cl, cp * sl, sp]])
+        return self.datum.ecef_R_enu().T
 
     def to_enu(self, ecef: np.ndarray) -> np.ndarray:
         return (np.asarray(ecef, dtype=np.float64) - self.origin) @ self.R.T
