@@ -126,9 +126,9 @@ def calibrate_obs_scale(vp, drift: Optional[DriftModel], n_poses: int = 600, inl
     res = np.array([r for _, r in rows])
     keep = np.linalg.norm(res, axis=1) < inlier_m
     trees = np.array([j for j, _ in rows])[keep]
-    counts = np.unique(trees, return_counts=True)[1]
+    ids, counts = np.unique(trees, return_counts=True)
     seen = counts[counts >= 2]  # a tree seen once fits its sighting exactly: no information on the noise
-    ss = float(np.sum(res[keep][np.isin(trees, np.unique(trees)[counts >= 2])] ** 2))
+    ss = float(np.sum(res[keep][np.isin(trees, ids[counts >= 2])] ** 2))
     sigma = float(np.sqrt(ss / (2 * seen.sum() - 2 * len(seen))))
     return sigma ** 2 / float(np.median(vp.obs_cov[:, 0, 0])), sigma
 

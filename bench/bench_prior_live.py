@@ -46,12 +46,14 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from graphloc.cli import _kinds_in, _log_extrinsics, _open_log  # noqa: E402  (exactly the optimise command's log opening)
+from graphloc.cli import _log_extrinsics  # noqa: E402  (exactly the optimise command's log opening)
 from graphloc.config import load_config  # noqa: E402
 from graphloc.eval.report import factor_residuals, residual_rms_per_dof  # noqa: E402
 from graphloc.frontend.registry import SENSOR_KINDS, with_prior_lines  # noqa: E402
 from graphloc.io.trajectory_files import read_trajectory, write_trajectory  # noqa: E402
 from graphloc.lines.evaluation import outage_window_times, prior_from_polygons  # noqa: E402
+from graphloc.optimise_run import kinds_in as _kinds_in  # noqa: E402
+from graphloc.optimise_run import open_log as _open_log  # noqa: E402
 from graphloc.pipeline import OfflinePipeline  # noqa: E402
 
 RUNS = ("no_prior", "prior", "offset_known")

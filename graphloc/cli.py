@@ -67,21 +67,12 @@ def _print_eval(res: dict) -> None:
 
 def _gt_datum(text: Optional[str]):
     """--gt-datum LAT,LON,ALT as a Datum (a bad one is a one-line error)."""
-    if text is None:
-        return None
-    from .geo import Datum
+    from .optimise_run import OptimiseError, parse_gt_datum
 
     try:
-        return Datum.parse(text)
-    except ValueError as exc:
-        _fail(f"--gt-datum: {exc}")
-
-
-def _read_reference(gt: Path, gt_datum):
-    """The reference trajectory with its datum: its own record, the simulator's manifest.json beside it, --gt-datum."""
-    from .optimise_run import read_reference
-
-    return read_reference(gt, gt_datum)
+        return parse_gt_datum(text)
+    except OptimiseError as exc:
+        _fail(str(exc))
 
 
 def _print_relations(res: dict) -> None:
@@ -115,6 +106,7 @@ def eval_cmd(
     """ATE (absolute and SE3-aligned), RPE, KITTI and RIT relative errors, the ordered-NN distance; or the relation error."""
     from .core.rejections import LogReadError
     from .eval.evaluate import evaluate, evaluate_relations, load_estimate
+    from .optimise_run import read_reference
 
     if align not in ("se3", "sim3", "none"):
         _fail(f"--align must be se3, sim3 or none, not {align!r}")
@@ -125,7 +117,7 @@ def eval_cmd(
             res = evaluate_relations(estimate, gt)
             _print_relations(res)
         else:
-            reference = _read_reference(gt, datum)
+            reference = read_reference(gt, datum)
             res = evaluate(estimate, reference, align=align, max_dt=max_dt, rpe_delta=rpe_delta, rpe_unit=rpe_unit)
             _print_eval(res)
             if plot is not None:
@@ -216,21 +208,6 @@ def _print_topics_and_mounts(log: Path, src, frames: dict[str, str]) -> None:
         _log_extrinsics(log, cfg, use, frames, src)  # prints each mount's source (log, config or a default, warned)
 
 
-def _open_log(log: Path, cfg):
-    """The log's reader as ``graphloc optimise`` opens it (kept here for the benches that reuse it)."""
-    from .optimise_run import open_log
-
-    return open_log(log, cfg)
-
-
-def _kinds_in(log: Path, cfg, head: int = 20000, geodetic: Optional[list] = None,
-              frames: Optional[dict] = None, span: Optional[list] = None) -> set[str]:
-    """Message kinds of a log from its first messages (:func:`graphloc.optimise_run.kinds_in`)."""
-    from .optimise_run import kinds_in
-
-    return kinds_in(log, cfg, head, geodetic=geodetic, frames=frames, span=span)
-
-
 def _log_extrinsics(log: Path, cfg, sensors: list[str], frames: dict[str, str], src=None):
     """Sensor mounts the config leaves open, from the log's /tf_static, each one's source said on this console
     (:func:`graphloc.optimise_run.log_extrinsics`)."""
@@ -268,7 +245,7 @@ def optimise_cmd(
         optimise_log(log, out, config=config, prior=prior, sensors=sensors, gt=gt, gt_datum=gt_datum,
                      overwrite=overwrite, console=console, err_console=err_console, mcap=mcap)
     except OptimiseError as exc:
-        _fail(exc.message, exc.code)
+        _fail(str(exc))
 
 
 @app.command("optimise-many")

@@ -20,18 +20,12 @@ from rich.console import Console
 if TYPE_CHECKING:  # hints only
     from .run_outputs import RunFolder
 
-__all__ = ["OptimiseError", "optimise_log", "open_log", "kinds_in", "log_extrinsics", "read_reference"]
+__all__ = ["OptimiseError", "optimise_log", "open_log", "kinds_in", "log_extrinsics", "parse_gt_datum",
+           "read_reference"]
 
 
 class OptimiseError(Exception):
-    """A run refused or stopped with one clear line (what ``graphloc optimise`` prints after ``error:``).
-
-    ``written``: the run folder was committed anyway (a ground truth that cannot be related to the run's frame:
-    the outputs are written without the ATE)."""
-
-    def __init__(self, message: str, code: int = 2, written: bool = False) -> None:
-        super().__init__(message)
-        self.message, self.code, self.written = message, code, written
+    """A run refused or stopped with one clear line, its ``str`` (what ``graphloc optimise`` prints after ``error:``)."""
 
 
 def _consoles(console: Optional[Console], err_console: Optional[Console]) -> tuple[Console, Console]:
@@ -89,6 +83,18 @@ def log_extrinsics(log: Path, cfg, sensors: list[str], frames: dict[str, str], s
             err_console.print(f"[yellow]warning:[/] {name} mount: {m['why']} and none in the config; using the "
                               f"default {m['value']} (set sensors.{name} in -c)", highlight=False)
     return cfg, mounts
+
+
+def parse_gt_datum(text: Optional[str]):
+    """--gt-datum LAT,LON,ALT as a Datum (None: none given); a bad one is an :class:`OptimiseError`."""
+    if text is None:
+        return None
+    from .geo import Datum
+
+    try:
+        return Datum.parse(text)
+    except ValueError as exc:
+        raise OptimiseError(f"--gt-datum: {exc}") from None
 
 
 def read_reference(gt: Path, gt_datum):
@@ -164,14 +170,7 @@ def optimise_log(log: Path, out: Path, *, config: Optional[Path] = None, prior: 
     from .run_outputs import ATE_MAX_DT_S, OutputFolderError, RunFolder
 
     log, out = Path(log), Path(out)
-    ref_datum = None
-    if gt_datum is not None:
-        from .geo import Datum
-
-        try:
-            ref_datum = Datum.parse(gt_datum)
-        except ValueError as exc:
-            raise OptimiseError(f"--gt-datum: {exc}") from None
+    ref_datum = parse_gt_datum(gt_datum)
     try:
         cfg = load_config(config)
         geodetic: list = []
@@ -280,7 +279,7 @@ def _optimise(log: Path, out: Path, folder: RunFolder, cfg, prior: Optional[Path
     except FrameError as exc:  # the ground truth cannot be related to the run's frame: the run is still written
         write_run_outputs(result, out, **kw)
         folder.commit()
-        raise OptimiseError(f"{exc} (outputs in {out}/ written without the ATE)", written=True) from None
+        raise OptimiseError(f"{exc} (outputs in {out}/ written without the ATE)") from None
     except ValueError as exc:  # e.g. too few poses paired in time with the ground truth: checked before writing
         raise OptimiseError(f"{gt}: {exc}; nothing written") from None
     folder.commit()

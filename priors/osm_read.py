@@ -100,13 +100,19 @@ def sha256_of(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def read_osm_file(path: Path | str) -> OsmExtract:
-    """Read one OSM file (XML through osmnx, PBF through pyosmium); errors name the file."""
-    path = Path(path)
+def checked_kind(path: Path) -> str:
+    """'xml' or 'pbf' for an OSM file that exists and holds what its name says (else a LogReadError naming it)."""
     kind = source_kind(path)
     if not path.is_file():
         raise LogReadError(path, "no such file")
     check_content_matches_name(path)
+    return kind
+
+
+def read_osm_file(path: Path | str) -> OsmExtract:
+    """Read one OSM file (XML through osmnx, PBF through pyosmium); errors name the file."""
+    path = Path(path)
+    kind = checked_kind(path)
     scan = _scan_candidates(path, kind)
     dups = _find_duplicates(path, scan)
     if kind == "pbf":

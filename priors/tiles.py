@@ -31,7 +31,7 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Optional, Sequence
+from typing import Any, Iterable, Optional, Sequence
 
 import numpy as np
 import shapely
@@ -39,8 +39,8 @@ import shapely
 from graphloc.core.rejections import LogReadError
 from graphloc.geo import Datum
 
-from .ingest import IngestParams, ingest_file
-from .osm_read import BUILDING_KEYS, check_content_matches_name, sha256_of, source_kind
+from .ingest import IngestParams, Progress, _noop, ingest_file
+from .osm_read import BUILDING_KEYS, _osmium_error, checked_kind, sha256_of
 from .prior_file import PriorData, read_prior, write_prior
 from .query import BuildingPrior
 
@@ -49,11 +49,6 @@ __all__ = ["TILES_FORMAT", "TileGrid", "TiledPrior", "cut_extract", "ingest_tile
 TILES_FORMAT = "graphloc-building-prior-tiles"
 TILES_VERSION = 1
 INDEX = "index.json"
-Progress = Callable[[str], None]
-
-
-def _noop(_step: str) -> None:
-    pass
 
 
 @dataclass(frozen=True)
@@ -133,15 +128,12 @@ def cut_extract(src: Path, work: Path, tile_size_m: float, datum: Optional[Datum
 
     t0 = time.perf_counter()
     src = Path(src)
-    kind = source_kind(src)
-    if not src.is_file():
-        raise LogReadError(src, "no such file")
-    check_content_matches_name(src)
+    kind = checked_kind(src)
     progress(f"cutting {src.name}: candidates")
     try:
         rel_members, ways, tagged = _candidate_boxes(src)
     except RuntimeError as exc:
-        raise LogReadError(src, f"malformed OSM {'PBF' if kind == 'pbf' else 'XML'}: {exc}") from None
+        raise _osmium_error(src, kind, exc) from None
     located = [ll for ll, _ in ways.values() if len(ll)]
     if not located:
         raise LogReadError(src, "no building candidates with node locations in this extract")

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from graphloc.cli import _kinds_in
 from graphloc.config import GraphlocConfig, load_config
 from graphloc.frontend.registry import apply_log_extrinsics
 from graphloc.io.source import open_source
 from graphloc.io.tf_tree import TfTree
+from graphloc.optimise_run import kinds_in
 
 
 def _T(x, y, z, yaw=0.0):
@@ -59,7 +59,7 @@ def test_the_simulators_bag_gives_its_own_mounts(two_laps):
     tf = src.static_transforms()
     assert tf is not None and not tf.conflicts
     frames: dict = {}
-    _kinds_in(two_laps.bag, GraphlocConfig(), frames=frames)  # what `graphloc optimise` reads them from
+    kinds_in(two_laps.bag, GraphlocConfig(), frames=frames)  # what `graphloc optimise` reads them from
     out, rep = apply_log_extrinsics(GraphlocConfig(), ["odom", "landmarks"], frames, tf)
     # the track simulator's 2D scanner sits at (1.5, 0, 0.18) on base_link (graphloc/config/sim.py)
     assert rep["landmarks"]["source"].startswith("log")

@@ -10,12 +10,22 @@ from __future__ import annotations
 import csv
 import html
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterable, Sequence
 
-__all__ = ["COLUMNS", "write_reports"]
+__all__ = ["COLUMNS", "status_counts", "write_reports"]
 
 COLUMNS = ("name", "log", "status", "reason", "keyframes", "poses", "rejections", "ate_se3_rmse_m",
            "ate_absolute_rmse_m", "wall_s", "run_wall_s", "out")
+_NUMERIC = frozenset(("keyframes", "poses", "rejections", "ate_se3_rmse_m", "ate_absolute_rmse_m", "wall_s",
+                      "run_wall_s"))  # right-aligned in the HTML table
+
+
+def status_counts(entries: Iterable[dict[str, Any]]) -> dict[str, int]:
+    """How many entries are ``ok``, ``skipped`` and ``failed``."""
+    n = {"ok": 0, "skipped": 0, "failed": 0}
+    for e in entries:
+        n[e["status"]] += 1
+    return n
 
 
 def _cell(v: Any) -> str:
@@ -44,7 +54,7 @@ _STYLE = ("body{font-family:sans-serif;margin:1.5em}table{border-collapse:collap
 def _write_html(path: Path, entries: Sequence[dict[str, Any]], meta: dict[str, Any]) -> None:
     from ..io.atomic import atomic_output
 
-    n = {s: sum(e["status"] == s for e in entries) for s in ("ok", "skipped", "failed")}
+    n = status_counts(entries)
     head = "".join(f"<th>{html.escape(c)}</th>" for c in COLUMNS)
     rows = []
     for e in entries:
@@ -53,9 +63,7 @@ def _write_html(path: Path, entries: Sequence[dict[str, Any]], meta: dict[str, A
             text = html.escape(_cell(e.get(c)))
             if c == "name" and e["status"] in ("ok", "skipped"):
                 text = f'<a href="{html.escape(e["name"])}/report.html">{text}</a>'
-            num = c in ("keyframes", "poses", "rejections", "ate_se3_rmse_m", "ate_absolute_rmse_m", "wall_s",
-                        "run_wall_s")
-            cells.append(f'<td class="num">{text}</td>' if num else f"<td>{text}</td>")
+            cells.append(f'<td class="num">{text}</td>' if c in _NUMERIC else f"<td>{text}</td>")
         rows.append(f'<tr class="{html.escape(e["status"])}">{"".join(cells)}</tr>')
     body = (f"<h1>graphloc optimise-many: {len(entries)} logs</h1>"
             f"<p>{n['ok']} run, {n['skipped']} skipped (same inputs as the run in their folder), {n['failed']} failed; "

@@ -134,7 +134,7 @@ def run_fleet(logs: Sequence[Path], out: Path, *, config: Optional[Path] = None,
     import ray
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from .report import write_reports
+    from .report import status_counts, write_reports
 
     if not cpus_per_log > 0:
         raise FleetError(f"--cpus-per-log must be > 0, got {cpus_per_log}")
@@ -167,7 +167,7 @@ def run_fleet(logs: Sequence[Path], out: Path, *, config: Optional[Path] = None,
                 done[job.name] = entry
                 ledger.entries[job.name] = entry
                 ledger.save()
-                n = {s: sum(e["status"] == s for e in done.values()) for s in ("ok", "skipped", "failed")}
+                n = status_counts(done.values())
                 prog.update(bar, advance=1, description=f"{len(jobs)} logs: {n['ok']} run, {n['skipped']} skipped, "
                                                         f"{n['failed']} failed")
     finally:

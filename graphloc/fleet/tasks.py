@@ -79,7 +79,7 @@ def run_log(job: LogJob, previous: Optional[dict[str, Any]] = None) -> dict[str,
                                sensors=job.sensors, gt=_p(job.gt), gt_datum=job.gt_datum,
                                console=console, err_console=console)
     except OptimiseError as exc:
-        entry |= {"status": "failed", "reason": exc.message}
+        entry |= {"status": "failed", "reason": str(exc)}
     except Exception as exc:  # anything the command would end with a traceback: still only this log's failure
         entry |= {"status": "failed", "reason": f"{type(exc).__name__}: {exc}"}
     else:
