@@ -27,7 +27,6 @@ Two more checks, because both readers trust the file where they should not:
 
 from __future__ import annotations
 
-import hashlib
 import xml.etree.ElementTree as ET
 from collections import Counter
 from dataclasses import dataclass, field
@@ -37,6 +36,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from graphloc.core.rejections import LogReadError, Rejections
+from graphloc.io.file_hash import file_sha256
 
 __all__ = ["OsmExtract", "read_osm_file", "read_osm_online", "source_kind", "sha256_of", "BUILDING_KEYS"]
 
@@ -92,12 +92,7 @@ def source_kind(path: Path) -> str:
     )
 
 
-def sha256_of(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
+sha256_of = file_sha256  # the extract's fingerprint in the prior's provenance
 
 
 def checked_kind(path: Path) -> str:

@@ -19,25 +19,13 @@ import json
 from pathlib import Path
 from typing import Any, Optional
 
+from ..io.file_hash import feed_file, file_sha256
+
 __all__ = ["LEDGER_NAME", "Ledger", "file_sha256", "log_sha256", "config_sha256", "fingerprint", "may_skip"]
 
 LEDGER_NAME = "fleet.json"
 FORMAT = "graphloc-fleet-ledger"
 VERSION = 1
-CHUNK = 1 << 20  # bytes read per update: flat memory for a log of any size
-
-
-def _feed(h: "hashlib._Hash", path: Path) -> None:
-    with open(path, "rb") as fh:
-        while block := fh.read(CHUNK):
-            h.update(block)
-
-
-def file_sha256(path: Path) -> str:
-    """SHA-256 of one file's bytes."""
-    h = hashlib.sha256()
-    _feed(h, Path(path))
-    return h.hexdigest()
 
 
 def log_sha256(log: Path) -> str:
@@ -52,7 +40,7 @@ def log_sha256(log: Path) -> str:
     for p in sorted(q for q in log.rglob("*") if q.is_file()):
         rel = p.relative_to(log).as_posix()
         h.update(f"{rel}\0{p.stat().st_size}\0".encode())
-        _feed(h, p)
+        feed_file(h, p)
     return h.hexdigest()
 
 

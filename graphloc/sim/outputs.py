@@ -14,6 +14,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from ..geo import Datum
+from ..io.file_hash import file_sha256
 from ..io.trajectory_files import write_trajectory
 from ..types import Trajectory
 
@@ -69,12 +70,7 @@ def _default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            h.update(block)
-    return h.hexdigest()
+sha256_file = file_sha256  # kept under the simulator's name: its manifests record bag digests
 
 
 def bag_sha256(bag_dir: Path) -> str:
