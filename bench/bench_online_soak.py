@@ -48,7 +48,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
-from test_online_server import Daemon  # noqa: E402
+from test_online_server import Daemon, _free_port  # noqa: E402
 
 from graphloc.geo import Datum  # noqa: E402
 from graphloc.io.source import open_source  # noqa: E402
@@ -365,7 +365,8 @@ def main() -> None:
         d.stop()
     steady = rows[1:] if len(rows) > 2 else rows
     summary = {}
-    for key in sorted({k for r in steady for k in r if k.startswith(("rss_", "p99_", "iv50_", "iv99_", "probe_", "cpu_"))}):
+    kept = ("rss_", "p99_", "iv50_", "iv99_", "probe_", "cpu_")
+    for key in sorted({k for r in steady for k in r if k.startswith(kept)}):
         vals = [r[key] for r in steady if key in r]
         mean = sum(vals) / len(vals)
         summary[key] = {"first": round(vals[0], 2), "last": round(vals[-1], 2), "mean": round(mean, 2),
@@ -394,14 +395,6 @@ def main() -> None:
 FLAT_PCT = 10.0  # CPU time per message and resident memory: (max - min) / mean across the steady intervals
 P99_GOAL_MS = 40.0  # in every interval whose steal is under LOW_STEAL_PCT
 LOW_STEAL_PCT = 1.0
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _watch(port: int, stop: threading.Event, out: dict, timeout: float) -> None:
@@ -434,7 +427,8 @@ def check_goals(steady: list[dict], summary: dict, warm_up_left_out: bool) -> di
         out["wall_p99_low_steal"] = {"intervals": len(low), "worst_ms": round(worst, 2), "goal_ms": P99_GOAL_MS,
                                      "met": bool(worst <= P99_GOAL_MS)}
     else:
-        out["wall_p99_low_steal"] = {"intervals": 0, "met": None, "why": f"no interval had steal under {LOW_STEAL_PCT} %"}
+        out["wall_p99_low_steal"] = {"intervals": 0, "met": None,
+                                     "why": f"no interval had steal under {LOW_STEAL_PCT} %"}
     return out
 
 

@@ -248,7 +248,8 @@ def _reference_for_route(traj: Trajectory, reference: Trajectory, fig: dict) -> 
 def write_run_outputs(result, out: Path, extra: Optional[dict[str, Any]] = None,
                       reference: Optional[Trajectory] = None, buildings=(), config=None,
                       sensors: Optional[Sequence[str]] = None, config_header: str = "",
-                      folder: Optional[RunFolder] = None, overwrite: bool = False, mcap: bool = False) -> dict[str, Any]:
+                      folder: Optional[RunFolder] = None, overwrite: bool = False,
+                      mcap: bool = False) -> dict[str, Any]:
     """Trajectory (TUM, KITTI, GeoJSON when a datum exists) at every scan, keyframes.tum, config.yaml (when
     ``config`` is given: the run's resolved config), summary.json, report.html; with ``mcap``, ``results.mcap``
     too (``graphloc.io.mcap_results``: the same run with Foxglove's schemas, for Foxglove or Lichtblick).
@@ -311,7 +312,8 @@ def _write_into(folder: RunFolder, result, traj: Trajectory, fig: Optional[dict[
         from .io.mcap_results import scene_from_run, write_results_mcap
 
         files["mcap"] = str(out / "results.mcap")
-        summary["mcap_messages"] = write_results_mcap(scene_from_run(result, out, buildings), out / "results.mcap")
+        summary["mcap_messages"] = write_results_mcap(scene_from_run(result, out, buildings, traj),
+                                                      out / "results.mcap")
     fronts = {}
     for name, fe in result.frontends.items():
         try:

@@ -7,6 +7,7 @@ angles radians, time float64 seconds on the source's one clock (docs/architectur
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from dataclasses import dataclass, field
 from typing import ClassVar, Optional
@@ -375,8 +376,6 @@ class RawGnssEpoch(Stamped):
 
     def subset(self, keep: np.ndarray) -> "RawGnssEpoch":
         """The same epoch with only the rows where ``keep`` is true (a reader's or a gate's choice)."""
-        import dataclasses
-
         keep = np.asarray(keep, dtype=bool)
         rows = {f.name: getattr(self, f.name)[keep] for f in dataclasses.fields(self)
                 if isinstance(getattr(self, f.name), np.ndarray) and f.name != "receiver_ecef"}

@@ -6,7 +6,6 @@ import asyncio
 import base64
 import json
 import os
-import socket
 import struct
 import subprocess
 import sys
@@ -17,6 +16,7 @@ import httpx
 import numpy as np
 import pytest
 from conftest import BUNDLED, REPO
+from test_online_server import _free_port
 
 from graphloc.geo import Datum
 from graphloc.io.mcap_results import TOPICS, protobuf_decoder
@@ -194,12 +194,6 @@ def test_token_rule():
         assert view.stats()["relay_refused"] == 1
     finally:
         view.stop()
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_daemon_replay_reaches_foxglove(tmp_path):

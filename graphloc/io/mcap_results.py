@@ -39,8 +39,8 @@ from ..rotations import quat_xyzw
 
 __all__ = ["TOPICS", "WORLD", "BODY", "RunScene", "scene_from_run", "write_results_mcap", "read_results_mcap",
            "protobuf_decoder", "pose_in_frame", "frame_transform", "poses_in_frame", "location_fix", "point_cloud",
-           "poses_in_frame_rows", "lines_update", "outlines_update", "cones_update", "stamp", "fix_rows", "matched_lines_enu",
-           "rejections_json", "REJECTIONS_SCHEMA", "geodetic", "stamp_ns",
+           "poses_in_frame_rows", "lines_update", "outlines_update", "cones_update", "stamp", "fix_rows",
+           "matched_lines_enu", "rejections_json", "REJECTIONS_SCHEMA", "geodetic", "stamp_ns",
            "CONE_RGBA", "SCAN_RGBA", "EDGE_RGBA", "FIX_RGBA", "REJECTED_RGBA"]
 
 WORLD, BODY = "world", "body"
@@ -138,14 +138,20 @@ def _pose(T: np.ndarray):
     return _pose_q(T[:3, 3], quat_xyzw(np.asarray(T[:3, :3], float)))
 
 
-def _pose_q(p: Sequence[float], q: Sequence[float]):
-    fm = _fm()
-    Pose = fm.Pose
-    Quaternion = fm.Quaternion
-    Vector3 = fm.Vector3
+def _vector3(p: Sequence[float]):
+    return _fm().Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
 
-    return Pose(position=Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                orientation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
+
+def _quaternion(q: Sequence[float]):
+    return _fm().Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3]))
+
+
+def _pose_q(p: Sequence[float], q: Sequence[float]):
+    return _fm().Pose(position=_vector3(p), orientation=_quaternion(q))
+
+
+def _identity_pose():
+    return _pose_q((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
 
 
 def _color(rgba: Sequence[float]):
@@ -163,16 +169,9 @@ def pose_in_frame(t: float, T: np.ndarray, frame: str = WORLD):
 
 
 def frame_transform(t: float, T: np.ndarray, parent: str = WORLD, child: str = BODY):
-    fm = _fm()
-    FrameTransform = fm.FrameTransform
-    Quaternion = fm.Quaternion
-    Vector3 = fm.Vector3
-
-    q = quat_xyzw(np.asarray(T[:3, :3], float))
-    p = T[:3, 3]
-    return FrameTransform(timestamp=stamp(t), parent_frame_id=parent, child_frame_id=child,
-                          translation=Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                          rotation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
+    return _fm().FrameTransform(timestamp=stamp(t), parent_frame_id=parent, child_frame_id=child,
+                                translation=_vector3(T[:3, 3]),
+                                rotation=_quaternion(quat_xyzw(np.asarray(T[:3, :3], float))))
 
 
 def poses_in_frame(t: float, poses: np.ndarray, frame: str = WORLD):
@@ -197,7 +196,6 @@ def location_fix(t: float, lat: float, lon: float, h: float, cov_enu: Optional[n
     """A WGS84 fix; the covariance is ENU (m^2), the order LocationFix (like NavSatFix) takes it in."""
     fm = _fm()
     LocationFix = fm.LocationFix
-    fm = _fm()
     Cov = fm.LocationFixPositionCovarianceType
 
     kw: dict[str, Any] = {}
@@ -213,12 +211,11 @@ def point_cloud(t: float, points: np.ndarray, frame: str = WORLD):
     fm = _fm()
     PackedElementField = fm.PackedElementField
     PointCloud = fm.PointCloud
-    fm = _fm()
     Num = fm.PackedElementFieldNumericType
 
     pts = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3), dtype="<f4")
     fields = [PackedElementField(name=n, offset=4 * i, type=Num.Float32) for i, n in enumerate("xyz")]
-    return PointCloud(timestamp=stamp(t), frame_id=frame, pose=_pose(np.eye(4)), point_stride=12, fields=fields,
+    return PointCloud(timestamp=stamp(t), frame_id=frame, pose=_identity_pose(), point_stride=12, fields=fields,
                       data=pts.tobytes())
 
 
@@ -229,40 +226,38 @@ def _points3(xyz: np.ndarray) -> list:
     return [Point3(x=float(a), y=float(b), z=float(c)) for a, b, c in np.asarray(xyz, float).reshape(-1, 3)]
 
 
+def _line(kind: str, xyz: np.ndarray, thickness: float, rgba: Sequence[float]):
+    """One line primitive (``kind`` a LinePrimitiveLineType name) in its entity's frame."""
+    fm = _fm()
+    return fm.LinePrimitive(type=getattr(fm.LinePrimitiveLineType, kind), pose=_identity_pose(), thickness=thickness,
+                            points=_points3(xyz), color=_color(rgba))
+
+
+def _entity_update(t: float, frame: str, entities: Sequence[tuple[str, list]]):
+    """A SceneUpdate of line entities (``id``, primitives), all stamped ``t``."""
+    fm = _fm()
+    return fm.SceneUpdate(entities=[fm.SceneEntity(timestamp=stamp(t), frame_id=frame, id=name, lines=prims)
+                                    for name, prims in entities])
+
+
 def lines_update(t: float, layers: Sequence[tuple[str, np.ndarray, Sequence[float]]], frame: str = WORLD):
     """One entity per layer (``id``, (L, 2, 3) segments, colour), drawn as line lists."""
-    fm = _fm()
-    LinePrimitive = fm.LinePrimitive
-    LinePrimitiveLineType = fm.LinePrimitiveLineType
-    SceneEntity = fm.SceneEntity
-    SceneUpdate = fm.SceneUpdate
-
     ents = []
     for name, segs, rgba in layers:
         s = np.asarray(segs, float).reshape(-1, 2, 3)
-        prim = LinePrimitive(type=LinePrimitiveLineType.LineList, pose=_pose(np.eye(4)), thickness=0.15,
-                             points=_points3(s.reshape(-1, 3)), color=_color(rgba))
-        ents.append(SceneEntity(timestamp=stamp(t), frame_id=frame, id=name, lines=[prim] if len(s) else []))
-    return SceneUpdate(entities=ents)
+        ents.append((name, [_line("LineList", s.reshape(-1, 3), 0.15, rgba)] if len(s) else []))
+    return _entity_update(t, frame, ents)
 
 
 def outlines_update(t: float, rings: Iterable[np.ndarray], z: float = 0.0, frame: str = WORLD):
     """The prior's footprints as closed line loops at height ``z``, one entity."""
-    fm = _fm()
-    LinePrimitive = fm.LinePrimitive
-    LinePrimitiveLineType = fm.LinePrimitiveLineType
-    SceneEntity = fm.SceneEntity
-    SceneUpdate = fm.SceneUpdate
-
     prims = []
     for r in rings:
         r = np.asarray(r, float).reshape(-1, 2)
         if len(r) < 2:
             continue
-        xyz = np.column_stack([r, np.full(len(r), z)])
-        prims.append(LinePrimitive(type=LinePrimitiveLineType.LineLoop, pose=_pose(np.eye(4)), thickness=0.2,
-                                   points=_points3(xyz), color=_color(_OUTLINE_RGBA)))
-    return SceneUpdate(entities=[SceneEntity(timestamp=stamp(t), frame_id=frame, id="prior_outlines", lines=prims)])
+        prims.append(_line("LineLoop", np.column_stack([r, np.full(len(r), z)]), 0.2, _OUTLINE_RGBA))
+    return _entity_update(t, frame, [("prior_outlines", prims)])
 
 
 def cones_update(t: float, xyz: np.ndarray, colours: Sequence[str], frame: str = WORLD):
@@ -276,20 +271,18 @@ def cones_update(t: float, xyz: np.ndarray, colours: Sequence[str], frame: str =
 
     prims = []
     for p, c in zip(np.asarray(xyz, float).reshape(-1, 3), colours):
-        T = np.eye(4)
-        T[:3, 3] = p + np.array([0.0, 0.0, 0.165])
-        prims.append(CylinderPrimitive(pose=_pose(T), size=Vector3(x=0.23, y=0.23, z=0.33), bottom_scale=1.0,
-                                       top_scale=0.2, color=_color(CONE_RGBA.get(c, CONE_RGBA["unknown"]))))
+        prims.append(CylinderPrimitive(pose=_pose_q(p + [0.0, 0.0, 0.165], (0.0, 0.0, 0.0, 1.0)),
+                                       size=Vector3(x=0.23, y=0.23, z=0.33), bottom_scale=1.0, top_scale=0.2,
+                                       color=_color(CONE_RGBA.get(c, CONE_RGBA["unknown"]))))
     meta = [KeyValuePair(key=c, value=str(sum(1 for x in colours if x == c))) for c in sorted(set(colours))]
     return SceneUpdate(entities=[SceneEntity(timestamp=stamp(t), frame_id=frame, id="cones", cylinders=prims,
                                              metadata=meta)])
 
 
+_COUNTS = {"type": "object", "additionalProperties": {"type": "integer"}}  # reason -> count
 REJECTIONS_SCHEMA = {"type": "object", "title": "graphloc.Rejections",
                      "properties": {"t": {"type": "number"}, "total": {"type": "integer"},
-                                    "by_source": {"type": "object",
-                                                  "additionalProperties": {"type": "object",
-                                                                           "additionalProperties": {"type": "integer"}}}}}
+                                    "by_source": {"type": "object", "additionalProperties": _COUNTS}}}
 
 
 def rejections_json(t: float, rejected: dict) -> dict:
@@ -319,14 +312,15 @@ def matched_lines_enu(doc: dict, datum: Datum) -> tuple[np.ndarray, np.ndarray]:
     return enu[scan], enu[~scan]
 
 
-def scene_from_run(result, folder: Path, buildings: Sequence[np.ndarray] = ()) -> RunScene:
+def scene_from_run(result, folder: Path, buildings: Sequence[np.ndarray] = (), traj=None) -> RunScene:
     """A batch run's scene: its trajectories and fixes from ``result`` (a PipelineResult), its map, matched
     lines and cones from the files its frontends exported into ``folder`` (the run's folder, before or after
     commit), the prior's outlines from ``buildings``. Reading the exports rather than the frontends keeps
-    this writer on the far side of the one-way flow: it knows files, not frontends."""
+    this writer on the far side of the one-way flow: it knows files, not frontends. ``traj``: the run's
+    ``result.dense_trajectory()`` when the caller has it already (it is computed again otherwise)."""
     from ..core.rejections import LogReadError
 
-    traj = result.dense_trajectory()
+    traj = result.dense_trajectory() if traj is None else traj
     kf = result.trajectory
     sc = RunScene(np.asarray(traj.timestamps, float), np.asarray(traj.poses, float), datum=traj.datum,
                   keyframe_times=np.asarray(kf.timestamps, float), keyframe_poses=np.asarray(kf.poses, float),
@@ -489,6 +483,5 @@ def read_results_mcap(path: Path | str) -> tuple[dict[str, list[tuple[int, Any]]
                     raise ValueError(f"{path}: channel {channel.topic} has encoding {channel.message_encoding!r}")
                 decoders[channel.id] = dec
             out.setdefault(channel.topic, []).append((message.log_time, dec(message.data)))
-        fh.seek(0)
-        meta = {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}  # the summary the reader has read
     return out, meta

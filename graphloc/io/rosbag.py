@@ -17,8 +17,8 @@ sensor_msgs/Image            CameraFrame      rgb8 / bgr8; K from the CameraInfo
 A camera is an Image topic with a sensor_msgs/CameraInfo topic in the same namespace
 (``/cam/image_raw`` + ``/cam/camera_info``): an image without intrinsics cannot be projected into,
 so other Image topics are not candidates; of several in one namespace, those named ``image*`` (the
-ROS camera drivers' image_raw / image_rect / image_color) win over the others (a debug strip, a mask). Each frame carries the latest
-CameraInfo's K read before it (None before the first, so the consumer counts it) and the pose of
+ROS camera drivers' image_raw / image_rect / image_color) win over the others (a debug strip, a
+mask). Each frame carries the latest CameraInfo's K read before it (None before the first, so the consumer counts it) and the pose of
 its frame id in ``base_frame`` from the bag's /tf_static.
 
 Clock: ``header.stamp`` of each message (the driver's time of measurement), because the bag's
@@ -366,12 +366,9 @@ class RosbagSource(LogSource):
 
     def _messages(self) -> Iterator[Stamped]:
         kind_of = {topic: kind for kind, topic in self.topics_used.items()}
-        info_of: dict[str, str] = {}  # CameraInfo topic -> its image topic
-        if "camera" in self.topics_used:
-            it = self._info_topic(self.topics_used["camera"])
-            if it is not None:
-                info_of[it] = self.topics_used["camera"]
-        self._camera_K: dict[str, np.ndarray] = {}
+        # the camera's CameraInfo topic: read beside the frames for their K (one camera topic is read)
+        info_topic = self._info_topic(self.topics_used["camera"]) if "camera" in self.topics_used else None
+        self._camera_K: Optional[np.ndarray] = None
         self._camera_mounts: dict[str, Optional[np.ndarray]] = {}
         window_ns = int(round(self.reorder_window_s * 1e9))
         order = StampOrder()  # per topic
@@ -382,7 +379,7 @@ class RosbagSource(LogSource):
         self.per_topic.clear()  # record indices (origins) restart with every pass over the bag
         self.stamp_fallbacks.clear()
         with self._open() as reader:
-            conns = [c for c in reader.connections if c.topic in kind_of or c.topic in info_of]
+            conns = [c for c in reader.connections if c.topic in kind_of or c.topic == info_topic]
             for conn, recv_ns, raw in self._raw_records(reader, conns):
                 topic = conn.topic
                 idx = self.per_topic[topic]
@@ -393,8 +390,8 @@ class RosbagSource(LogSource):
                 except Exception as exc:  # rosbags' serde errors: one bad record, not a dead run
                     self.rejections.add("deserialize_error", f"{origin}: {exc}")
                     continue
-                if topic in info_of:
-                    self._camera_info(msg, info_of[topic], origin)
+                if topic == info_topic:
+                    self._camera_info(msg, origin)
                     continue
                 ns = _stamp_ns(msg.header.stamp)
                 if ns == 0:
@@ -434,13 +431,13 @@ class RosbagSource(LogSource):
             return self._image(msg, t, origin)
         return self._odom(msg, t, origin)
 
-    def _camera_info(self, msg: Any, image_topic: str, origin: str) -> None:
+    def _camera_info(self, msg: Any, origin: str) -> None:
         """Keep a CameraInfo's K for the frames that follow it; a K that is not a pinhole is counted."""
         K = np.asarray(msg.k, dtype=np.float64).reshape(-1)
         if K.shape != (9,) or not np.all(np.isfinite(K)) or K[0] <= 0 or K[4] <= 0 or K[8] != 1.0:
             self.rejections.add("bad_camera_info", f"{origin}: K {K.tolist()}")
             return
-        self._camera_K[image_topic] = K.reshape(3, 3)
+        self._camera_K = K.reshape(3, 3)
 
     def _camera_mount(self, frame: str) -> Optional[np.ndarray]:
         if frame not in self._camera_mounts:
@@ -459,7 +456,7 @@ class RosbagSource(LogSource):
         img = data[:step * h].reshape(h, step)[:, :3 * w].reshape(h, w, 3)
         img = img[:, :, ::-1] if enc == "bgr8" else img
         frame = str(msg.header.frame_id).strip("/")
-        return CameraFrame(t, frame, origin, np.ascontiguousarray(img), self._camera_K.get(self.topics_used["camera"]),
+        return CameraFrame(t, frame, origin, np.ascontiguousarray(img), self._camera_K,
                            self._camera_mount(frame))
 
     def _lidar(self, msg: Any, t: float, origin: str) -> LidarScan:

@@ -54,7 +54,8 @@ def serve_cmd(
         _fail(str(exc))
     s = DaemonSettings(host=host, port=port, token=token, config=str(config) if config else None,
                        prior=str(prior) if prior else None, map=str(map_dir) if map_dir else None,
-                       state_dir=str(state_dir), sensors=[x.strip() for x in sensors.split(",") if x.strip()] if sensors else None,
+                       state_dir=str(state_dir),
+                       sensors=[x.strip() for x in sensors.split(",") if x.strip()] if sensors else None,
                        foxglove_port=foxglove_port, foxglove_host=foxglove_host)
     try:
         s.check()  # the port's range, a token off loopback

@@ -38,6 +38,7 @@ import numpy as np
 
 from ..geo import Datum
 from ..io import mcap_results as mr
+from ..rotations import matrix_from_xyzw
 
 __all__ = ["FoxgloveView", "ViewState", "estimator_scene", "SUBPROTOCOL", "LEGACY_SUBPROTOCOL", "token_ok"]
 
@@ -265,7 +266,8 @@ class FoxgloveView:
             raise ValueError("the Foxglove view's rate and scene period must be positive")
         self.state, self.host, self.token = state, host, token
         self._asked_port = port
-        self.rate_hz, self.scene_every_s, self.trajectory_poses = float(rate_hz), float(scene_every_s), int(trajectory_poses)
+        self.rate_hz, self.scene_every_s = float(rate_hz), float(scene_every_s)
+        self.trajectory_poses = int(trajectory_poses)
         self.published: dict[str, int] = {}
         self.publish_s = 0.0  # time the event loop spent in publish_once, all calls together
         self.ticks = 0
@@ -381,7 +383,7 @@ class FoxgloveView:
             return  # nothing to stamp a layer with yet
         resend = self._resend.take()
         if mr.TOPICS["buildings"] in resend and st.prior_rings:
-            self._log("buildings", mr.outlines_update(t_now, [np.asarray(r, float) for r in st.prior_rings]), t_now)
+            self._log("buildings", mr.outlines_update(t_now, st.prior_rings), t_now)
         if now < self._next_scene:
             return
         self._next_scene = now + self.scene_every_s
@@ -437,8 +439,6 @@ class FoxgloveView:
 
 def _matrix(row: np.ndarray) -> np.ndarray:
     """4x4 of a TrajectoryLog row (t, xyz, quaternion xyzw)."""
-    from ..rotations import matrix_from_xyzw
-
     T = np.eye(4)
     T[:3, :3] = matrix_from_xyzw(row[4:8])
     T[:3, 3] = row[1:4]

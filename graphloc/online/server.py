@@ -400,13 +400,15 @@ class Daemon:
             if rows is None or not len(rows):
                 continue
             cov = sc.get(key + "_cov")
-            last = max((float(r[-1, 0]) for r, _ in log if len(r)), default=-np.inf)
-            new = rows[:, 0] > last
-            if new.any():
-                c = cov[new] if cov is not None and len(cov) == len(rows) else np.full((int(new.sum()), 3, 3), np.nan)
-                log.append((rows[new], c))
-            while sum(len(r) for r, _ in log) > self.online.trajectory_keep and len(log) > 1:
-                log.pop(0)
+            # the fixes arrive in time order, so the newest kept is the last row of the last chunk
+            new = rows[:, 0] > (float(log[-1][0][-1, 0]) if log else -np.inf)
+            if not new.any():
+                continue
+            c = cov[new] if cov is not None and len(cov) == len(rows) else np.full((int(new.sum()), 3, 3), np.nan)
+            log.append((rows[new], c))
+            kept = sum(len(r) for r, _ in log)
+            while kept > self.online.trajectory_keep and len(log) > 1:
+                kept -= len(log.pop(0)[0])
 
     def _publish(self, pose: dict, rec: Optional[tuple[float, str]]) -> None:
         text = json.dumps(pose, separators=(",", ":"))
