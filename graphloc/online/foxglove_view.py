@@ -92,10 +92,12 @@ def estimator_scene(est, max_points: int = 40_000, keyframes: int = 20, line_key
                 cm = fe.cone_map(values)
                 out["cones"], out["cone_colours"] = np.asarray(cm.xyz, float).reshape(-1, 3), list(cm.colours)
             if getattr(fe, "prior", None) is not None and hasattr(fe, "keyframes") and datum is not None:
-                from ..lines.export import matched_lines_geojson
+                from ..lines.export import matched_segments
 
-                doc = matched_lines_geojson(_NewestKeyframes(fe, line_keyframes), values, datum)
-                out["segments"], out["edges"] = mr.matched_lines_enu(doc, datum)
+                m = matched_segments(_NewestKeyframes(fe, line_keyframes), values)
+                lift = lambda xy: np.concatenate([xy, np.zeros((len(xy), 2, 1))], axis=2)  # noqa: E731  (plan view, z = 0)
+                out["segments"] = lift(np.array([g for _, g, _ in m]).reshape(-1, 2, 2))
+                out["edges"] = lift(np.array([e for _, _, e in m]).reshape(-1, 2, 2))
         except Exception as exc:  # noqa: BLE001
             out["errors"].append(f"{name}: {type(exc).__name__}: {exc}"[:200])
     out["build_ms"] = 1e3 * (time.perf_counter() - t0)
