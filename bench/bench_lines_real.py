@@ -33,12 +33,14 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 import gtsam
 import numpy as np
 
 from graphloc.config.buildings import BuildingLinesConfig
 from graphloc.config.extrinsic import Extrinsic
+from graphloc.lines.virtual_scan import deskew_points
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -80,7 +82,8 @@ def real_pair() -> None:
 
 
 def ouster_scans(d: Path) -> list[dict]:
-    """The pcap's scans through ouster-sdk: frame id, (N, 3) sensor-frame points, per-point and mid times (s).
+    """The pcap's scans through ouster-sdk: frame id, (N, 3) sensor-frame points, per-point and mid times (s),
+    each point's row (beam) and column.
 
     Only ouster-sdk's API: ``PcapFrameSetSource`` assembles the lidar packets into frames with the
     json metadata, ``XYZLut`` maps RANGE to points in the sensor frame (lidar-to-sensor transform
@@ -101,8 +104,9 @@ def ouster_scans(d: Path) -> list[dict]:
             ok = rng > 0
             ts = np.asarray(f.timestamp, dtype=np.float64) * 1e-9
             t = np.broadcast_to(ts[None, :], rng.shape)[ok]
+            row, col = np.indices(rng.shape)
             out.append({"frame_id": int(f.frame_id), "points": np.asarray(lut(f), dtype=np.float64)[ok],
-                        "times": t, "t_mid": float(ts[f.w // 2])})
+                        "times": t, "t_mid": float(ts[f.w // 2]), "row": row[ok], "col": col[ok], "w": int(f.w)})
     return out
 
 
@@ -114,6 +118,25 @@ def _twists(poses: np.ndarray, t: np.ndarray) -> list[np.ndarray]:
         d = gtsam.Pose3(poses[a]).between(gtsam.Pose3(poses[b]))
         out.append(gtsam.Pose3.Logmap(d) / (t[b] - t[a]))
     return out
+
+
+def _seam(a: dict, b: dict, b_T_a: np.ndarray, wa: Optional[np.ndarray], wb: Optional[np.ndarray]) -> float:
+    """Median distance of one beam's return in a's last column and in b's first (0.1 ms apart), in b's frame.
+
+    The two returns are taken from one sensor pose, so however each scan is deskewed to its own mid time,
+    moved by the poses into one frame they must meet again (a few cm: the next column looks 0.35 deg on):
+    deskewed with the right sign, the poses and the correction cancel; raw, they are a step apart; with
+    the wrong sign, two steps.
+    """
+    pa = a["points"][a["col"] == a["w"] - 1]
+    pb = b["points"][b["col"] == 0]
+    ra, rb = a["row"][a["col"] == a["w"] - 1], b["row"][b["col"] == 0]
+    ta, tb = a["times"][a["col"] == a["w"] - 1], b["times"][b["col"] == 0]
+    common, ia, ib = np.intersect1d(ra, rb, return_indices=True)
+    qa = deskew_points(pa[ia], ta[ia], a["t_mid"], wa)
+    qb = deskew_points(pb[ib], tb[ib], b["t_mid"], wb)
+    qa = qa @ b_T_a[:3, :3].T + b_T_a[:3, 3]
+    return float(np.median(np.linalg.norm(qa - qb, axis=1))) if len(common) else float("nan")
 
 
 def _mmm(v) -> str:
@@ -133,7 +156,7 @@ def ouster(d: Path = OUSTER_DATA, sdk: Path = OUSTER_SDK, repeats: int = 5) -> N
 
     from graphloc.lines.realscans import compare_pair, segment_stats
     from graphloc.lines.segments import extract_segments
-    from graphloc.lines.virtual_scan import deskew_points, virtual_scan
+    from graphloc.lines.virtual_scan import virtual_scan
 
     scans = ouster_scans(d)
     poses = load_kitti_poses(str(d / "OS-1-128_v2.3.0_1024x10_lb_n3_poses_kitti.txt"))
@@ -151,7 +174,12 @@ def ouster(d: Path = OUSTER_DATA, sdk: Path = OUSTER_SDK, repeats: int = 5) -> N
         if w is not None:
             print(f"   frame {s['frame_id']}: twist v {np.round(w[3:], 3).tolist()} m/s, "
                   f"omega {np.round(np.degrees(w[:3]), 2).tolist()} deg/s")
-    for name, make in CONFIGS:
+    def _columns() -> BuildingLinesConfig:
+        c = BuildingLinesConfig()
+        c.scan.azimuth_bins = scans[0]["w"]
+        return c
+
+    for name, make in CONFIGS + ((f"defaults with {scans[0]['w']} bins (one per column)", _columns),):
         cfg = make()
         print(f"Ouster, {name}:")
         for s, w in zip(scans, tw):
@@ -159,8 +187,9 @@ def ouster(d: Path = OUSTER_DATA, sdk: Path = OUSTER_SDK, repeats: int = 5) -> N
                 best_vs, best_seg = np.inf, np.inf
                 for _ in range(repeats):  # best of `repeats`: the machine is shared
                     t0 = time.perf_counter()
-                    pts = s["points"] if kind == "raw" else deskew_points(s["points"], s["times"], s["t_mid"], w)
-                    vs = virtual_scan(pts, cfg.scan)
+                    # deskewed as the frontend does it: the band's returns only, inside virtual_scan
+                    vs = virtual_scan(s["points"], cfg.scan) if kind == "raw" else \
+                        virtual_scan(s["points"], cfg.scan, s["times"], s["t_mid"], w)
                     t1 = time.perf_counter()
                     seg = extract_segments(vs, cfg.segments)
                     t2 = time.perf_counter()
@@ -181,15 +210,30 @@ def ouster(d: Path = OUSTER_DATA, sdk: Path = OUSTER_SDK, repeats: int = 5) -> N
                 print(f"   pair {scans[i]['frame_id']}-{scans[j]['frame_id']} ({kind}): {o['segments_a']} / "
                       f"{o['segments_b']} segments, {o['pairs']} pairs, median {o['median_distance_m']:.3f} m, "
                       f"max {o['max_distance_m']:.3f} m")
-    # the poses' frame: scan j moved by inv(P_i) P_j onto scan i, nearest-neighbour distance of every 4th point
+    # the poses' frame and direction: scan j moved by inv(P_i) P_j onto scan i, nearest-neighbour distance of
+    # every 4th point; with the translation negated (the sensor driving the other way) it must be worse
     for i, j in pairs:
         T = rel[i, j]
+        Tn = T.copy()
+        Tn[:3, 3] *= -1
         tree = cKDTree(scans[i]["deskewed"])
         q = scans[j]["deskewed"][::4]
         dp = tree.query(q @ T[:3, :3].T + T[:3, 3])[0]
+        dn = tree.query(q @ Tn[:3, :3].T + Tn[:3, 3])[0]
         di = tree.query(q)[0]
         print(f"   points {scans[i]['frame_id']}-{scans[j]['frame_id']}: nearest-neighbour median "
-              f"{np.median(dp) * 100:.1f} cm under the poses, {np.median(di) * 100:.1f} cm unmoved")
+              f"{np.median(dp) * 100:.1f} cm under the poses, {np.median(di) * 100:.1f} cm unmoved, "
+              f"{np.median(dn) * 100:.1f} cm with the translation negated")
+    # the deskew sign: the seam between consecutive scans (see _seam)
+    for i in range(len(scans) - 1 if poses is not None else 0):
+        b_T_a = rel[i, i + 1] if (i, i + 1) in rel else None
+        if b_T_a is None:
+            continue
+        b_T_a = np.linalg.inv(b_T_a)
+        got = {k: _seam(scans[i], scans[i + 1], b_T_a, sa, sb) for k, sa, sb in
+               (("raw", None, None), ("deskewed", tw[i], tw[i + 1]), ("negated twist", -tw[i], -tw[i + 1]))}
+        print(f"   seam {scans[i]['frame_id']}-{scans[i + 1]['frame_id']} (last column / first column, same beam, "
+              f"under the poses): median " + ", ".join(f"{k} {v * 100:.1f} cm" for k, v in got.items()))
 
 
 def speed(sim: Path, n: int) -> None:

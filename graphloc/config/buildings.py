@@ -28,7 +28,10 @@ class VirtualScanConfig(_Model):
     the ground is a robust plane through the lowest return of each polar cell.
     """
 
-    azimuth_bins: int = Field(1440, ge=36, le=16384, description="bins over 360 deg (0.25 deg)")
+    azimuth_bins: int = Field(1024, ge=36, le=16384, description="bins over 360 deg (0.35 deg). No finer than "
+                              "the sensor's columns (an Ouster OS1 1024, a VLP-16 1800 at 10 Hz): deskewing "
+                              "shifts a wall's returns by a fraction of a column, and a bin the wall leaves empty "
+                              "takes a return behind it, which cuts the facade into pieces under min_length")
     min_range: float = Field(1.5, ge=0.0, description="returns nearer than this are the vehicle itself")
     max_range: float = Field(60.0, gt=0.0)
     band_min: float = Field(2.2, description="band bottom, m above the ground")
