@@ -228,3 +228,66 @@ def test_tracking_recovers_the_walls_after_a_gap_with_a_wider_gate():
     assert m.get("distance gate", 0) == 0
     widened = m["tracking: keyframes matched with a widened gate"]
     assert 5 <= widened < 0.25 * m["tracking: keyframes corrected"]  # wide at the gap's end only (27 of 306)
+
+
+def _run_online(recover_max=None, n=140):
+    """The gap street causally, as the daemon runs it: each keyframe seeded from the last smoothed pose by the
+    odometry, matched at that pose (world anchored), then an iSAM2 fixed-lag update, whose estimate (pose and
+    map offset) is written back before the next keyframe."""
+    from graphloc.graph.incremental import IncrementalSmoother
+
+    rng = np.random.default_rng(0)
+    blocks = _gap_blocks()
+    true_prior = prior_from_polygons(blocks, DATUM)
+    pub = [affinity.translate(b, 1.5, -1.0) for b in blocks]
+    cfg = BuildingLinesConfig()
+    # GNSS over the first 22 m cannot give the map's rotation (1 deg is 4 m at the gap's end): the map is
+    # shifted only, and its offset held to a shift, so the test sees the gate, not the map's unobservable yaw
+    cfg.offset.rotation = False
+    if recover_max is not None:
+        cfg.association.track_recover_max_distance = recover_max
+    fe = BuildingLinesFrontend(cfg, FrontendContext(datum=DATUM, prior=prior_from_polygons(pub, DATUM),
+                                                    world_anchored=True))
+    pg = PoseGraph()
+    sm = IncrementalSmoother(lag_s=20.0, factorization="CHOLESKY")
+    truth = [gtsam.Pose3(gtsam.Rot3.Yaw(0.02 * np.sin(k / 9)), gtsam.Point3(-10 + 2.0 * k, 0.5 * np.sin(k / 7), 0))
+             for k in range(n)]
+    odo = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 5e-3, 0.08, 0.05, 1e-3]))
+    err = np.zeros(n)
+    for k in range(n):
+        if k:
+            d = truth[k - 1].between(truth[k])
+            d = gtsam.Pose3(d.rotation().compose(gtsam.Rot3.Yaw(0.0005)), d.translation() * 1.03 + np.array([0, 0.06, 0]))
+            pg.add_keyframe(float(k), pg.values.atPose3(X(k - 1)).compose(d))
+            pg.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), d, odo), "lidar")
+        else:
+            pg.add_keyframe(0.0, truth[0])
+            pg.add(gtsam.PriorFactorPose3(X(0), truth[0], gtsam.noiseModel.Diagonal.Sigmas(
+                np.array([1e-3, 1e-3, 1.0, 10.0, 10.0, 1e-3]))), "prior")
+        if k < 12:
+            pg.add(gtsam.GPSFactor(X(k), truth[k].translation() + rng.normal(0, 0.3, 3),
+                                   gtsam.noiseModel.Isotropic.Sigma(3, 0.3)), "gnss")
+        fe.push(_scan(true_prior, truth[k], float(k), rng))
+        fe.on_keyframe(pg, k)
+        sm.sync(pg)
+        pose = sm.pose(k)
+        pg.values.update(X(k), pose)
+        sm.write_back_map_frames(pg.values)
+        err[k] = np.linalg.norm(pose.translation()[:2] - truth[k].translation()[:2])
+    return fe, err
+
+
+def test_online_matching_recovers_the_walls_after_a_gap():
+    # the batch test's park, causally: each keyframe's error is the one published at its time. With the fixed
+    # 2.5 m gate the walls after the gap are lost for good; the live tracker's per-edge gates find them again.
+    fe, err = _run_online()
+    fe0, err0 = _run_online(recover_max=2.5)
+    after = slice(115, 140)  # x >= 220: among buildings again, a few keyframes after the first walls
+
+    def rms(e):
+        return float(np.sqrt(np.mean(e ** 2)))
+
+    m, m0 = fe.summary()["matches"], fe0.summary()["matches"]
+    assert rms(err0[after]) > 3.0 and m0["distance gate"] > 100
+    assert rms(err[after]) < 1.0
+    assert m["tracking: keyframes matched with a widened gate"] >= 3

@@ -12,7 +12,9 @@ scan whose time equals the keyframe's. Association needs the pose in the world f
   swaps the factors whose matches changed;
 - online (the daemon): with ``associate_on_keyframe="always"``, or ``"auto"`` while the driver
   sets ``context.world_anchored = True`` (GNSS has tied the graph to the world), the new
-  keyframe is matched at once against its predicted pose ``pg.values[X(i)]``.
+  keyframe is matched against its current estimate ``pg.values[X(i)]`` (the smoothed pose when
+  its work was deferred), through the same per-edge gates as the batch tracker: a causal tracker
+  carries the covariance since the last keyframe with facades (``_match_live``).
 
 The prior is ``context.prior`` (a :class:`priors.BuildingPrior`, set by the CLI's
 ``--prior``) or else ``cfg.prior_path``; its datum must be the world datum. The published map's
@@ -42,7 +44,7 @@ from ..lines.association import AssociationResult, associate
 from ..lines.factor import LineMeasurements, line_factor, pose_correction
 from ..lines.segments import Segments, extract_segments
 from ..lines.tracking import LineTracker
-from ..lines.virtual_scan import deskew_points, virtual_scan
+from ..lines.virtual_scan import virtual_scan
 from ..types import LidarScan, Stamped
 from .base import Export, Frontend, FrontendContext
 from .sweep import scan_at, sensor_twist
@@ -90,6 +92,7 @@ class BuildingLinesFrontend(Frontend):
         self._forgotten: Counter = Counter()  # what forget_before dropped, for the whole-run summary
         # (keyframe, sweep, sensor twist) waiting for the daemon's idle time (context.defer_work)
         self._deferred: deque[tuple[int, LidarScan, Optional[np.ndarray]]] = deque()
+        self._live: Optional[LineTracker] = None  # the daemon's causal tracker (covariance only)
 
     # -- prior -------------------------------------------------------------------------------
 
@@ -176,10 +179,8 @@ class BuildingLinesFrontend(Frontend):
     def _process(self, pg: PoseGraph, i: int, s: LidarScan, twist: Optional[np.ndarray]) -> None:
         """Virtual scan, segments and (once the graph is in the world) matching of keyframe i's sweep."""
         t0 = time.perf_counter()
-        pts = s.points
-        if self.cfg.deskew:
-            pts = deskew_points(pts, s.point_times, pg.times[i], twist)
-        vs = virtual_scan(pts, self.cfg.scan)
+        times = s.point_times if self.cfg.deskew else None
+        vs = virtual_scan(s.points, self.cfg.scan, times, pg.times[i], twist)
         t1 = time.perf_counter()
         seg = extract_segments(vs, self.cfg.segments)
         t2 = time.perf_counter()
@@ -192,7 +193,53 @@ class BuildingLinesFrontend(Frontend):
         self.accepted += 1
         mode = self.cfg.associate_on_keyframe
         if mode == "always" or (mode == "auto" and self.context.world_anchored):
+            self._match_live(pg, i)
+
+    def _new_tracker(self) -> LineTracker:
+        ac = self.cfg.association
+        return LineTracker(ac.track_sigma_xy, np.radians(ac.track_sigma_yaw_deg), ac.track_drift_xy,
+                           np.radians(ac.track_drift_yaw_deg), ac.track_gate_chi2)
+
+    def _match_live(self, pg: PoseGraph, i: int) -> None:
+        """Causal matching of keyframe i at its current estimate, with the tracker's per-edge gates.
+
+        Keyframes reach here in time order (the deferred queue is first in, first out), so the
+        tracker's covariance grows over a stretch without facades and the returning walls are
+        matched through a widened gate, as the batch tracker does; the smoother applies the
+        correction, so the tracker keeps only the covariance (LineTracker.update apply=False).
+        """
+        ac = self.cfg.association
+        if not ac.track_corrections:
             self._match_keyframe(pg, i, pg.values, insert_into=None)
+            return
+        if self._live is None:
+            self._live = self._new_tracker()
+        tr = self._live
+        T = pg.values.atPose3(X(i))
+        tr.predict(T)
+        gates = lambda nrm: tr.edge_gates(nrm, ac.max_distance, ac.track_recover_max_distance)  # noqa: E731
+        self._match_keyframe(pg, i, pg.values, insert_into=None, edge_gates=gates)
+        self._tracker_update(tr, T, self.keyframes[i], pg.values, apply=False)
+
+    def _tracker_update(self, tr: LineTracker, T: gtsam.Pose3, kf: Optional[KeyframeLines], values: gtsam.Values,
+                        apply: bool) -> None:
+        """Fuse keyframe kf's current matches into the tracker (timed, refusals counted)."""
+        m = self.measurements(kf) if kf is not None else None
+        if m is None:
+            return
+        ac, fc = self.cfg.association, self.cfg.factor
+        t0 = time.perf_counter()
+        areas = tuple(int(a) for a in np.unique(m.area))
+        local = np.searchsorted(np.array(areas), m.area)
+        mm = LineMeasurements(m.points, m.normal, m.anchor, m.sigma, local, m.segment)
+        offs = [self._offset(values, a) for a in areas] if self.cfg.offset.enabled else []
+        centres = np.stack([self._area_centre[a] for a in areas])
+        robust_k = fc.robust_k if fc.robust != "none" else None
+        if not tr.update(T, offs, centres, mm, robust_k, tr.step_limit(ac.max_distance, ac.track_recover_max_distance),
+                         apply=apply):
+            self.match_counts["tracking: alignment refused or ill-posed"] += 1
+        self.timing_s["tracking"] += time.perf_counter() - t0
+        self.n_timed["tracking"] += 1
 
     def after_optimise(self, pg: PoseGraph, values: gtsam.Values, covariances) -> bool:
         self._last_values, self._last_pg = values, pg
@@ -215,9 +262,8 @@ class BuildingLinesFrontend(Frontend):
     def _track(self, pg: PoseGraph, values: gtsam.Values) -> tuple[bool, dict[int, gtsam.Pose3]]:
         """Sequential matching (graphloc.lines.tracking): every keyframe in time order, matched at the pose
         its predecessors' line alignments imply; returns whether any matches changed and the tracked poses."""
-        ac, fc = self.cfg.association, self.cfg.factor
-        tr = LineTracker(ac.track_sigma_xy, np.radians(ac.track_sigma_yaw_deg), ac.track_drift_xy,
-                         np.radians(ac.track_drift_yaw_deg), ac.track_gate_chi2)
+        ac = self.cfg.association
+        tr = self._new_tracker()
         changed = False
         tracked: dict[int, gtsam.Pose3] = {}
         for i in range(len(pg)):
@@ -229,19 +275,7 @@ class BuildingLinesFrontend(Frontend):
             if kf is not None and (kf.matches is None or self.cfg.reassociate):
                 gates = lambda nrm: tr.edge_gates(nrm, ac.max_distance, ac.track_recover_max_distance)  # noqa: E731
                 changed |= self._match_keyframe(pg, i, values, insert_into=values, pose=pred, edge_gates=gates)
-            t0 = time.perf_counter()
-            m = self.measurements(kf) if kf is not None else None
-            if m is not None:
-                areas = tuple(int(a) for a in np.unique(m.area))
-                local = np.searchsorted(np.array(areas), m.area)
-                mm = LineMeasurements(m.points, m.normal, m.anchor, m.sigma, local, m.segment)
-                offs = [self._offset(values, a) for a in areas] if self.cfg.offset.enabled else []
-                centres = np.stack([self._area_centre[a] for a in areas])
-                robust_k = fc.robust_k if fc.robust != "none" else None
-                if not tr.update(T, offs, centres, mm, robust_k, tr.step_limit(ac.max_distance, ac.track_recover_max_distance)):
-                    self.match_counts["tracking: alignment refused or ill-posed"] += 1
-                self.timing_s["tracking"] += time.perf_counter() - t0
-                self.n_timed["tracking"] += 1
+            self._tracker_update(tr, T, kf, values, apply=True)
             tracked[i] = tr.C.compose(T)
         self.match_counts["tracking: keyframes corrected"] += tr.updates
         return changed, tracked

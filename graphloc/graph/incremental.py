@@ -163,6 +163,18 @@ class IncrementalSmoother:
             self._estimate = self.smoother.calculateEstimate()
         return self._estimate
 
+    def write_back_map_frames(self, values: gtsam.Values) -> None:
+        """Copy the estimated building-map offsets (o: Pose2, m: Pose3; one per area) into ``values``.
+
+        Why: the frontends match against the PoseGraph's values, which hold only each variable's initial
+        guess; a keyframe's pose is written back as it is published, and a map offset must be too, or
+        every later keyframe is matched against the map where it was first assumed to be."""
+        est = self.estimate()
+        for k in self._map_keys:
+            c = _key_index(k)[0]
+            if c in "oOmM" and est.exists(k) and values.exists(k):
+                values.update(k, est.atPose2(k) if c in "oO" else est.atPose3(k))
+
     def has(self, key: int) -> bool:
         return key in self.sent_keys and self.estimate().exists(key)
 

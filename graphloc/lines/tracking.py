@@ -27,6 +27,11 @@ The state is a planar correction ``C`` (world frame, applied as ``C * T_i`` to t
   the gate, keep a wide gate from matching the wrong facade.
 
 The map offset variables are held at their current values here; the smoother estimates them.
+
+Online (the daemon) the smoother itself applies each keyframe's line factor before the next keyframe
+is predicted, so the tracker there keeps ``C`` at identity and carries only the covariance
+(``update(..., apply=False)``): it grows with the distance since the last keyframe with facades and
+shrinks to the alignment's after each one, which is all the per-edge gates need.
 """
 
 from __future__ import annotations
@@ -94,8 +99,11 @@ class LineTracker:
         return float(np.clip(3.0 * np.sqrt(np.linalg.eigvalsh(self.P[:2, :2]).max()), base, max(base, cap)))
 
     def update(self, T: gtsam.Pose3, offsets: Sequence[gtsam.Pose2], centres: np.ndarray, m: LineMeasurements,
-               robust_k: Optional[float], max_step: float) -> bool:
-        """Fuse one keyframe's matched lines (measured at the predicted pose ``C * T``); False if not used."""
+               robust_k: Optional[float], max_step: float, apply: bool = True) -> bool:
+        """Fuse one keyframe's matched lines (measured at the predicted pose ``C * T``); False if not used.
+
+        ``apply=False`` (online): the covariance takes the alignment's, the correction stays with the
+        smoother, which fuses the same lines as a factor."""
         pred = self.C.compose(T)
         out = planar_alignment(pred, offsets, centres, m, prior_cov=self.P, robust_k=robust_k)
         if out is None:
@@ -105,9 +113,10 @@ class LineTracker:
             self.rejected += 1
             return False  # a jump the prediction does not allow: the matches were not what they seemed
         corrected = apply_correction(pred, x)
-        self.C = corrected.compose(T.inverse())
+        if apply:
+            self.C = corrected.compose(T.inverse())
         self.P = np.linalg.inv(A)
         self.P = 0.5 * (self.P + self.P.T)
-        self._last_xy = corrected.translation()[:2]
+        self._last_xy = (corrected if apply else pred).translation()[:2]
         self.updates += 1
         return True
