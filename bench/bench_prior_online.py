@@ -8,8 +8,9 @@ canyon GNSS, a 500 m GNSS outage), read from ``--sim`` (default /tmp/graphloc_pr
 bench_prior_live.py first). Per run, a fresh daemon, as bench_online_latency.py starts it (tests'
 ``Daemon`` helper, ``graphloc serve`` in a subprocess on 127.0.0.1, a fresh ``--state`` folder):
 
-* ``prior``: ``graphloc serve --config data/configs/sim_urban.yaml --prior DIR/map_published.prior`` (the
-  building-lines frontend joins the LiDAR whenever a prior is given);
+* ``prior``: ``graphloc serve [--config FILE] --mounts DIR/bag --prior DIR/map_published.prior`` (no
+  config by default; ``--mounts``: the sensor mounts from the bag's ``/tf_static``, as ``optimise`` takes
+  them; the building-lines frontend joins the LiDAR whenever a prior is given);
 * ``no_prior``: the same without ``--prior`` (the world is then ENU at the first GNSS fix, which the
   daemon does not publish; the causal trajectory is taken to the prior's datum, the ground truth's,
   through geodetic coordinates, from the first fix the GNSS frontend would take as its datum).
@@ -378,10 +379,13 @@ def table(rows: dict[str, dict], title: str) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sim", type=Path, default=Path("/tmp/graphloc_prior_live"), help="simulated drive (bench_prior_live.py)")
-    ap.add_argument("--config", type=Path, default=REPO / "data" / "configs" / "sim_urban.yaml")
+    ap.add_argument("--config", type=Path, default=None, help="serve --config (default: none, the defaults; "
+                    "data/configs/sim_urban.yaml holds the simulator's mounts and IMU noise)")
     ap.add_argument("--runs", default="prior,no_prior", help=f"comma list of {', '.join(RUNS)}")
     ap.add_argument("--rate", type=float, default=1.0, help="x real time")
     ap.add_argument("--window", type=int, default=256, help="client send window (the replay CLI's 256)")
+    ap.add_argument("--no-mounts", action="store_true", help="do not pass serve --mounts BAG (the bag's /tf_static "
+                    "for the mounts the config leaves open)")
     ap.add_argument("--sensors", default=None, help="serve --sensors (default: none given, the config's online.sensors)")
     ap.add_argument("--max-seconds", type=float, default=None, help="replay only the bag's first S seconds (smoke run)")
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_prior_online.json"))
@@ -417,7 +421,9 @@ def main() -> None:
         "sensors": a.sensors, "max_seconds": a.max_seconds, "messages": len(msgs), "log_span_s": span,
         "outage_window_s": list(window) if window else None, "cpus": os.cpu_count(), "runs": {}}
     for name in runs:
-        args = ["--config", str(a.config)]
+        args = ["--config", str(a.config)] if a.config is not None else []
+        if not a.no_mounts:
+            args += ["--mounts", str(a.sim / "bag")]
         if a.sensors:
             args += ["--sensors", a.sensors]
         if name == "prior":
@@ -433,7 +439,8 @@ def main() -> None:
         del run
     report["total_s"] = time.perf_counter() - t_all
     a.out.write_text(json.dumps(report, indent=2, default=str))
-    table(report["runs"], f"building lines in the daemon (graphloc serve -c {a.config.name}, replay at {a.rate:g}x, "
+    table(report["runs"], f"building lines in the daemon (graphloc serve "
+                          f"{'-c ' + a.config.name if a.config is not None else 'with defaults'}, replay at {a.rate:g}x, "
                           f"{os.cpu_count()} CPUs{', first %g s' % a.max_seconds if a.max_seconds else ''})")
     for name, r in report["runs"].items():
         keys = r["frontend_summary_keys"]

@@ -31,8 +31,10 @@ class OnlineConfig(BaseModel):
     relinearize_threshold: float = Field(0.05, gt=0.0)
     relinearize_skip: int = Field(1, ge=1)
     factorization: Literal["auto", "QR", "CHOLESKY"] = Field(
-        "auto", description="iSAM2 factorization; auto: QR with IMU bias states (Cholesky meets negative pivots "
-        "there), Cholesky otherwise (3x faster with a cone map's dense landmark marginals)")
+        "auto", description="iSAM2 factorization; auto: Cholesky for a cone map without IMU bias states (3x "
+        "faster with its dense landmark marginals), QR otherwise: IMU bias random walks, and a world alignment "
+        "whose yaw two canyon fixes barely fix, make the information span many decades, where Cholesky meets "
+        "negative pivots (IndeterminateLinearSystem) on a well-posed problem")
     keep_map_variables: bool = Field(True, description="landmarks and map offsets never leave the window (a cone seen a "
                                      "lap later closes the loop); they are a map's worth of variables, not a trajectory's")
     lidar_profile: LidarProfileName = Field(
@@ -45,6 +47,10 @@ class OnlineConfig(BaseModel):
     covariance_every: int = Field(1, ge=1, description="marginal covariance of the newest pose every N keyframes")
     align_timeout_s: float = Field(30.0, gt=0.0, description="start unrotated if no GNSS course by then")
     gate_probability: Optional[float] = Field(0.999, gt=0.5, lt=1.0, description="online chi-square gate on fixes; None: off")
+    gate_release_s: Optional[float] = Field(
+        10.0, gt=0.0, description="when the online gate has refused every fix for this long (and at least 5), the "
+        "estimate, not the fixes, is the likely outlier (a bad start, a smoother restart): the next fixes enter "
+        "ungated (their robust kernel still applies) and the release is counted; None: never")
     prune_every: int = Field(50, ge=1, description="drop frontend history older than the window every N keyframes")
     estimator_nice: int = Field(
         5, ge=0, le=19, description="the estimator process runs this much nicer than the server: the server's "

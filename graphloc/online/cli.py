@@ -21,6 +21,32 @@ def _fail(msg: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+def _sensor_list(sensors: Optional[str]) -> Optional[list[str]]:
+    return [x.strip() for x in sensors.split(",") if x.strip()] if sensors else None
+
+
+def config_with_log_mounts(cfg, online, log: Path, sensors: list[str], state_dir: Path) -> Path:
+    """The daemon's config with the mounts it leaves open taken from ``log``'s /tf_static, written whole to
+    ``state_dir/config.resolved.yaml`` (the worker process loads its config from a file).
+
+    Why a log: a stream carries no /tf_static before its first sensor message, while the frontends are
+    built at start; a bag recorded on the same vehicle holds the same mounts. Precedence as in batch:
+    a field the config names > the log > the section's default (warned)."""
+    import yaml
+
+    from ..optimise_run import kinds_in, log_extrinsics
+    from ..run_outputs import config_yaml
+
+    frames: dict[str, str] = {}
+    kinds_in(log, cfg, frames=frames)
+    cfg, _ = log_extrinsics(log, cfg, list(sensors), frames, console=err, err_console=err)
+    state_dir.mkdir(parents=True, exist_ok=True)
+    path = state_dir / "config.resolved.yaml"
+    body = config_yaml(cfg, header=f"graphloc serve: the config with the sensor mounts of {log.name}'s /tf_static")
+    path.write_text(body + yaml.safe_dump({"online": online.model_dump(mode="json")}, sort_keys=False))
+    return path
+
+
 @app.command("serve")
 def serve_cmd(
     port: int = typer.Option(8765, "--port", "-p", help="TCP port"),
@@ -37,6 +63,10 @@ def serve_cmd(
         None, "--foxglove-port", help="also serve a Foxglove WebSocket view on this port (docs/foxglove.md)"),
     foxglove_host: str = typer.Option("127.0.0.1", "--foxglove-host",
                                       help="the Foxglove view's bind address; anything but loopback needs --token"),
+    mounts: Optional[Path] = typer.Option(
+        None, "--mounts", help="a log recorded on this vehicle (rosbag/MCAP): the sensor mounts the config leaves "
+        "open are read from its /tf_static, as `graphloc optimise` reads its log's; the resolved config is "
+        "written to STATE/config.resolved.yaml and served"),
 ) -> None:
     """Serve sensor fusion: WebSocket /ws for frames, /health /pose /metrics /map and the live page at /."""
     from ..config import ConfigError
@@ -45,17 +75,19 @@ def serve_cmd(
     from .app import create_app, serve_app
     from .server import DaemonSettings
 
-    for p, what in ((prior, "prior"), (map_dir, "map"), (config, "config")):
+    for p, what in ((prior, "prior"), (map_dir, "map"), (config, "config"), (mounts, "mounts log")):
         if p is not None and not p.exists():
             _fail(f"{p}: {what} not found")
     try:
-        load_daemon_config(config)
-    except ConfigError as exc:
+        cfg, online = load_daemon_config(config)
+        if mounts is not None:
+            config = config_with_log_mounts(cfg, online, mounts, _sensor_list(sensors) or online.sensors, state_dir)
+    except (ConfigError, LogReadError) as exc:
         _fail(str(exc))
     s = DaemonSettings(host=host, port=port, token=token, config=str(config) if config else None,
                        prior=str(prior) if prior else None, map=str(map_dir) if map_dir else None,
                        state_dir=str(state_dir),
-                       sensors=[x.strip() for x in sensors.split(",") if x.strip()] if sensors else None,
+                       sensors=_sensor_list(sensors),
                        foxglove_port=foxglove_port, foxglove_host=foxglove_host)
     try:
         s.check()  # the port's range, a token off loopback

@@ -90,12 +90,16 @@ class OnlineEstimator:
         self.messages = 0
         # deferred keyframe work (building lines) done in idle time vs. forced before the next keyframe's update
         self.deferred_runs = {"idle": 0, "before_keyframe": 0}
+        self._gated_run = [0.0, 0]  # (first fix time, count) of the fixes the online gate refused in a row
+        self._ungated_until = -np.inf  # fixes up to this time skip the gate (after a release)
 
-    def _new_smoother(self) -> IncrementalSmoother:
+    def _new_smoother(self, qr: bool = False) -> IncrementalSmoother:
         o = self.online
         fac = o.factorization
-        if fac == "auto":  # QR only where IMU bias states make the system ill-conditioned (incremental.py)
-            fac = "QR" if self.builder._nav_states() else "CHOLESKY"
+        if fac == "auto":  # Cholesky only for a cone map without bias states (the config field says why)
+            fac = "CHOLESKY" if ("landmarks" in self.frontends and not self.builder._nav_states()) else "QR"
+        if qr:
+            fac = "QR"
         return IncrementalSmoother(o.lag_s, o.relinearize_threshold, o.relinearize_skip, factorization=fac,
                                    keep_map_variables=o.keep_map_variables)
 
@@ -208,6 +212,7 @@ class OnlineEstimator:
         est = sm.estimate()
         pose = est.atPose3(X(i))
         self.pg.values.update(X(i), pose)  # the next keyframe is predicted from the estimate, not the guess
+        sm.write_back_map_frames(self.pg.values)
         vel = np.zeros(3)
         bias = np.zeros(6)
         if self.pg.has_nav_states and est.exists(V(i)):
@@ -303,13 +308,34 @@ class OnlineEstimator:
         anchor = self.builder.world_anchor()
         if anchor is None or self.online.gate_probability is None or self._cov is None:
             return
+        since = self.smoother.next_factor
+        new = [f for f in anchor.attached() if f.factor is not None and f.factor >= since]
+        if not new:
+            return
+        t_new = max(f.t for f in new)
+        rel = self.online.gate_release_s
+        if t_new <= self._ungated_until:
+            return
+        if rel is not None and self._gated_run[1] >= 5 and t_new - self._gated_run[0] >= rel:
+            # half the lock-out's length of fixes enter ungated: enough of them to move the estimate back
+            self.rejections.add("gnss_gate_released", f"{self._gated_run[1]} fixes refused in a row over "
+                                f"{t_new - self._gated_run[0]:.1f} s: the next {rel / 2:g} s taken ungated")
+            self._ungated_until = t_new + rel / 2
+            self._gated_run = [t_new, 0]
+            return
         cov = self._cov
-        anchor.gate(self.pg, None, lambda k: cov, self.online.gate_probability, since_factor=self.smoother.next_factor,
-                    reason="gated_chi2_online")
+        gone = anchor.gate(self.pg, None, lambda k: cov, self.online.gate_probability, since_factor=since,
+                           reason="gated_chi2_online")
+        if gone < len(new):
+            self._gated_run = [t_new, 0]
+        else:
+            if self._gated_run[1] == 0:
+                self._gated_run[0] = min(f.t for f in new)
+            self._gated_run[1] += gone
 
     def _restart_smoother(self, i: int) -> None:
         """A fresh smoother anchored at the newest estimate; older factors are not re-sent."""
-        self.smoother = self._new_smoother()
+        self.smoother = self._new_smoother(qr=True)  # what failed may fail again under Cholesky
         self.smoother.next_factor = self.pg.graph.size()
         self.rejections.add("smoother_restarted", f"keyframe {i}")
         cov = self._cov if self._cov is not None else np.diag([0.05] * 3 + [1.0] * 3) ** 2
