@@ -1,9 +1,10 @@
 """The daemon's GNSS gate must not lock the fixes out for good when the estimate is the outlier.
 
-The real Husky log (odom + IMU + GNSS). A smoother restart (what the daemon does when an update fails:
-a fresh smoother anchored at the newest estimate with its marginal) from an estimate 30 m off: the estimate
-is wrong and sure of itself, so the chi-square gate refuses every fix that would bring it back. After ``gate_release_s`` of refusals the fixes enter ungated and the estimate
-returns; with the release off it stays off, however many fixes say otherwise.
+The real Husky log (odom + IMU + GNSS). A smoother restart (what the daemon does when an update
+fails: a fresh smoother anchored at the newest estimate with its marginal) from an estimate 30 m
+off: the estimate is wrong and sure of itself, so the chi-square gate refuses every fix that would
+bring it back. After ``gate_release_s`` of refusals the fixes enter ungated and the estimate
+returns; with the release off it stays off until its marginal has grown past the error.
 """
 
 import gtsam
