@@ -78,3 +78,24 @@ def test_info_prints_topics_tree_and_mounts(two_laps):
     assert "topics: " in out and "lidar <- /scan (frame laser)" in out
     assert "/tf_static (3 transforms):" in out and "base_link -> laser: xyz 1.500, 0.000, 0.180 m" in out
     assert "lidar mount from log bag:/tf_static: base_link_T_laser xyz 1.500, 0.000, 0.180 m" in out
+
+
+def test_serve_mounts_come_from_a_log_and_the_config_still_wins(two_laps, tmp_path):
+    """`graphloc serve --mounts LOG`: the daemon's config with the log's mounts, written whole and loaded back."""
+    from graphloc.config.online import OnlineConfig, load_daemon_config
+    from graphloc.online.cli import config_with_log_mounts
+
+    p = tmp_path / "car.yaml"
+    p.write_text("sensors:\n  odom:\n    sigma_translation_per_m: 0.07\nonline:\n  lag_s: 7.5\n")
+    cfg, online = load_daemon_config(p)
+    path = config_with_log_mounts(cfg, online, two_laps.bag, ["odom", "landmarks"], tmp_path / "state")
+    assert path == tmp_path / "state" / "config.resolved.yaml"
+    cfg2, online2 = load_daemon_config(path)
+    assert cfg2.sensors.landmarks.mount.xyz == pytest.approx((1.5, 0.0, 0.18), abs=1e-9)  # from /tf_static
+    assert cfg2.sensors.odom.sigma_translation_per_m == 0.07 and online2.lag_s == 7.5  # the file's own fields
+    assert online2 == OnlineConfig(lag_s=7.5)
+    # a mount the config names is kept over the log's
+    p.write_text("sensors:\n  landmarks:\n    mount: {xyz: [1.0, 0.0, 0.3]}\n")
+    cfg, online = load_daemon_config(p)
+    cfg3, _ = load_daemon_config(config_with_log_mounts(cfg, online, two_laps.bag, ["landmarks"], tmp_path / "s2"))
+    assert cfg3.sensors.landmarks.mount.xyz == pytest.approx((1.0, 0.0, 0.3))
