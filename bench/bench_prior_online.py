@@ -27,8 +27,8 @@ frontend's and the smoother's mean ms per call (``/health``'s ``estimator.stage_
 ``graphloc_stage_mean_milliseconds``; "not exposed" where neither has them). Also the machine's load,
 the busy processes before each run and the steal time over it: other work on the machine moves every
 latency figure, and with it the scans shed. Without ``--sensors`` the daemon fuses its config's
-``online.sensors`` (default lidar, imu, gnss: the wheel odometry in the bag is streamed but not fused;
-``--sensors lidar,odom,imu,gnss`` for bench_prior_live's chain).
+``online.sensors`` (default lidar, odom, imu, gnss: bench_prior_live's chain, the batch defaults but
+raw GNSS).
 A table on stdout, everything as JSON in ``--out``.
 
 ``--max-seconds S`` replays only the bag's first S seconds (a smoke run; it ends before the outage).

@@ -23,8 +23,11 @@ class OnlineConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False, validate_default=True)
 
     sensors: list[SensorName] = Field(
-        default_factory=lambda: ["lidar", "imu", "gnss"],
-        description="sensors the daemon fuses when `serve --sensors` names none; with `--prior` the building "
+        default_factory=lambda: ["lidar", "odom", "imu", "gnss"],
+        description="sensors the daemon fuses when `serve --sensors` names none (the batch defaults' but raw GNSS; "
+        "a sensor whose messages never come adds nothing; the simulated Helsinki drive with the prior, replayed "
+        "in process as fast as it runs: causal outage error 21.3 m without the wheels, 4.1 m with them); with "
+        "`--prior` the building "
         "lines join the LiDAR (sensors.buildings.enabled: false keeps them out), their work deferred to the "
         "estimator's idle time (defer_keyframe_work)")
     lag_s: float = Field(10.0, gt=0.0, description="fixed-lag window: variables older than this are marginalised")

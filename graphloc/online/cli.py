@@ -55,7 +55,7 @@ def serve_cmd(
     map_dir: Optional[Path] = typer.Option(None, "--map", help="saved map (graphloc optimise output): localization mode"),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="graphloc YAML, with an optional online: section"),
     sensors: Optional[str] = typer.Option(
-        None, help="comma list of sensors to fuse (default: the config's online.sensors, lidar,imu,gnss)"),
+        None, help="comma list of sensors to fuse (default: the config's online.sensors, lidar,odom,imu,gnss)"),
     state_dir: Path = typer.Option(Path("out/daemon"), "--state", help="journal folder (resume after a restart)"),
     token: Optional[str] = typer.Option(None, "--token", envvar="GRAPHLOC_TOKEN", help="shared secret (>= 16 chars)"),
     log_level: str = typer.Option("warning", help="uvicorn log level"),
