@@ -157,7 +157,8 @@ class LandmarkConfig(_M):
     colour: ColourConfig = Field(default_factory=ColourConfig)
     max_keyframe_dt_s: float = Field(0.2, gt=0.0, description="a detection must lie within this of a keyframe")
     predict_step: bool = Field(True, description="place detections between keyframes by the step the new keyframe's "
-                               "odometry factor predicts at the latest calibration estimate; off (or no such factor): "
+                               "odometry factor predicts at the latest calibration estimate, where that factor holds "
+                               "calibration states; off, or a plain between factor (the raw odometry, slip and all): "
                                "by the previous estimated step rescaled by the odometry")
     step_from_tag: str = Field("odom", description="tag of the odometry factors whose prediction places detections")
     bearing_sigma_floor_rad: float = Field(0.002, gt=0.0)
