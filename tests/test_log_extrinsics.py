@@ -99,3 +99,12 @@ def test_serve_mounts_come_from_a_log_and_the_config_still_wins(two_laps, tmp_pa
     cfg, online = load_daemon_config(p)
     cfg3, _ = load_daemon_config(config_with_log_mounts(cfg, online, two_laps.bag, ["landmarks"], tmp_path / "s2"))
     assert cfg3.sensors.landmarks.mount.xyz == pytest.approx((1.0, 0.0, 0.3))
+    # a state folder another daemon holds keeps the resolved config that daemon runs with
+    from graphloc.online.journal import StateLock, StateLocked
+
+    held = StateLock(tmp_path / "s2")
+    before = (tmp_path / "s2" / "config.resolved.yaml").read_text()
+    with pytest.raises(StateLocked):
+        config_with_log_mounts(GraphlocConfig(), online, two_laps.bag, ["landmarks"], tmp_path / "s2")
+    held.release()
+    assert (tmp_path / "s2" / "config.resolved.yaml").read_text() == before

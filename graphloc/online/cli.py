@@ -36,14 +36,17 @@ def config_with_log_mounts(cfg, online, log: Path, sensors: list[str], state_dir
 
     from ..optimise_run import kinds_in, log_extrinsics
     from ..run_outputs import config_yaml
+    from .journal import StateLock
 
     frames: dict[str, str] = {}
     kinds_in(log, cfg, frames=frames)
     cfg, _ = log_extrinsics(log, cfg, list(sensors), frames, console=err, err_console=err)
-    state_dir.mkdir(parents=True, exist_ok=True)
+    StateLock(state_dir).release()  # a folder another daemon holds (StateLocked) keeps its resolved config
     path = state_dir / "config.resolved.yaml"
     body = config_yaml(cfg, header=f"graphloc serve: the config with the sensor mounts of {log.name}'s /tf_static")
-    path.write_text(body + yaml.safe_dump({"online": online.model_dump(mode="json")}, sort_keys=False))
+    tmp = path.with_name(f".{path.name}.{os.getpid()}")
+    tmp.write_text(body + yaml.safe_dump({"online": online.model_dump(mode="json")}, sort_keys=False))
+    os.replace(tmp, path)
     return path
 
 
@@ -82,7 +85,7 @@ def serve_cmd(
         cfg, online = load_daemon_config(config)
         if mounts is not None:
             config = config_with_log_mounts(cfg, online, mounts, _sensor_list(sensors) or online.sensors, state_dir)
-    except (ConfigError, LogReadError) as exc:
+    except (ConfigError, LogReadError, ValueError) as exc:  # StateLocked is a ValueError
         _fail(str(exc))
     s = DaemonSettings(host=host, port=port, token=token, config=str(config) if config else None,
                        prior=str(prior) if prior else None, map=str(map_dir) if map_dir else None,
