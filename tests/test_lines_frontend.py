@@ -49,6 +49,22 @@ def _gap_blocks():
     return out
 
 
+ODO = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 5e-3, 0.08, 0.05, 1e-3]))
+
+
+def _truth(n: int) -> list:
+    """The drive along the street: 2 m a keyframe, weaving a little."""
+    return [gtsam.Pose3(gtsam.Rot3.Yaw(0.02 * np.sin(k / 9)), gtsam.Point3(-10 + 2.0 * k, 0.5 * np.sin(k / 7), 0))
+            for k in range(n)]
+
+
+def _biased_step(truth: list, k: int, yaw_drift: float, scale: float, lateral: float) -> gtsam.Pose3:
+    """The odometry from keyframe k-1 to k, biased (a scale, a slow yaw drift, a sideways slip per step), so
+    dead reckoning wanders off."""
+    d = truth[k - 1].between(truth[k])
+    return gtsam.Pose3(d.rotation().compose(gtsam.Rot3.Yaw(yaw_drift)), d.translation() * scale + np.array([0, lateral, 0]))
+
+
 def _run(use_lines: bool, shift=(1.5, -1.0), rot_deg=0.0, mode="point_to_line", rounds=4, gnss_after=True,
          track=True, yaw_drift=0.006, scale=1.03, building_sigma=None, blocks=None, n=60, recover_max=None,
          lateral=0.0):
@@ -66,17 +82,14 @@ def _run(use_lines: bool, shift=(1.5, -1.0), rot_deg=0.0, mode="point_to_line", 
     ctx = FrontendContext(datum=DATUM, prior=prior_from_polygons(pub, DATUM))
     fe = BuildingLinesFrontend(cfg, ctx)
     pg = PoseGraph()
-    truth = [gtsam.Pose3(gtsam.Rot3.Yaw(0.02 * np.sin(k / 9)), gtsam.Point3(-10 + 2.0 * k, 0.5 * np.sin(k / 7), 0)) for k in range(n)]
+    truth = _truth(n)
     est = truth[0]
-    odo = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 5e-3, 0.08, 0.05, 1e-3]))
     for k in range(n):
         if k:
-            d = truth[k - 1].between(truth[k])
-            # biased odometry: 3 % scale and a slow yaw drift, so dead reckoning wanders off
-            d = gtsam.Pose3(d.rotation().compose(gtsam.Rot3.Yaw(yaw_drift)), d.translation() * scale + np.array([0, lateral, 0]))
+            d = _biased_step(truth, k, yaw_drift, scale, lateral)
             est = est.compose(d)
             pg.add_keyframe(float(k), est)
-            pg.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), d, odo), "lidar")
+            pg.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), d, ODO), "lidar")
         else:
             pg.add_keyframe(0.0, est)
         fe.push(_scan(true_prior, truth[k], float(k), rng))
@@ -250,16 +263,13 @@ def _run_online(recover_max=None, n=140):
                                                     world_anchored=True))
     pg = PoseGraph()
     sm = IncrementalSmoother(lag_s=20.0, factorization="CHOLESKY")
-    truth = [gtsam.Pose3(gtsam.Rot3.Yaw(0.02 * np.sin(k / 9)), gtsam.Point3(-10 + 2.0 * k, 0.5 * np.sin(k / 7), 0))
-             for k in range(n)]
-    odo = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 5e-3, 0.08, 0.05, 1e-3]))
+    truth = _truth(n)
     err = np.zeros(n)
     for k in range(n):
         if k:
-            d = truth[k - 1].between(truth[k])
-            d = gtsam.Pose3(d.rotation().compose(gtsam.Rot3.Yaw(0.0005)), d.translation() * 1.03 + np.array([0, 0.06, 0]))
+            d = _biased_step(truth, k, 0.0005, 1.03, 0.06)
             pg.add_keyframe(float(k), pg.values.atPose3(X(k - 1)).compose(d))
-            pg.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), d, odo), "lidar")
+            pg.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), d, ODO), "lidar")
         else:
             pg.add_keyframe(0.0, truth[0])
             pg.add(gtsam.PriorFactorPose3(X(0), truth[0], gtsam.noiseModel.Diagonal.Sigmas(

@@ -229,11 +229,7 @@ class BuildingLinesFrontend(Frontend):
             return
         ac, fc = self.cfg.association, self.cfg.factor
         t0 = time.perf_counter()
-        areas = tuple(int(a) for a in np.unique(m.area))
-        local = np.searchsorted(np.array(areas), m.area)
-        mm = LineMeasurements(m.points, m.normal, m.anchor, m.sigma, local, m.segment)
-        offs = [self._offset(values, a) for a in areas] if self.cfg.offset.enabled else []
-        centres = np.stack([self._area_centre[a] for a in areas])
+        mm, offs, centres = self._per_area(m, values)
         robust_k = fc.robust_k if fc.robust != "none" else None
         if not tr.update(T, offs, centres, mm, robust_k, tr.step_limit(ac.max_distance, ac.track_recover_max_distance),
                          apply=apply):
@@ -432,6 +428,15 @@ class BuildingLinesFrontend(Frontend):
         return LineMeasurements(np.concatenate(pts), np.concatenate(nrm), np.concatenate(anc), np.concatenate(sig),
                                 self._area_of(mid), np.concatenate(sid))
 
+    def _per_area(self, m: LineMeasurements, values: gtsam.Values) -> tuple[LineMeasurements, list, np.ndarray]:
+        """The measurements with their areas renumbered 0..A-1, and those areas' current offsets and centres:
+        what a planar alignment over the areas a keyframe's matches touch takes."""
+        areas = tuple(int(a) for a in np.unique(m.area))
+        local = np.searchsorted(np.array(areas), m.area)
+        mm = LineMeasurements(m.points, m.normal, m.anchor, m.sigma, local, m.segment)
+        offs = [self._offset(values, a) for a in areas] if self.cfg.offset.enabled else []
+        return mm, offs, np.stack([self._area_centre[a] for a in areas])
+
     def _add_factor(self, pg: PoseGraph, i: int, kf: KeyframeLines, values: gtsam.Values,
                     insert_into: Optional[gtsam.Values]) -> bool:
         m = self.measurements(kf)
@@ -442,10 +447,7 @@ class BuildingLinesFrontend(Frontend):
         if fc.mode == "aligned_pose":
             return self._add_aligned_factor(pg, i, kf, m, values, insert_into)
         if fc.mode == "pose_correction":
-            offs = [self._offset(values, a) for a in areas] if self.cfg.offset.enabled else []
-            local = np.searchsorted(np.array(areas), m.area)
-            mm = LineMeasurements(m.points, m.normal, m.anchor, m.sigma, local, m.segment)
-            centres = np.stack([self._area_centre[a] for a in areas])
+            mm, offs, centres = self._per_area(m, values)
             out = pose_correction(values.atPose3(X(i)), offs, centres, mm, fc.correction_loose_sigma)
             if out is None or len(kf.matches) < fc.correction_min_matches:
                 self.match_counts["correction: lines do not fix x, y, yaw"] += 1
