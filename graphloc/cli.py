@@ -286,6 +286,30 @@ def optimise_many_cmd(
         raise typer.Exit(1)
 
 
+@app.command("building-table")
+def building_table_cmd(
+    runs: list[Path] = typer.Argument(..., help="run folders of `graphloc optimise --prior` (or their "
+                                      "building_shifts.json files), over one area"),
+    prior: Path = typer.Option(..., "--prior", help="the prior whose outlines the table draws (buildings are "
+                               "matched by OSM id)"),
+    out: Path = typer.Option(..., "-o", "--out", help="folder for building_corrections.geojson and .csv"),
+    min_share: float = typer.Option(0.1, "--min-share", help="an axis counts as observed when this share of the "
+                                    "observations constrains it"),
+) -> None:
+    """How far each building's outline is off, pooled over runs: a correction table for a mapper to review."""
+    from .fleet.building_table import BuildingTableError, prior_for_table, write_correction_table
+
+    if not 0.0 < min_share <= 0.5:
+        _fail(f"--min-share must be in (0, 0.5], got {min_share}")
+    try:
+        res = write_correction_table(out, runs, prior_for_table(prior), min_share)
+    except (BuildingTableError, OSError, ValueError) as exc:  # LogReadError is a ValueError
+        _fail(str(exc))
+    seen2 = sum(1 for e in res["entries"] if e["runs"] >= 2)
+    console.print(f"{len(res['entries'])} buildings from {res['runs']} runs ({seen2} seen by two or more); "
+                  f"{res['geojson']}, {res['csv']}", highlight=False)
+
+
 @app.command("demo")
 def demo_cmd(out: Path = typer.Option(Path("out/demo"), "-o", "--out", help="output folder")) -> None:
     """The whole chain on the bundled samples in data/, no network."""

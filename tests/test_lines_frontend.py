@@ -67,11 +67,13 @@ def _biased_step(truth: list, k: int, yaw_drift: float, scale: float, lateral: f
 
 def _run(use_lines: bool, shift=(1.5, -1.0), rot_deg=0.0, mode="point_to_line", rounds=4, gnss_after=True,
          track=True, yaw_drift=0.006, scale=1.03, building_sigma=None, blocks=None, n=60, recover_max=None,
-         lateral=0.0):
+         lateral=0.0, building_shifts=None):
     rng = np.random.default_rng(0)
     blocks = _blocks() if blocks is None else blocks
     true_prior = prior_from_polygons(blocks, DATUM)
-    pub = [affinity.translate(affinity.rotate(b, rot_deg, origin=(50, 0)), *shift) for b in blocks]
+    own = [(0.0, 0.0)] * len(blocks) if building_shifts is None else building_shifts
+    pub = [affinity.translate(affinity.rotate(affinity.translate(b, *o), rot_deg, origin=(50, 0)), *shift)
+           for b, o in zip(blocks, own)]
     cfg = BuildingLinesConfig()
     cfg.factor.mode = mode
     if building_sigma is not None:

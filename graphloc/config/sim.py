@@ -240,6 +240,8 @@ class DiscrepancyConfig(_Model):
     building_shift_sigma: float = Field(0.7, ge=0, description="per-building shift 1-sigma per axis, m")
     missing_fraction: float = Field(0.05, ge=0, le=0.5)
     extra_fraction: float = Field(0.05, ge=0, le=0.5)
+    seed: Optional[int] = Field(None, ge=0, description="the published map's own seed (None: the run's). Give "
+                                "several drives the same one to drive them through one published map")
 
 
 class RouteConfig(_Model):

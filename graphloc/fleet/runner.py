@@ -125,6 +125,20 @@ def start_ray(address: Optional[str], num_cpus: Optional[int]) -> tuple[bool, fl
     return True, time.perf_counter() - t0
 
 
+def _correction_table(out: Path, entries: Sequence[dict[str, Any]], prior: Optional[Path]) -> dict[str, str]:
+    """With a prior, the runs' building shifts pooled into ``OUT/building_corrections.*``
+    (:mod:`graphloc.fleet.building_table`); nothing when no run matched a building."""
+    from .building_table import prior_for_table, run_dirs_with_shifts, write_correction_table
+
+    if prior is None:
+        return {}
+    dirs = run_dirs_with_shifts(Path(e["out"]) for e in entries if e["status"] in ("ok", "skipped"))
+    if not dirs:
+        return {}
+    res = write_correction_table(out, dirs, prior_for_table(prior))
+    return {"building_corrections_geojson": res["geojson"], "building_corrections_csv": res["csv"]}
+
+
 def run_fleet(logs: Sequence[Path], out: Path, *, config: Optional[Path] = None, config_for: Sequence[str] = (),
               prior: Optional[Path] = None, sensors: Optional[str] = None, gt_beside: Optional[str] = None,
               gt_datum: Optional[str] = None, address: Optional[str] = None, cpus_per_log: float = 1.0,
@@ -177,4 +191,5 @@ def run_fleet(logs: Sequence[Path], out: Path, *, config: Optional[Path] = None,
     wall = time.perf_counter() - t0
     files = write_reports(out, entries, {"wall_s": wall, "ray_init_s": init_s, "address": address or "local",
                                          "cpus_per_log": cpus_per_log})
+    files.update(_correction_table(out, entries, prior))
     return FleetResult(out=out, entries=entries, wall_s=wall, ray_init_s=init_s, files=files)

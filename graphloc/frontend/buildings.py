@@ -531,7 +531,9 @@ class BuildingLinesFrontend(Frontend):
         return out
 
     def export(self, pg: PoseGraph, values: gtsam.Values, out_dir: Path, datum: Optional[Datum]) -> Export:
-        """The area offsets into the summary; the matched lines as GeoJSON when the run has a datum."""
+        """The area offsets into the summary; the matched lines as GeoJSON when the run has a datum; each
+        matched building's shift (``building_shifts.json``, :mod:`graphloc.lines.building_shifts`), which
+        ``graphloc building-table`` pools over runs."""
         out = Export(summary={"building_offsets": self.offsets(values, pg)})
         if datum is not None:
             from ..lines.export import matched_lines_geojson
@@ -539,6 +541,17 @@ class BuildingLinesFrontend(Frontend):
             p = Path(out_dir) / "building_matches.geojson"
             p.write_text(json.dumps(matched_lines_geojson(self, values, datum)))
             out.files["building_matches_geojson"] = str(p)
+        if self.prior is not None:
+            from ..lines.building_shifts import run_building_shifts
+
+            shifts = run_building_shifts(self, values)
+            shifts["prior"] = {"source": str(self.prior.data.provenance.get("source", "")),
+                               "datum": self.prior.datum.to_dict()}
+            shifts["offsets"] = out.summary["building_offsets"]
+            p = Path(out_dir) / "building_shifts.json"
+            p.write_text(json.dumps(shifts, indent=1))
+            out.files["building_shifts_json"] = str(p)
+            out.summary["buildings_with_shift"] = len(shifts["buildings"])
         return out
 
     def stage_ms(self) -> dict[str, float]:

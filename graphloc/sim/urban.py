@@ -103,7 +103,8 @@ def build_urban_scene(cfg: UrbanSimConfig, osm: Optional[Path] = None, prior: Op
     progress("streets", 0, 1)
     G = load_drive_graph(street_src, rej)
     streets = StreetNetwork.from_graph(G, datum)
-    maps = make_map_pair(buildings, cfg.discrepancy, rng_for(cfg.seed, "discrepancy"))
+    dseed = cfg.seed if cfg.discrepancy.seed is None else cfg.discrepancy.seed
+    maps = make_map_pair(buildings, cfg.discrepancy, rng_for(dseed, "discrepancy"))
     terrain = Terrain(cfg.terrain, cfg.seed, streets)
     progress("route", 0, 1)
     rr = rng_for(cfg.seed, "route")
