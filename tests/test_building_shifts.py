@@ -4,11 +4,10 @@ import json
 
 import numpy as np
 import pytest
-
-from graphloc.fleet.building_table import (BuildingTableError, load_run_shifts, pool_shifts,
-                                           write_correction_table)
-from graphloc.lines.building_shifts import fit_shift, run_building_shifts
 from test_lines_frontend import _blocks, _run
+
+from graphloc.fleet.building_table import BuildingTableError, load_run_shifts, pool_shifts, write_correction_table
+from graphloc.lines.building_shifts import fit_shift, run_building_shifts
 
 GLOBAL = (1.5, -1.0)
 
@@ -110,9 +109,10 @@ def test_the_table_pools_runs_with_spread_and_counts(tmp_path):
             assert 0.0 < a["spread_m"] < 0.3
             assert a["runs"] == e["runs"]
 
-    from priors import load_prior  # noqa: F401  (the table draws a prior's outlines)
-    from graphloc.lines.evaluation import prior_from_polygons
     from test_lines_frontend import DATUM
+
+    from graphloc.lines.evaluation import prior_from_polygons
+    from priors import load_prior  # noqa: F401  (the table draws a prior's outlines)
 
     prior = prior_from_polygons(_blocks(), DATUM)
     res = write_correction_table(tmp_path / "table", dirs, prior)
@@ -138,12 +138,12 @@ def two_drives(tmp_path_factory):
     run as `graphloc optimise --prior` with the default config."""
     import io
 
+    from conftest import REPO
     from rich.console import Console
 
     from graphloc.config.sim import ImuConfig, RouteConfig, UrbanSimConfig, lidar_preset
     from graphloc.optimise_run import optimise_log
     from graphloc.sim.urban import simulate_urban
-    from conftest import REPO
 
     root = tmp_path_factory.mktemp("two_drives")
     runs = []
@@ -162,9 +162,9 @@ def two_drives(tmp_path_factory):
 def test_two_drives_over_one_map_give_a_table_that_agrees_with_the_simulator(two_drives, tmp_path):
     import sys
 
+    from conftest import REPO
     from typer.testing import CliRunner
 
-    from conftest import REPO
     from graphloc.cli import app
 
     sys.path.insert(0, str(REPO / "bench"))
