@@ -1,7 +1,7 @@
 """The daemon's estimator replayed in process, as fast as it runs: the causal accuracy of its chain, apart from latency.
 
     .venv/bin/python bench/bench_prior_causal.py [--sim DIR] [--sensors lidar,odom,imu,gnss] [--no-prior]
-        [--offset-known] [--no-gate] [--every 20]
+        [--offset-known] [--no-gate] [--no-second-look] [--every 20] [--traj-out FILE]
 
 The drive is bench_prior_live.py's (``graphloc simulate urban`` through the bundled Helsinki extract, 1.5 km,
 canyon GNSS, a 500 m GNSS outage to the log's end), read from ``--sim`` (default /tmp/graphloc_prior_live).
@@ -14,7 +14,9 @@ third of its time, and this bench can try what the daemon cannot be told from ou
 * ``--offset-known`` (an oracle: the simulator's true global shift): the published map with that shift
   taken out and the offset held by a tight prior (``bench_prior_live.corrected_prior``): the floor the
   causal chain reaches when the map offset is not what limits it;
-* ``--no-gate``: the online chi-square gate on fixes off (``online.gate_probability: None``).
+* ``--no-gate``: the online chi-square gate on fixes off (``online.gate_probability: None``);
+* ``--no-second-look``: a fix the gate refused stays refused (``online.gate_second_look: false``; by
+  default it is tested once more against the smoothed estimate half the lag later).
 
 Printed: horizontal / lateral / longitudinal / vertical errors in the outage and over the drive against the
 ground truth (bench_prior_live.errors: interpolated, no alignment), the map offset the smoother holds every
@@ -54,7 +56,10 @@ def main() -> None:
     ap.add_argument("--no-prior", action="store_true")
     ap.add_argument("--offset-known", action="store_true", help="oracle: the simulator's true map offset, held tight")
     ap.add_argument("--no-gate", action="store_true", help="online.gate_probability: None")
+    ap.add_argument("--no-second-look", action="store_true", help="online.gate_second_look: false (a refused fix "
+                    "stays refused)")
     ap.add_argument("--every", type=float, default=20.0, help="print the map offset every S seconds of log")
+    ap.add_argument("--traj-out", type=Path, default=None, help="write the causal trajectory (TUM) here")
     a = ap.parse_args()
     man = json.loads((a.sim / "manifest.json").read_text())
     cfg, online = load_daemon_config(None)
@@ -63,6 +68,8 @@ def main() -> None:
         cfg, online = load_daemon_config(config_with_log_mounts(cfg, online, a.sim / "bag", sensors, Path(state)))
     if a.no_gate:
         online.gate_probability = None
+    if a.no_second_look:
+        online.gate_second_look = False
     prior = load_prior(a.sim / "map_published.prior")
     datum = prior.datum
     if a.offset_known:
@@ -74,7 +81,8 @@ def main() -> None:
     est = OnlineEstimator(cfg, sensors, datum, online, prior=None if a.no_prior else prior)
     gt = read_trajectory(a.sim / "ground_truth.tum")
     window = outage_window_times(gt, man)
-    print(f"sensors {', '.join(sensors)}; offset known: {a.offset_known}; gate: {not a.no_gate}", flush=True)
+    print(f"sensors {', '.join(sensors)}; offset known: {a.offset_known}; gate: {not a.no_gate}; second look: "
+          f"{online.gate_second_look}", flush=True)
     t0 = time.perf_counter()
     t_log0, t_next = None, None
     for m in open_source(a.sim / "bag"):
@@ -94,7 +102,12 @@ def main() -> None:
                 print(f"  t {m.t - t_log0:5.0f} s  map offset {o['offset_m'][0]:+.2f}, {o['offset_m'][1]:+.2f} m, "
                       f"{o['rotation_deg']:+.2f} deg (true {tr['offset_m'][0]:+.2f}, {tr['offset_m'][1]:+.2f} m, "
                       f"{tr['rotation_deg']:+.2f} deg: {err:.2f} m off)", flush=True)
-    e = errors(est.trajectory(), gt, window)
+    traj = est.trajectory()
+    if a.traj_out is not None:
+        from graphloc.io.trajectory_files import write_trajectory
+
+        write_trajectory(traj, a.traj_out, fmt="tum")
+    e = errors(traj, gt, window)
     print(f"replayed in {time.perf_counter() - t0:.0f} s")
     for k in ("outage_horizontal_rmse_m", "outage_lateral_rmse_m", "outage_longitudinal_rmse_m", "outage_vertical_rmse_m",
               "pre_outage_60s_horizontal_rmse_m", "horizontal_rmse_m", "lateral_rmse_m", "vertical_rmse_m"):

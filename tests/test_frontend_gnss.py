@@ -80,3 +80,32 @@ def test_gating_rejects_the_nlos_jumps_only():
     # heading from the GNSS course: the odometry frame said east, the fixes say north
     assert np.abs(tr.positions[:, 0]).max() < 0.5
     assert abs(tr.positions[-1, 1] - tr.timestamps[-1]) < 0.5
+
+
+def test_online_refusals_get_one_second_look_against_the_smoothed_estimate():
+    """Fixes refused against a prediction 6 m off come back when the estimate is right, and the count of
+    refusals is withdrawn exactly; a keyframe gone from the window, or a fix still off, keeps its refusal."""
+    import gtsam
+
+    from graphloc.graph.pose_graph import PoseGraph
+
+    d = Datum(42.0, -71.0, 0.0)
+    fe = GnssFrontend(GnssConfig(), FrontendContext(datum=d))
+    pg = PoseGraph()
+    truth = [gtsam.Pose3(gtsam.Rot3(), gtsam.Point3(0.0, float(k), 0.0)) for k in range(10)]
+    for k in range(10):
+        pg.add_keyframe(float(k), truth[k].compose(gtsam.Pose3(gtsam.Rot3(), gtsam.Point3(6.0, 0.0, 0.0))))
+        lla = d.to_geodetic(0.0, float(k) + (8.0 if k == 9 else 0.0), 0.0)  # the last fix is 8 m off for real
+        fe.push(_fix(float(k), float(lla[0]), float(lla[1]), alt=0.0, cov=np.eye(3) * 0.25, i=k))
+        fe.on_keyframe(pg, k)
+    gone = fe.gate(pg, None, lambda k: None, 0.999, reason="gated_chi2_online", hold=True)
+    assert gone == 10 and fe.rejections["gated_chi2_online"] == 10 and fe.accepted == 0
+    # the smoothed estimate is right; keyframes 0 and 1 have left the window; fixes after t = 8 not yet due
+    back = fe.readmit(pg, lambda k: truth[k] if k >= 2 else None, None, 0.999, until=8.0)
+    assert back == 7 and fe.readmitted == 7 and fe.accepted == 7
+    assert fe.rejections["gated_chi2_online"] == 3  # 0 and 1 out of the window, 9 not looked at yet
+    assert all(pg.meta[f.factor].get("readmitted") for f in fe.attached())
+    # fix 9 (8 m off) fails its look; a second call looks at nobody twice
+    assert fe.readmit(pg, lambda k: truth[k], None, 0.999, until=100.0) == 0
+    assert fe.rejections["gated_chi2_online"] == 3 and fe.summary()["readmitted"] == 7
+    assert fe.readmit(pg, lambda k: truth[k], None, 0.999, until=100.0) == 0

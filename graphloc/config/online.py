@@ -54,6 +54,18 @@ class OnlineConfig(BaseModel):
         10.0, gt=0.0, description="when the online gate has refused every fix for this long (and at least 5), the "
         "estimate, not the fixes, is the likely outlier (a bad start, a smoother restart): the next fixes enter "
         "ungated (their robust kernel still applies) and the release is counted; None: never")
+    gate_second_look: bool = Field(
+        True, description="a fix the online gate refused is tested once more when half the lag has passed, against "
+        "the smoothed estimate (as the batch gates), and re-enters if it passes; the refusals that stand are counted")
+    silent_after_s: float = Field(
+        1.0, gt=0.0, description="/health: a sensor is silent (degraded) once its newest message is older than this "
+        "or 10 of its median intervals, whichever is longer, while the other sensors still arrive")
+    behind_after_s: float = Field(
+        1.0, gt=0.0, description="/health: the estimator is behind (degraded) when the oldest message waiting for it "
+        "was received longer ago than this, or LiDAR scans were shed in the last 10 s")
+    shutdown_drain_s: float = Field(
+        10.0, ge=0.0, description="on SIGTERM/SIGINT: wait up to this long for the estimator to answer what it was "
+        "sent, then write STATE/trajectory.tum and close the journal")
     prune_every: int = Field(50, ge=1, description="drop frontend history older than the window every N keyframes")
     estimator_nice: int = Field(
         5, ge=0, le=19, description="the estimator process runs this much nicer than the server: the server's "

@@ -46,6 +46,16 @@ class Rejections:
         if where and len(ex) < self.max_examples:
             ex.append(where)
 
+    def withdraw(self, reason: str, n: int = 1) -> None:
+        """Take back ``n`` counted rejections of ``reason``: the measurement was used after all (a fix the
+        online gate refused, then re-admitted against the smoothed estimate). Never below zero."""
+        left = self.counts.get(reason, 0) - n
+        if left > 0:
+            self.counts[reason] = left
+        else:
+            self.counts.pop(reason, None)
+            self.examples.pop(reason, None)
+
     def total(self) -> int:
         return int(sum(self.counts.values()))
 

@@ -29,13 +29,14 @@ __all__ = ["GnssFrontend"]
 
 
 class _Fix:
-    __slots__ = ("t", "enu", "cov", "origin", "latlon", "factor", "key_index", "lever")
+    __slots__ = ("t", "enu", "cov", "origin", "latlon", "factor", "key_index", "lever", "held")
 
     def __init__(self, t: float, enu: np.ndarray, cov: np.ndarray, origin: str, latlon: Optional[tuple[float, float]]):
         self.t, self.enu, self.cov, self.origin, self.latlon = t, enu, cov, origin, latlon
         self.factor: Optional[int] = None
         self.key_index: Optional[int] = None
         self.lever: Optional[np.ndarray] = None  # antenna in the keyframe's body frame, motion to the fix time included
+        self.held = None  # (factor, reason) of a fix the online gate refused, kept for its one second look
 
 
 class GnssFrontend(Frontend):
@@ -54,6 +55,7 @@ class GnssFrontend(Frontend):
         self.lever = np.asarray(cfg.lever_arm, dtype=np.float64)
         self.course_min_distance_m = cfg.course_min_distance_m
         self.vertical = cfg.vertical
+        self.readmitted = 0  # fixes the online gate refused and its second look took back (readmit)
 
     # -- input -------------------------------------------------------------------------------
 
@@ -262,13 +264,14 @@ class GnssFrontend(Frontend):
         return 3 if self.cfg.vertical == "full" else 2
 
     def gate(self, pg: PoseGraph, values: Optional[gtsam.Values], pose_cov: Callable[[int], Optional[np.ndarray]],
-             probability: float, since_factor: int = 0, reason: str = "gated_chi2") -> int:
+             probability: float, since_factor: int = 0, reason: str = "gated_chi2", hold: bool = False) -> int:
         """Remove attached fixes whose innovation fails the chi-square gate; how many went.
 
         The innovation is the antenna predicted by the estimate (``values``, or the graph's current
         values) minus the fix, with covariance the fix's plus the pose's position marginal
         (``pose_cov(k)``, 6x6 in GTSAM's rotation-first order, or None: the fix's alone). Only fixes
         whose factor index is at least ``since_factor`` are looked at (the daemon gates the new ones).
+        ``hold``: keep each refused fix's factor for one second look (:meth:`readmit`).
         """
         dof = self._gate_dof()
         thr = chi2_threshold(probability, dof)
@@ -286,12 +289,61 @@ class GnssFrontend(Frontend):
                 Rm = pose.rotation().matrix()
                 S = S + Rm @ P[3:, 3:] @ Rm.T
             if mahalanobis2(r, S, dof) > thr:
+                if hold:
+                    fx.held = (pg.graph.at(fx.factor), reason)
                 pg.remove(fx.factor)
                 fx.factor = None
                 self.rejections.add(reason, fx.origin)
                 self.accepted -= 1
                 gated += 1
         return gated
+
+    def summary(self) -> dict:
+        out = super().summary()
+        if self.readmitted:
+            out["readmitted"] = self.readmitted
+        return out
+
+    def readmit(self, pg: PoseGraph, pose_of: Callable[[int], Optional[gtsam.Pose3]],
+                pose_cov: Optional[np.ndarray], probability: float, until: float) -> int:
+        """The held fixes up to time ``until`` looked at once more, against the smoothed estimate; how many
+        came back.
+
+        Why: the daemon gates a fix against the prediction of the moment it arrives. In a street canyon
+        that prediction may be the one that is off (a drifted heading, a map offset not yet settled), and a
+        refusal kept for good then shuts out the very fixes that would correct it, which the batch, gating
+        against the smoothed estimate, keeps. A few seconds later the fix's keyframe has been smoothed by
+        the odometry and lines that came after it; the same chi-square test at the same probability is
+        run on that estimate (``pose_of(k)``; None: the keyframe left the window, the refusal stands).
+        A fix that passes re-enters with its original factor and its refusal is withdrawn from the count
+        (``gnss_readmitted`` counts it in the summary); one that fails stays refused. Each fix gets one look.
+        """
+        dof = self._gate_dof()
+        thr = chi2_threshold(probability, dof)
+        back = 0
+        for fx in self.fixes:
+            if fx.t > until:
+                break
+            if fx.held is None:
+                continue
+            factor, reason = fx.held
+            fx.held = None
+            pose = pose_of(fx.key_index)
+            if pose is None:
+                continue
+            r = pose.transformFrom(fx.lever) - fx.enu
+            S = fx.cov
+            if pose_cov is not None:
+                Rm = pose.rotation().matrix()
+                S = S + Rm @ pose_cov[3:, 3:] @ Rm.T
+            if mahalanobis2(r, S, dof) > thr:
+                continue
+            fx.factor = pg.add(factor, self.tag, t=fx.t, origin=fx.origin, readmitted=True)
+            self.rejections.withdraw(reason)
+            self.accepted += 1
+            self.readmitted += 1
+            back += 1
+        return back
 
     def after_optimise(self, pg: PoseGraph, values: gtsam.Values, covariances) -> bool:
         cov = (lambda k: covariances[k]) if covariances is not None else (lambda k: None)

@@ -203,5 +203,11 @@ def serve_app(app, log_level: str = "warning") -> None:
 
     daemon = app.state.daemon
     hard = 2 * daemon.online.max_message_bytes
+    from .events import uvicorn_log_config
+
+    extra = {}
+    cfg = uvicorn_log_config(daemon.settings.log_format)
+    if cfg is not None:
+        extra["log_config"] = cfg
     uvicorn.run(app, host=daemon.settings.host, port=daemon.settings.port, log_level=log_level, ws_max_size=hard,
-                ws="websockets-sansio", lifespan="on")
+                ws="websockets-sansio", lifespan="on", **extra)

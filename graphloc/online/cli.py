@@ -66,6 +66,8 @@ def serve_cmd(
         None, "--foxglove-port", help="also serve a Foxglove WebSocket view on this port (docs/foxglove.md)"),
     foxglove_host: str = typer.Option("127.0.0.1", "--foxglove-host",
                                       help="the Foxglove view's bind address; anything but loopback needs --token"),
+    log_format: str = typer.Option("text", "--log-format", help="the daemon's event log on stderr: text, or json "
+                                   "(one JSON object a line, with the message sequence numbers; uvicorn's too)"),
     mounts: Optional[Path] = typer.Option(
         None, "--mounts", help="a log recorded on this vehicle (rosbag/MCAP): the sensor mounts the config leaves "
         "open are read from its /tf_static, as `graphloc optimise` reads its log's; the resolved config is "
@@ -91,7 +93,7 @@ def serve_cmd(
                        prior=str(prior) if prior else None, map=str(map_dir) if map_dir else None,
                        state_dir=str(state_dir),
                        sensors=_sensor_list(sensors),
-                       foxglove_port=foxglove_port, foxglove_host=foxglove_host)
+                       foxglove_port=foxglove_port, foxglove_host=foxglove_host, log_format=log_format)
     try:
         s.check()  # the port's range, a token off loopback
         # the Daemon takes the state folder's lock here: a second daemon on one --state stops now, with the
@@ -99,11 +101,17 @@ def serve_cmd(
         web = create_app(s)
     except (LogReadError, ValueError, OSError) as exc:
         _fail(str(exc))
-    err.print(f"graphloc daemon on http://{host}:{port}/ (ws /ws), journal {state_dir}/, "
-              f"mode {'localization' if map_dir else 'mapping'}, pid {os.getpid()}")
+    events = web.state.daemon.events
     fox = web.state.daemon.foxglove
-    if fox is not None:
-        err.print(f"Foxglove view on ws://{foxglove_host}:{fox.port}/" + (" (token required)" if token else ""))
+    if log_format == "json":
+        events.emit("serving", url=f"http://{host}:{port}/", ws="/ws", journal=str(state_dir),
+                    mode="localization" if map_dir else "mapping", pid=os.getpid(),
+                    **({"foxglove": f"ws://{foxglove_host}:{fox.port}/"} if fox is not None else {}))
+    else:
+        err.print(f"graphloc daemon on http://{host}:{port}/ (ws /ws), journal {state_dir}/, "
+                  f"mode {'localization' if map_dir else 'mapping'}, pid {os.getpid()}")
+        if fox is not None:
+            err.print(f"Foxglove view on ws://{foxglove_host}:{fox.port}/" + (" (token required)" if token else ""))
     try:
         serve_app(web, log_level=log_level)
     except (LogReadError, ValueError) as exc:

@@ -200,6 +200,7 @@ class OnlineEstimator:
             self.pg.add(gtsam.PriorFactorPose3(X(i), P, noise.from_sigmas(sig)), "relocalization")
             self.pg.values.update(X(i), P)
         self._gate_new_fixes()
+        self._second_look()
         try:
             self.smoother.sync(self.pg)
         except RuntimeError as exc:  # IndeterminateSystem and friends: restart from the last estimate
@@ -303,6 +304,24 @@ class OnlineEstimator:
 
     # -- gating, restart, pruning ------------------------------------------------------------
 
+    def _second_look(self) -> None:
+        """Fixes the gate refused at least half the lag ago, tested again against the smoothed estimate
+        (GnssFrontend.readmit); their keyframes are still in the window, so a fix that passes can enter."""
+        anchor = self.builder.world_anchor()
+        if anchor is None or not self.online.gate_second_look or self.online.gate_probability is None \
+                or self._cov is None or not self.pg.times:
+            return
+        sm = self.smoother
+        est = sm.estimate()
+
+        def pose_of(k: int) -> Optional[gtsam.Pose3]:
+            return est.atPose3(X(k)) if sm.has(X(k)) else None
+
+        n = anchor.readmit(self.pg, pose_of, self._cov, self.online.gate_probability,
+                           until=self.pg.times[-1] - 0.5 * self.online.lag_s)
+        if n and self._gated_run[1]:
+            self._gated_run = [self.pg.times[-1], 0]  # fixes are entering again: no lock-out to release
+
     def _gate_new_fixes(self) -> None:
         """The new fixes against the predicted pose and the newest marginal: the batch gate's rule, causally."""
         anchor = self.builder.world_anchor()
@@ -325,7 +344,7 @@ class OnlineEstimator:
             return
         cov = self._cov
         gone = anchor.gate(self.pg, None, lambda k: cov, self.online.gate_probability, since_factor=since,
-                           reason="gated_chi2_online")
+                           reason="gated_chi2_online", hold=self.online.gate_second_look)
         if gone < len(new):
             self._gated_run = [t_new, 0]
         else:
@@ -371,7 +390,8 @@ class OnlineEstimator:
                 "messages": self.messages, "window_keys": len(self.smoother.window_keys()),
                 "smoother_updates": self.smoother.updates, "deferred_runs": dict(self.deferred_runs),
                 "keyframe_ms_p50": float(np.median(self.keyframe_s) * 1e3) if self.keyframe_s else None,
-                "stage_ms": self.stage_ms()}
+                "stage_ms": self.stage_ms(),
+                "datum": self.builder.ctx.datum.to_dict() if self.builder.ctx.datum is not None else None}
 
     def stage_ms(self) -> dict[str, dict[str, float]]:
         """Mean ms per call of each frontend's stages, and of the smoother's update (for /metrics)."""

@@ -34,8 +34,10 @@ from ..config.online import load_daemon_config
 from ..core.rejections import Rejections
 from ..frontend.registry import reads_kind
 from ..io.source import TimeOrderGuard
+from .events import EventLog
 from .gcstats import GcPauses
 from .journal import ACCEPTED, QUARANTINED, REJECTED, RELOCALIZED, Journal, StateLock
+from .liveness import LivenessRules, SensorClock, degraded_reasons
 from .metrics import LatencyStats, render_prometheus
 from .propagator import ImuPropagator
 from .protocol import FrameError, check_relocalization, decode, peek
@@ -65,6 +67,7 @@ class DaemonSettings:
     sensors: Optional[list[str]] = None  # None: the config's online.sensors
     foxglove_port: Optional[int] = None  # a Foxglove WebSocket view (foxglove_view.py); 0: a free port
     foxglove_host: str = "127.0.0.1"
+    log_format: str = "text"  # the daemon's event log on stderr: text, or one JSON object a line (events.py)
 
     def check(self) -> None:
         if isinstance(self.port, bool) or not isinstance(self.port, int) or not 1 <= self.port <= 65535:
@@ -82,6 +85,8 @@ class DaemonSettings:
                                  "--token or GRAPHLOC_TOKEN")
         if self.token is not None and len(self.token) < 16:
             raise ValueError("token must be at least 16 characters")
+        if self.log_format not in ("text", "json"):
+            raise ValueError(f"log format must be text or json, got {self.log_format!r}")
 
     def spec(self) -> dict[str, Any]:
         return {"config": self.config, "prior": self.prior, "map": self.map, "sensors": list(self.sensors) if self.sensors else None}
@@ -120,6 +125,11 @@ class Daemon:
             raise
 
     def _init_state(self, settings: DaemonSettings) -> None:
+        self.events = EventLog(settings.log_format)
+        self.clock = SensorClock()  # receipt times per kind: which sensor went silent (liveness.py)
+        o = self.online
+        self.liveness = LivenessRules(silent_min_s=o.silent_after_s, behind_s=o.behind_after_s)
+        self.degraded: list[str] = []
         self.journal = Journal(self.state_dir, self.online.fsync)
         self.quarantined: dict[int, str] = {}  # seq -> why: journaled messages every replay skips
         self.relocalizations = 0  # accepted (and journaled) by POST /relocalize, or replayed from the journal
@@ -194,6 +204,9 @@ class Daemon:
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._spawn_worker()
+        self.events.emit("started", state_dir=str(self.state_dir), last_seq=self.journal.last_seq,
+                         replaying=self.replay_left, sensors=",".join(self.sensors),
+                         mode="localization" if self.settings.map else "mapping", pid=os.getpid())
         self._tasks.append(asyncio.create_task(self._fsync_loop()))
         self._tasks.append(asyncio.create_task(self._watch_worker()))
         if self.foxglove is not None:
@@ -274,8 +287,14 @@ class Daemon:
             self.quarantined[seq] = why
             self.journal.append_control(QUARANTINED, seq, why.encode())
         self.rejections.add("quarantined", f"seq {seq}: {why}"[:200])
+        self.events.emit("quarantined", level="error", seq=seq, why=why[:200])
 
     async def stop(self) -> None:
+        """Graceful shutdown (SIGTERM or SIGINT through uvicorn, or the app's lifespan ending): let the estimator
+        finish what it was sent (up to ``online.shutdown_drain_s``), write the causal trajectory so far to
+        ``STATE/trajectory.tum``, flush and close the journal. A restart resumes from the journal as after a
+        kill -9; this only adds the drained results and the trajectory file."""
+        waiting = await self._drain(self.online.shutdown_drain_s)
         for t in self._tasks:
             t.cancel()
         if self._proc is not None and self._proc.is_alive():
@@ -283,11 +302,61 @@ class Daemon:
             self._proc.join(timeout=5)
             if self._proc.is_alive():
                 self._proc.terminate()
+        self._close_queues()
         if self.foxglove is not None:
             self.foxglove.stop()
+        written = None
+        try:
+            written = self._write_trajectory()
+        except OSError as exc:  # a full disk must not keep the journal from closing
+            self.events.emit("trajectory_not_written", level="error", why=str(exc))
         self.journal.close()
         self.gc.close()
+        self.events.emit("stopped", last_seq=self.journal.last_seq, unprocessed=waiting,
+                         trajectory=str(written) if written else None, poses=len(self.trajectory))
         self.lock.release()
+
+    def _close_queues(self) -> None:
+        """Close the worker's queues and drop them, so their semaphores are released before the process exits
+        (else multiprocessing's resource tracker prints a leak warning onto stderr, the event log's stream)."""
+        import gc
+
+        for q in (self._in_q, self._out_q):
+            if q is None:
+                continue
+            try:
+                if hasattr(q, "cancel_join_thread"):
+                    q.cancel_join_thread()  # the worker is gone: nothing in the feeder is worth waiting for
+                q.close()
+            except (OSError, ValueError):
+                pass
+        self._in_q = self._out_q = None
+        if self._reader is not None:
+            self._reader.join(timeout=2)
+        self._proc = None
+        gc.collect()
+
+    async def _drain(self, timeout_s: float) -> int:
+        """Wait until the estimator has answered every message sent to it, or ``timeout_s``; how many were left."""
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        while self.in_flight > 0 and self._proc is not None and self._proc.is_alive() and time.monotonic() < deadline:
+            await asyncio.sleep(0.02)
+        return int(self.in_flight)
+
+    def _datum_dict(self) -> Optional[dict]:
+        """The world's datum: the prior's or saved map's; else the estimator's (its first fix's)."""
+        return self.datum or (self.scene or {}).get("datum") or self.worker_status.get("datum")
+
+    def _write_trajectory(self) -> Optional[Path]:
+        """The published keyframe poses as ``STATE/trajectory.tum`` (with its datum sidecar), written whole."""
+        from ..geo import Datum
+        from ..io.trajectory_files import write_trajectory
+
+        d = self._datum_dict()
+        traj = self.trajectory.trajectory(Datum.from_dict(d) if d else None)
+        if not len(traj):
+            return None
+        return write_trajectory(traj, self.state_dir / "trajectory.tum")
 
     async def _fsync_loop(self) -> None:
         """Batch durability every 0.2 s, the fsync itself in a thread (it releases the GIL) so a slow disk
@@ -314,7 +383,27 @@ class Daemon:
                     self.state = "failed"
                     continue
                 self.rejections.add("estimator_process_restarted", f"exit code {self._proc.exitcode}")
+                self.events.emit("estimator_restarted", level="error", exit_code=self._proc.exitcode,
+                                 last_seq=self.journal.last_seq)
                 self._spawn_worker()
+            self._check_liveness()
+
+    def _oldest_pending(self) -> Optional[float]:
+        return next(iter(self.pending.values()))[0] if self.pending else None
+
+    def _check_liveness(self) -> list[str]:
+        """The degraded reasons now; a change is logged (``degraded`` with the reasons, ``recovered``)."""
+        reasons = degraded_reasons(self.clock, time.perf_counter(), self._oldest_pending(), self.liveness) \
+            if self.state == "ok" else []
+        was = {r.split(" for ")[0].split(":")[0] for r in self.degraded}
+        now = {r.split(" for ")[0].split(":")[0] for r in reasons}
+        if now != was:
+            if reasons:
+                self.events.emit("degraded", level="warning", reasons=reasons, last_seq=self.journal.last_seq)
+            else:
+                self.events.emit("recovered", last_seq=self.journal.last_seq)
+        self.degraded = reasons
+        return reasons
 
     # -- results from the estimator process (reader thread -> loop thread) -------------------
 
@@ -426,6 +515,8 @@ class Daemon:
     def _reject(self, client: _Client, seq: Optional[int], reason: str, detail: str = "", journal: bool = True,
                 field: Optional[str] = None) -> None:
         self.rejections.add(reason, f"seq {seq}: {detail}" if detail else f"seq {seq}")
+        self.events.emit("rejected", level="warning", key=f"rejected:{reason}", seq=seq, reason=reason,
+                         **({"detail": detail[:160]} if detail else {}), **({"field": field} if field else {}))
         if journal and seq is not None and seq == self.journal.last_seq + 1:
             self.journal.append(seq, REJECTED, f"{reason}: {detail}".encode())
         ack = {"type": "ack", "seq": seq, "status": "rejected", "reason": reason, "detail": detail}
@@ -463,10 +554,12 @@ class Daemon:
             self._reject(client, seq, reason, f"{fr.kind} t={t:.6f}")
             return
         if fr.kind == "lidar" and self.lidar_in_flight >= self.online.lidar_queue_max:
+            self.clock.shed(t_recv)
             self._reject(client, seq, "lidar_backlog_shed", f"{self.lidar_in_flight} scans waiting")
             return
         self.journal.append(seq, ACCEPTED, buf)
         self.accepted[fr.kind] = self.accepted.get(fr.kind, 0) + 1
+        self.clock.seen(fr.kind, t_recv)
         self._reply(client, {"type": "ack", "seq": seq, "status": "ok"})
         self.pending[seq] = (t_recv, fr.kind)
         if fr.kind == "lidar":
@@ -497,8 +590,12 @@ class Daemon:
     # -- views -------------------------------------------------------------------------------
 
     def health(self) -> dict[str, Any]:
+        """``status``: the lifecycle (starting, recovering, ok, failed, estimator_down), or ``degraded`` when ok
+        but a sensor went silent or the estimator fell behind, with the ``degraded_reasons`` (liveness.py)."""
         alive = self._proc is not None and self._proc.is_alive()
-        return {"status": self.state if alive or self.state == "failed" else "estimator_down",
+        status = self.state if alive or self.state == "failed" else "estimator_down"
+        reasons = self._check_liveness() if status == "ok" else []
+        return {"status": "degraded" if reasons else status, "degraded_reasons": reasons,
                 "estimator_alive": alive, "last_seq": self.journal.last_seq, "journal_records": self.journal.records,
                 "recovering_left": max(0, self.replay_left), "uptime_s": round(time.time() - self.started, 3),
                 "quarantined": len(self.quarantined), "relocalizations": self.relocalizations,
@@ -590,7 +687,7 @@ class Daemon:
         from ..io.trajectory_files import write_trajectory
         from ..run_outputs import RunFolder
 
-        d = self.datum or (self.scene or {}).get("datum")  # a prior's or map's; else the first fix's
+        d = self._datum_dict()
         datum = Datum.from_dict(d) if d else None  # Datum.to_dict() form
         traj = self.trajectory.trajectory(datum)
         if len(traj) < 2:
