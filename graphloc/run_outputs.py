@@ -28,7 +28,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from .eval.evaluate import ate_figures, ate_lines, public
+from .eval.evaluate import ate_figures, ate_lines, error_series, public
 from .eval.frames import express_in
 from .eval.report import factor_residuals, residual_rms_per_dof, write_report
 from .io.trajectory_files import write_trajectory
@@ -300,14 +300,16 @@ def _write_into(folder: RunFolder, result, traj: Trajectory, fig: Optional[dict[
         summary["ate_headline"] = fig["headline"]
         head = fig["_results"][fig["headline"]]
         label = dict(ate_lines(fig))
-        errors = (head.aligned.timestamps, head.errors, next(iter(label)).removesuffix(" RMSE"))
+        errors = (head.aligned.timestamps, error_series(head), next(iter(label)).removesuffix(" RMSE"))
     fixes = None
+    layers: dict[str, Any] = {}
     for fe in result.frontends.values():  # each frontend writes its own files (maps, cone map, matched lines)
         got = fe.export(result.graph, result.values, out, traj.datum)
         files.update(got.files)
         summary.update(got.summary)
         if got.report.get("fixes") is not None:
             fixes = got.report["fixes"]
+        layers.update({k: v for k, v in got.report.items() if k != "fixes" and v is not None})
     if mcap:  # after the frontends' exports: the map, matched lines and cones are read from them
         from .io.mcap_results import scene_from_run, write_results_mcap
 
@@ -331,5 +333,5 @@ def _write_into(folder: RunFolder, result, traj: Trajectory, fig: Optional[dict[
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     ref_track = _reference_for_route(traj, reference, fig) if reference is not None else None
     write_report(out / "report.html", summary, traj, res, buildings=buildings, fixes=fixes, reference=ref_track,
-                 errors=errors, ate_rows=ate_lines(fig) if fig is not None else None)
+                 errors=errors, ate_rows=ate_lines(fig) if fig is not None else None, layers=layers)
     return summary

@@ -26,7 +26,7 @@ from . import metrics as M
 from .frames import FrameRelation, relate
 from .overlap import crop, in_time_order, thin_common, time_overlap
 
-__all__ = ["ate_figures", "ate_lines", "evaluate", "evaluate_relations", "load_estimate", "overlap_lines", "public"]
+__all__ = ["ate_figures", "ate_lines", "error_series", "evaluate", "evaluate_relations", "load_estimate", "overlap_lines", "public"]
 
 _LABELS = {"absolute": "ATE absolute (no alignment)", "se3": "ATE SE3-aligned", "sim3": "ATE Sim3-aligned"}
 
@@ -68,6 +68,16 @@ def _error_parts(res: M.AteResult) -> dict[str, Any]:
         out["longitudinal"] = out["lateral"] = None
         out["heading_from"] = None
     return out
+
+
+def error_series(res: M.AteResult) -> dict[str, np.ndarray]:
+    """Per matched pose: the horizontal error, the signed vertical (estimate minus reference), and, along the
+    reference's heading, the signed longitudinal (+: ahead) and lateral (+: left) errors (NaN where the heading
+    is undefined: standing still). What report.html plots; ``_error_parts`` gives their statistics."""
+    d = res.aligned.positions - res.reference.positions
+    h, _ = _reference_heading(res.reference)
+    return {"horizontal": np.linalg.norm(d[:, :2], axis=1), "vertical": d[:, 2],
+            "longitudinal": np.einsum("ij,ij->i", d[:, :2], h), "lateral": d[:, 1] * h[:, 0] - d[:, 0] * h[:, 1]}
 
 
 def ate_figures(est: Trajectory, ref: Trajectory, max_dt: float = 0.01, extra_align: Optional[str] = None,

@@ -77,7 +77,7 @@ def loop_closure_figure(before_xy: np.ndarray, after_xy: np.ndarray, edges: Sequ
     """Before and after closing loops, side by side, with the closure edges (green: accepted, red: removed by
     the graph's gate) drawn between the keyframes they join at the closed poses: where a map was corrected and why."""
     plt = _pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5.5), sharex=True, sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(8.6, 4.3), sharex=True, sharey=True)  # a 900 px report page
     axes[0].plot(before_xy[:, 0], before_xy[:, 1], color="0.35", lw=1)
     axes[0].set_title("before loop closing", fontsize=10)
     axes[1].plot(after_xy[:, 0], after_xy[:, 1], color="tab:blue", lw=1)
@@ -88,7 +88,7 @@ def loop_closure_figure(before_xy: np.ndarray, after_xy: np.ndarray, edges: Sequ
         n_ok += ok
         n_bad += not ok
         axes[1].plot([xa, xb], [ya, yb], color="tab:green" if ok else "tab:red", lw=0.8 if ok else 1.2, alpha=0.8)
-    axes[1].set_title(f"after: {n_ok} closures accepted (green), {n_bad} removed by the gate (red)", fontsize=10)
+    axes[1].set_title(f"after: {n_ok} closures accepted (green),\n{n_bad} removed by the gate (red)", fontsize=9)
     for ax in axes:
         ax.set_aspect("equal", adjustable="box")  # shared axes allow only "box"
         ax.set_xlabel("x [m]")

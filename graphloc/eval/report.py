@@ -67,72 +67,30 @@ def residual_rms_per_dof(pg, values, residuals: Optional[dict[str, np.ndarray]] 
 
 
 def _png(fig) -> str:
+    from .report_figures import DPI
+
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
+    fig.savefig(buf, format="png", dpi=DPI)
     import matplotlib.pyplot as plt
 
     plt.close(fig)
     return base64.b64encode(buf.getvalue()).decode()
 
 
-def _route_figure(tracks: Sequence[tuple[str, np.ndarray]], buildings: Sequence[np.ndarray], fixes: Optional[np.ndarray]):
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 7))
-    for ring in buildings:
-        ax.fill(ring[:, 0], ring[:, 1], color="0.85", ec="0.55", lw=0.5)
-    if fixes is not None and len(fixes):
-        ax.scatter(fixes[:, 0], fixes[:, 1], s=4, c="tab:orange", label="GNSS fixes", zorder=2)
-    for label, xyz in tracks:
-        ax.plot(xyz[:, 0], xyz[:, 1], lw=1.3, label=label, zorder=3)
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("east [m]")
-    ax.set_ylabel("north [m]")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="best")
-    fig.tight_layout()
-    return fig
-
-
-def _error_figure(t: np.ndarray, err: np.ndarray, label: str = "position error"):
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 3))
-    ax.plot(t - t[0], err, lw=1)
-    ax.set_title(label, fontsize=9)
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("position error [m]")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    return fig
-
-
-def _residual_figure(res: dict[str, np.ndarray]):
-    import matplotlib.pyplot as plt
-
-    tags = [k for k in res if len(res[k]) > 1]
-    fig, axes = plt.subplots(1, max(1, len(tags)), figsize=(3.2 * max(1, len(tags)), 2.8), squeeze=False)
-    for ax, tag in zip(axes[0], tags):
-        ax.hist(res[tag], bins=40, color="tab:blue", alpha=0.8)
-        ax.set_title(f"{tag} (n={len(res[tag])})", fontsize=9)
-        ax.set_xlabel("whitened residual [sigma]", fontsize=8)
-    fig.tight_layout()
-    return fig
-
-
 def write_report(path: Path, summary: dict[str, Any], trajectory: Trajectory, residuals: dict[str, np.ndarray],
                  buildings: Sequence[np.ndarray] = (), fixes: Optional[np.ndarray] = None,
                  reference: Optional[tuple[str, np.ndarray]] = None,
-                 errors: Optional[tuple[np.ndarray, np.ndarray, str]] = None,
-                 ate_rows: Optional[Sequence[tuple[str, str]]] = None) -> Path:
-    """``reference``: (label, positions in the run's frame); ``errors``: (times, errors, which ATE they are);
-    ``ate_rows``: the labelled ATE figures, headline first (``graphloc.eval.evaluate.ate_lines``)."""
-    tracks = [("optimised", trajectory.positions)]
-    if reference is not None:
-        tracks.insert(0, reference)
+                 errors: Optional[tuple[np.ndarray, dict[str, np.ndarray], str]] = None,
+                 ate_rows: Optional[Sequence[tuple[str, str]]] = None, layers: Optional[dict[str, Any]] = None) -> Path:
+    """``reference``: (label, positions in the run's frame); ``errors``: (times, parts, which ATE they are), the
+    parts of ``graphloc.eval.evaluate.error_series``; ``ate_rows``: the labelled ATE figures, headline first
+    (``graphloc.eval.evaluate.ate_lines``); ``layers``: what the frontends' exports add to the route
+    (``fix_times``, ``fixes_refused``, ``matched_edges``)."""
+    from .report_figures import error_figure, gnss_outages, residual_figure, route_figure
+
+    layers = layers or {}
+    t = trajectory.timestamps
+    outages = gnss_outages(layers.get("fix_times"), float(t[0]), float(t[-1])) if len(t) else []
     parts = [f"<h1>graphloc optimise report</h1><p>{html.escape(str(summary.get('log', '')))}</p>"]
     parts.append("<h2>Summary</h2><table>")
     for key in ("n_keyframes", "n_poses", "final_position_enu", "scans_per_s", "sensors"):
@@ -147,11 +105,18 @@ def write_report(path: Path, summary: dict[str, Any], trajectory: Trajectory, re
         reason = (summary.get("ate") or {}).get("frames", {}).get("reason")
         if reason:
             parts.append(f"<p>{html.escape(reason)}</p>")
-    parts.append(f"<h2>Route</h2><img src='data:image/png;base64,{_png(_route_figure(tracks, buildings, fixes))}'/>")
+    loops = summary.get("loops") or {}
+    fig = route_figure(trajectory.positions, t, reference, buildings, fixes, layers.get("fixes_refused"), outages,
+                       loops.get("edges", []), layers.get("matched_edges"))
+    parts.append(f"<h2>Route</h2><img src='data:image/png;base64,{_png(fig)}'/>")
+    if outages:
+        parts.append("<p>GNSS outages (no fix for longer than 10 fix intervals, at least 5 s): "
+                     + ", ".join(f"{a - t[0]:.0f}-{b - t[0]:.0f} s" for a, b in outages) + "</p>")
     if errors is not None:
-        parts.append(f"<h2>Error along the route</h2><img src='data:image/png;base64,{_png(_error_figure(*errors))}'/>")
-    loops = summary.get("loops")
-    if loops and loops.get("before_xy"):
+        et, eparts, elabel = errors
+        fig = error_figure(et, eparts, elabel, outages)
+        parts.append(f"<h2>Error along the route</h2><img src='data:image/png;base64,{_png(fig)}'/>")
+    if loops.get("before_xy"):
         from .plots import loop_closure_figure
 
         parts.append("<h2>Loop closures</h2><table>")
@@ -165,7 +130,7 @@ def write_report(path: Path, summary: dict[str, Any], trajectory: Trajectory, re
         fig = loop_closure_figure(before, trajectory.positions[:, :2], loops.get("edges", []))
         parts.append(f"<img src='data:image/png;base64,{_png(fig)}'/>")
     if residuals:
-        parts.append(f"<h2>Residuals</h2><img src='data:image/png;base64,{_png(_residual_figure(residuals))}'/>")
+        parts.append(f"<h2>Residuals</h2><img src='data:image/png;base64,{_png(residual_figure(residuals))}'/>")
     parts.append("<h2>Rejected measurements</h2><table><tr><th>source</th><th>reason</th><th>count</th></tr>")
     n_rows = 0
     for source, reasons in summary.get("rejected", {}).items():
@@ -178,7 +143,9 @@ def write_report(path: Path, summary: dict[str, Any], trajectory: Trajectory, re
     for tag, n in sorted(summary.get("factors", {}).items()):
         parts.append(f"<tr><td>{html.escape(tag)}</td><td>{n}</td></tr>")
     parts.append("</table>")
-    style = "<style>body{font-family:sans-serif;max-width:900px;margin:auto}td,th{padding:2px 8px;text-align:left}</style>"
+    style = ("<style>body{font-family:sans-serif;max-width:900px;margin:auto;padding:0 8px}"
+             "td,th{padding:2px 8px;text-align:left;vertical-align:top}td{overflow-wrap:anywhere}"
+             "img{max-width:100%;height:auto}table{max-width:100%}</style>")
     path.write_text(f"<!doctype html><html><head><meta charset='utf-8'><title>graphloc report</title>{style}</head>"
                     f"<body>{''.join(parts)}</body></html>")
     return path

@@ -535,6 +535,9 @@ class BuildingLinesFrontend(Frontend):
         matched building's shift (``building_shifts.json``, :mod:`graphloc.lines.building_shifts`), which
         ``graphloc building-table`` pools over runs."""
         out = Export(summary={"building_offsets": self.offsets(values, pg)})
+        matched = self.matched_world_edges(values)
+        if len(matched):
+            out.report["matched_edges"] = matched
         if datum is not None:
             from ..lines.export import matched_lines_geojson
 
@@ -553,6 +556,15 @@ class BuildingLinesFrontend(Frontend):
             out.files["building_shifts_json"] = str(p)
             out.summary["buildings_with_shift"] = len(shifts["buildings"])
         return out
+
+    def matched_world_edges(self, values: gtsam.Values) -> np.ndarray:
+        """(K, 4) every prior edge some keyframe is matched to, once, moved into the world by its area's offset:
+        the facades the report draws on the route."""
+        idx = sorted({int(e) for kf in self.keyframes.values() if kf.matches is not None for e in kf.matches.edge})
+        if self.prior is None or not idx:
+            return np.zeros((0, 4))
+        ew, _ = self._edges_in_world(np.asarray(idx, np.int64), values)
+        return ew
 
     def stage_ms(self) -> dict[str, float]:
         return {k: 1e3 * v / max(1, self.n_timed["extract" if k in ("virtual_scan", "segments") else k])

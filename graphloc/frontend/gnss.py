@@ -378,13 +378,17 @@ class GnssFrontend(Frontend):
         return n
 
     def export(self, pg: PoseGraph, values: gtsam.Values, out_dir: Path, datum: Optional[Datum]) -> Export:
-        """The fixes for the report's map, and how far the estimate passes from them."""
+        """The fixes for the report's map (used, and refused by the gate), every accepted fix's time (the report
+        marks the stretches with none as GNSS outages), and how far the estimate passes from the fixes used."""
         fx = self.attached()
         if not fx:
             return Export()
         r = self.residuals(values)
+        refused = [f.enu for f in self.fixes if f.factor is None and f.key_index is not None]
         return Export(summary={"gnss_residual_horizontal_rms_m": float(np.sqrt(np.mean(np.sum(r[:, :2] ** 2, axis=1))))},
-                      report={"fixes": np.stack([f.enu for f in fx])})
+                      report={"fixes": np.stack([f.enu for f in fx]),
+                              "fixes_refused": np.stack(refused) if refused else None,
+                              "fix_times": np.array([f.t for f in self.fixes])})
 
     def residuals(self, values: gtsam.Values) -> np.ndarray:
         """Per attached fix: east, north, up residual (estimate - fix) in metres."""
