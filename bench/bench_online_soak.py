@@ -26,6 +26,10 @@ away 1 % of an interval in slices of milliseconds lands on the messages of that 
 tail (a 30-min run here: r = 0.97 between an interval's steal and its p99, which rose from 4.5 to 10.8 ms as
 steal went from 0.1 to 10 % and fell back with it). ``busy_pct`` near 100 means the machine had no idle
 time: other work ran beside the daemon, and its wall figures say as much about that work as about it.
+``cpu_probe_units_per_msg`` is the daemon's CPU per message divided by the probe's time: CPU time is not
+inflated by steal, but it is by what the guest is not told of (a busy host's shared caches and cores, clock
+changes), which slows the probe's identical work by as much; on this VM the probe moved 0.29-0.45 ms between
+runs an hour apart with nothing else running.
 ``--foxglove`` serves the Foxglove view with a client subscribed to every topic and adds the view's time per
 round and the estimator's snapshot cost: run with and without it to see what the view costs per message.
 """
@@ -345,6 +349,10 @@ def main() -> None:
                 for role, sec in used.items():
                     row[f"cpu_us_per_msg_{role}"] = 1e6 * sec / n_iv
                 row["cpu_us_per_msg_total"] = 1e6 * sum(used.values()) / n_iv
+                if row.get("probe_p50_ms"):
+                    # the same CPU time in units of the probe's identical work: the machine's own speed (host
+                    # contention the guest is not told of as steal, clock changes) taken out
+                    row["cpu_probe_units_per_msg"] = row["cpu_us_per_msg_total"] / (1e3 * row["probe_p50_ms"])
             now = cpu_ticks()
             if ticks and now:
                 total = sum(now[k] - ticks[k] for k in now) or 1
@@ -414,7 +422,7 @@ def _watch(port: int, stop: threading.Event, out: dict, timeout: float) -> None:
 def check_goals(steady: list[dict], summary: dict, warm_up_left_out: bool) -> dict:
     """Each goal with its figure and verdict; a goal with nothing to judge says so instead of passing."""
     out: dict = {"intervals_judged": len(steady), "first_interval_left_out_as_warm_up": warm_up_left_out}
-    for key in ("cpu_us_per_msg_total", "cpu_us_per_msg_server", "cpu_us_per_msg_estimator",
+    for key in ("cpu_us_per_msg_total", "cpu_us_per_msg_server", "cpu_us_per_msg_estimator", "cpu_probe_units_per_msg",
                 "rss_server_mb", "rss_estimator_mb"):
         if key in summary and len(steady) >= 2:
             sp = summary[key]["spread_pct"]
@@ -436,6 +444,7 @@ def table(rows: list[dict]) -> str:
     """The intervals as a Markdown table: what the goals read, and the machine's state beside it."""
     cols = [("wall_s", "wall s"), ("messages", "messages"), ("cpu_us_per_msg_server", "server CPU us/msg"),
             ("cpu_us_per_msg_estimator", "estimator CPU us/msg"), ("cpu_us_per_msg_total", "daemon CPU us/msg"),
+            ("probe_p50_ms", "probe ms"), ("cpu_probe_units_per_msg", "daemon CPU per msg in probes"),
             ("iv50_all_ms", "wall p50 ms"), ("iv99_all_ms", "wall p99 ms"), ("steal_pct", "steal %"),
             ("busy_pct", "busy %"), ("rss_server_mb", "server RSS MB"), ("rss_estimator_mb", "estimator RSS MB")]
     if any("foxglove_publish_ms_mean" in r for r in rows):

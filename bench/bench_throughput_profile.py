@@ -1,6 +1,7 @@
 """Where a fused batch run's wall time and memory go, phase by phase: the profile every throughput change is measured against.
 
     .venv/bin/python bench/bench_throughput_profile.py [--sim DIR] [--length 300] [--sensors lidar,odom,imu,gnss] [--kiss]
+        [--memory]
 
 1. A simulated drive (``graphloc simulate urban``, the bundled Bavarian extract, VLP-16 at 10 Hz,
    IMU, wheels, canyon GNSS), reused from ``--sim`` when the folder already holds one.
@@ -13,8 +14,11 @@
    the building / landmark work if any, LM, loop closing, and the outputs
    (``write_run_outputs``). cProfile inflates Python-heavy phases more than compiled ones, so the
    shares are of the profiled run; the plain run's wall time is the figure to compare.
-4. ``--kiss``: KISS-ICP's own CLI (``kiss_icp_pipeline --topic /points BAG``) on the same bag, its
-   wall time and peak memory (psutil, sampled every 50 ms), for the ratio the throughput goal names.
+4. ``--kiss``: ``graphloc optimise BAG`` as a command (the log streamed, as a user runs it) and KISS-ICP's own
+   CLI (``kiss_icp_pipeline --topic /points BAG``) on the same bag, each one's wall time and peak memory
+   (psutil, sampled every 50 ms), for the ratios the throughput goal names. The in-process run of step 3
+   holds the whole decoded log first, so its peak is not the command's.
+5. ``--memory``: a streamed run under tracemalloc, and the lines of code holding the most memory at its end.
 """
 
 from __future__ import annotations
@@ -82,11 +86,21 @@ def _cumulative(stats: pstats.Stats, fragment: str, name: str) -> tuple[float, i
 
 def kiss_cli(bag: Path) -> tuple[float, float]:
     exe = Path(sys.executable).with_name("kiss_icp_pipeline")
+    return _timed_command([str(exe), "--topic", "/points", str(bag)])
+
+
+def graphloc_cli(bag: Path) -> tuple[float, float]:
+    """``graphloc optimise BAG -o OUT`` as a user runs it (the log streamed, not read whole first)."""
+    exe = Path(sys.executable).with_name("graphloc")
+    return _timed_command([str(exe), "optimise", str(bag), "-o", "run"])
+
+
+def _timed_command(cmd: list[str]) -> tuple[float, float]:
+    """Wall time and peak resident memory (the process and its children, sampled every 50 ms) of a command."""
     out = Path(tempfile.mkdtemp())
     peak = [0.0]
     t = time.perf_counter()
-    p = subprocess.Popen([str(exe), "--topic", "/points", str(bag)], cwd=out, stdout=subprocess.DEVNULL,
-                         stderr=subprocess.DEVNULL)
+    p = subprocess.Popen(cmd, cwd=out, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     proc = psutil.Process(p.pid)
 
     def watch() -> None:
@@ -111,7 +125,9 @@ def main() -> None:
     ap.add_argument("--sim", type=Path, default=Path("/tmp/graphloc_throughput_300m"))
     ap.add_argument("--length", type=float, default=300.0)
     ap.add_argument("--sensors", default="lidar,odom,imu,gnss")
-    ap.add_argument("--kiss", action="store_true", help="also run KISS-ICP's own CLI on the bag")
+    ap.add_argument("--kiss", action="store_true", help="also run `graphloc optimise` and KISS-ICP's own CLI on "
+                    "the bag as commands (wall time, peak memory)")
+    ap.add_argument("--memory", action="store_true", help="also a streamed run under tracemalloc: what holds memory")
     a = ap.parse_args()
 
     from graphloc.config import GraphlocConfig
@@ -165,10 +181,37 @@ def main() -> None:
     print(f"  {'reading + decoding (separate pass above)':58s} {read_s:8.2f}")
     shutil.rmtree(out, ignore_errors=True)
 
+    if a.memory:
+        held_by(bag, sensors)
     if a.kiss:
+        gwall, gpeak = graphloc_cli(bag)
+        print(f"`graphloc optimise BAG` (streamed, as a user runs it): {gwall:.2f} s, peak {gpeak:.0f} MB", flush=True)
         wall, kpeak = kiss_cli(bag)
         print(f"KISS-ICP's own CLI on the same bag: {wall:.2f} s, peak {kpeak:.0f} MB; "
-              f"graphloc / KISS-ICP wall {total / wall:.2f}, memory {peak / max(kpeak, 1):.2f}")
+              f"graphloc / KISS-ICP wall {gwall / wall:.2f}, memory {gpeak / max(kpeak, 1):.2f} (the command's); "
+              f"this bench's in-process run (the log decoded whole first) {total / wall:.2f} / {peak / max(kpeak, 1):.2f}")
+
+
+def held_by(bag: Path, sensors: list[str], top: int = 12) -> None:
+    """Who holds the memory at the end of a streamed pipeline run (tracemalloc, by file and line; compiled
+    libraries' own allocations, KISS-ICP's voxel map among them, are not seen by it)."""
+    import tracemalloc
+
+    from graphloc.config import GraphlocConfig
+    from graphloc.io.source import open_source
+    from graphloc.pipeline import OfflinePipeline
+
+    tracemalloc.start(1)
+    res = OfflinePipeline(GraphlocConfig(), sensors).run(iter(open_source(bag)))
+    snap = tracemalloc.take_snapshot()
+    cur, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    print(f"Python allocations after a streamed run: {cur / 2 ** 20:.0f} MB held, {peak / 2 ** 20:.0f} MB at the peak; "
+          f"the largest holders:")
+    for st in snap.statistics("lineno")[:top]:
+        fr = st.traceback[0]
+        print(f"  {st.size / 2 ** 20:8.1f} MB  {st.count:8d} blocks  {fr.filename.split('site-packages/')[-1]}:{fr.lineno}")
+    del res
 
 
 if __name__ == "__main__":

@@ -137,3 +137,28 @@ def test_liveness_rules():
     got = degraded_reasons(c, 102.39, None, rules)
     assert got[-1].startswith("estimator behind: LiDAR scans shed 3.0 s ago")
     assert np.isclose(c.median_interval("odom"), 0.02)
+
+
+def test_event_log_thins_repeats_and_keeps_one_object_a_line():
+    import io
+
+    from graphloc.online.events import EventLog, JsonFormatter
+
+    buf = io.StringIO()
+    log = EventLog("json", stream=buf)
+    shown = [log.emit("rejected", key="rejected:seq_gap", seq=k, reason="seq_gap") for k in range(1, 1201)]
+    log.emit("stopped", last_seq=1200)
+    lines = [json.loads(x) for x in buf.getvalue().splitlines()]
+    # the first 5, then the 10th, 100th and 1000th; each with its running count
+    assert [e["seq"] for e in lines if e["event"] == "rejected"] == [1, 2, 3, 4, 5, 10, 100, 1000]
+    assert sum(shown) == 8 and lines[-1]["event"] == "stopped" and lines[-1]["last_seq"] == 1200
+    assert "n" not in lines[0] and lines[5]["n"] == 10 and lines[6]["n"] == 100
+    text = io.StringIO()
+    EventLog("text", stream=text).emit("degraded", level="warning", reasons=["sensor imu silent for 2.0 s"])
+    assert " WARNING degraded reasons=" in text.getvalue()
+    import logging
+
+    rec = logging.LogRecord("uvicorn.error", logging.INFO, __file__, 1, "Started server process [%d]", (42,), None)
+    assert json.loads(JsonFormatter().format(rec))["message"] == "Started server process [42]"
+    with pytest.raises(ValueError, match="text or json"):
+        EventLog("xml")
