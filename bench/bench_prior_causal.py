@@ -1,7 +1,7 @@
 """The daemon's estimator replayed in process, as fast as it runs: the causal accuracy of its chain, apart from latency.
 
     .venv/bin/python bench/bench_prior_causal.py [--sim DIR] [--sensors lidar,odom,imu,gnss] [--no-prior]
-        [--offset-known] [--no-gate] [--no-second-look] [--every 20] [--traj-out FILE]
+        [--offset-known] [--no-gate] [--second-look] [--every 20] [--traj-out FILE]
 
 The drive is bench_prior_live.py's (``graphloc simulate urban`` through the bundled Helsinki extract, 1.5 km,
 canyon GNSS, a 500 m GNSS outage to the log's end), read from ``--sim`` (default /tmp/graphloc_prior_live).
@@ -15,8 +15,8 @@ third of its time, and this bench can try what the daemon cannot be told from ou
   taken out and the offset held by a tight prior (``bench_prior_live.corrected_prior``): the floor the
   causal chain reaches when the map offset is not what limits it;
 * ``--no-gate``: the online chi-square gate on fixes off (``online.gate_probability: None``);
-* ``--no-second-look``: a fix the gate refused stays refused (``online.gate_second_look: false``; by
-  default it is tested once more against the smoothed estimate half the lag later).
+* ``--second-look``: a fix the gate refused is tested once more against the smoothed estimate half the
+  lag later (``online.gate_second_look: true``; off by default).
 
 Printed: horizontal / lateral / longitudinal / vertical errors in the outage and over the drive against the
 ground truth (bench_prior_live.errors: interpolated, no alignment), the map offset the smoother holds every
@@ -56,8 +56,8 @@ def main() -> None:
     ap.add_argument("--no-prior", action="store_true")
     ap.add_argument("--offset-known", action="store_true", help="oracle: the simulator's true map offset, held tight")
     ap.add_argument("--no-gate", action="store_true", help="online.gate_probability: None")
-    ap.add_argument("--no-second-look", action="store_true", help="online.gate_second_look: false (a refused fix "
-                    "stays refused)")
+    ap.add_argument("--second-look", action="store_true", help="online.gate_second_look: true (a refused fix is "
+                    "tested again against the smoothed estimate half the lag later)")
     ap.add_argument("--every", type=float, default=20.0, help="print the map offset every S seconds of log")
     ap.add_argument("--traj-out", type=Path, default=None, help="write the causal trajectory (TUM) here")
     a = ap.parse_args()
@@ -68,8 +68,8 @@ def main() -> None:
         cfg, online = load_daemon_config(config_with_log_mounts(cfg, online, a.sim / "bag", sensors, Path(state)))
     if a.no_gate:
         online.gate_probability = None
-    if a.no_second_look:
-        online.gate_second_look = False
+    if a.second_look:
+        online.gate_second_look = True
     prior = load_prior(a.sim / "map_published.prior")
     datum = prior.datum
     if a.offset_known:

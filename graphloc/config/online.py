@@ -55,8 +55,10 @@ class OnlineConfig(BaseModel):
         "estimate, not the fixes, is the likely outlier (a bad start, a smoother restart): the next fixes enter "
         "ungated (their robust kernel still applies) and the release is counted; None: never")
     gate_second_look: bool = Field(
-        True, description="a fix the online gate refused is tested once more when half the lag has passed, against "
-        "the smoothed estimate (as the batch gates), and re-enters if it passes; the refusals that stand are counted")
+        False, description="a fix the online gate refused is tested once more when half the lag has passed, against "
+        "the smoothed estimate (as the batch gates), and re-enters if it passes. Off: on the simulated Helsinki "
+        "drive it moved the causal outage error only from 4.10 to 4.01 m, and with the map offset known it let "
+        "biased canyon fixes back in and the track diverged (0.80 -> 31.4 m; bench/bench_prior_causal.py)")
     silent_after_s: float = Field(
         1.0, gt=0.0, description="/health: a sensor is silent (degraded) once its newest message is older than this "
         "or 10 of its median intervals, whichever is longer, while the other sensors still arrive")
