@@ -16,7 +16,8 @@
    recovered component against the true one. Printed: how many buildings and axes, Pearson correlation and
    RMS error for the ``relative`` frame (against the area offset: the own shift) and the ``world`` frame
    (the total shift), beside the RMS of the true components (the error of reporting no correction);
-   the same for buildings seen by two runs or more. Everything as JSON in ``--out``.
+   the same for buildings seen by two runs or more, and for the axes the table marks consistent (two runs or
+   more within 0.5 m of each other). Everything as JSON in ``--out``.
 """
 
 from __future__ import annotations
@@ -82,14 +83,15 @@ def true_shifts(drive: Path) -> dict[str, dict[str, np.ndarray]]:
     return out
 
 
-def compare(entries: list[dict[str, Any]], truth: dict, frame: str, key: str, min_runs: int = 1) -> dict[str, Any]:
+def compare(entries: list[dict[str, Any]], truth: dict, frame: str, key: str, min_runs: int = 1,
+            consistent: bool = False) -> dict[str, Any]:
     est, tru = [], []
     n_b = 0
     for e in entries:
         if e["runs"] < min_runs or e["osm_id"] not in truth:
             continue
         t = truth[e["osm_id"]][key]
-        axes = e[frame]["axes"]
+        axes = [a for a in e[frame]["axes"] if a.get("consistent") or not consistent]
         n_b += bool(axes)
         for a in axes:
             u = np.array([np.cos(np.radians(a["direction_deg"])), np.sin(np.radians(a["direction_deg"]))])
@@ -126,7 +128,7 @@ def main() -> None:
     for e in bad:
         print(f"failed: {e['name']}: {e['reason']}")
     table = json.loads(Path(res.files["building_corrections_geojson"]).read_text())
-    entries = [{"osm_id": f["properties"]["osm_id"], "runs": f["properties"]["runs"],
+    entries = [{"osm_id": f["properties"]["osm_id"], "runs": f["properties"]["runs"],  # the table as written
                 "relative": {"axes": f["properties"]["relative_axes"]}, "world": {"axes": f["properties"]["shift_axes"]}}
                for f in table["features"]]
     truth = true_shifts(args.root / "sim" / "drive0")
@@ -137,18 +139,19 @@ def main() -> None:
                               "files": {k: v for k, v in res.files.items()}}
     print(f"{len(entries)} buildings in the table from {args.drives} drives ({wall:.0f} s on Ray); by runs: "
           f"{result['buildings_by_runs']}")
-    print(f"{'frame':<9} {'runs':>5} {'bldg':>5} {'axes':>5} {'corr':>6} {'rmse m':>7} {'median m':>8} {'no-corr m':>9}")
+    print(f"{'frame':<9} {'runs':>10} {'bldg':>5} {'axes':>5} {'corr':>6} {'rmse m':>7} {'median m':>8} {'no-corr m':>9}")
     for frame, key in (("relative", "own"), ("world", "total")):
-        for mr in (1, 2):
-            c = compare(entries, truth, frame, key, mr)
-            result[f"{frame}_min_runs_{mr}"] = c
+        for mr, cons in ((1, False), (2, False), (2, True)):
+            c = compare(entries, truth, frame, key, mr, cons)
+            label = f">={mr}" + (" cons." if cons else "")
+            result[f"{frame}_min_runs_{mr}" + ("_consistent" if cons else "")] = c
             if "rmse_m" in c:
-                print(f"{frame:<9} {'>=' + str(mr):>5} {c['buildings']:>5} {c['axes']:>5} {c['correlation']:>6.3f} "
+                print(f"{frame:<9} {label:>10} {c['buildings']:>5} {c['axes']:>5} {c['correlation']:>6.3f} "
                       f"{c['rmse_m']:>7.3f} {c['median_abs_error_m']:>8.3f} {c['true_rms_m']:>9.3f}")
             else:
-                print(f"{frame:<9} {'>=' + str(mr):>5} {c['buildings']:>5} {c['axes']:>5}   (too few)")
+                print(f"{frame:<9} {label:>10} {c['buildings']:>5} {c['axes']:>5}   (too few)")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    args.out.write_text(json.dumps(result, indent=2, default=str) + "\n")
     print(f"wrote {args.out}")
 
 

@@ -295,6 +295,8 @@ def building_table_cmd(
     out: Path = typer.Option(..., "-o", "--out", help="folder for building_corrections.geojson and .csv"),
     min_share: float = typer.Option(0.1, "--min-share", help="an axis counts as observed when this share of the "
                                     "observations constrains it"),
+    max_spread: float = typer.Option(0.5, "--max-spread", help="an axis is consistent when two runs or more agree "
+                                     "on it within this, m (default: the line factor's building sigma)"),
 ) -> None:
     """How far each building's outline is off, pooled over runs: a correction table for a mapper to review."""
     from .fleet.building_table import BuildingTableError, prior_for_table, write_correction_table
@@ -302,12 +304,13 @@ def building_table_cmd(
     if not 0.0 < min_share <= 0.5:
         _fail(f"--min-share must be in (0, 0.5], got {min_share}")
     try:
-        res = write_correction_table(out, runs, prior_for_table(prior), min_share)
+        res = write_correction_table(out, runs, prior_for_table(prior), min_share, max_spread)
     except (BuildingTableError, OSError, ValueError) as exc:  # LogReadError is a ValueError
         _fail(str(exc))
     seen2 = sum(1 for e in res["entries"] if e["runs"] >= 2)
-    console.print(f"{len(res['entries'])} buildings from {res['runs']} runs ({seen2} seen by two or more); "
-                  f"{res['geojson']}, {res['csv']}", highlight=False)
+    cons = sum(1 for e in res["entries"] if any(a["consistent"] for a in e["relative"]["axes"]))
+    console.print(f"{len(res['entries'])} buildings from {res['runs']} runs ({seen2} seen by two or more, {cons} "
+                  f"with a consistent axis); {res['geojson']}, {res['csv']}", highlight=False)
 
 
 @app.command("demo")

@@ -106,8 +106,10 @@ def test_the_table_pools_runs_with_spread_and_counts(tmp_path):
         for a in ax:
             u = np.array([np.cos(np.radians(a["direction_deg"])), np.sin(np.radians(a["direction_deg"]))])
             assert a["shift_m"] == pytest.approx(float(u @ t), abs=0.2)
-            assert 0.0 < a["spread_m"] < 0.3
+            assert 0.0 < a["spread_m"] < 0.3 and a["consistent"]  # 0.1 m noise per run: within 0.5 m
             assert a["runs"] == e["runs"]
+    noisy = pool_shifts(load_run_shifts(dirs), max_spread=0.01)
+    assert not any(a["consistent"] for e in noisy for a in e["relative"]["axes"])
 
     from test_lines_frontend import DATUM
 

@@ -12,7 +12,9 @@ building is not more right about it. Buildings are keyed by OSM id, so runs agai
 files of one area (tiles, a later ingest) pool together.
 
 ``building_corrections.geojson`` holds one Feature per building: its published outline (WGS84) with the
-shift, axes, spread and counts as properties; ``building_corrections.csv`` the same as rows.
+shift, axes, spread and counts as properties; ``building_corrections.csv`` the same as rows. An axis is
+``consistent`` when two runs or more agree on it within 0.5 m (the line factor's default building sigma):
+on five simulated Helsinki drives those axes are the ones to trust (bench/bench_building_table.py).
 """
 
 from __future__ import annotations
@@ -31,8 +33,8 @@ __all__ = ["BuildingTableError", "load_run_shifts", "pool_shifts", "correction_t
 
 FRAMES = ("world", "relative")
 CSV_COLUMNS = ("osm_id", "runs", "keyframes", "world_dx_m", "world_dy_m", "relative_dx_m", "relative_dy_m",
-               "axis1_deg", "axis1_shift_m", "axis1_spread_m", "axis1_runs",
-               "axis2_deg", "axis2_shift_m", "axis2_spread_m", "axis2_runs")
+               "axis1_deg", "axis1_shift_m", "axis1_spread_m", "axis1_runs", "axis1_consistent",
+               "axis2_deg", "axis2_shift_m", "axis2_spread_m", "axis2_runs", "axis2_consistent")
 
 
 class BuildingTableError(RuntimeError):
@@ -61,7 +63,11 @@ def load_run_shifts(paths: Iterable[Path]) -> list[dict[str, Any]]:
     return runs
 
 
-def _pool_frame(fits: Sequence[dict[str, Any]], min_share: float) -> dict[str, Any]:
+CONSISTENT_SPREAD_M = 0.5  # the line factor's default building_sigma: how far one outline is typically off
+
+
+def _pool_frame(fits: Sequence[dict[str, Any]], min_share: float,
+                max_spread: float = CONSISTENT_SPREAD_M) -> dict[str, Any]:
     N = [np.asarray(f["direction_share"], float) for f in fits]
     s = [np.asarray(f["shift_m"], float) for f in fits]
     D = sum(N) / len(N)
@@ -77,12 +83,17 @@ def _pool_frame(fits: Sequence[dict[str, Any]], min_share: float) -> dict[str, A
         if u[0] < 0 or (u[0] == 0 and u[1] < 0):
             u = -u  # one sign per axis, east-ish, so the direction reads the same in every table
         out_axes.append({"direction_deg": float(np.degrees(np.arctan2(u[1], u[0]))), "shift_m": float(u @ shift),
-                         "spread_m": spread, "runs": len(comp)})
+                         "spread_m": spread, "runs": len(comp),
+                         "consistent": spread is not None and spread <= max_spread})
     return {"shift_m": [float(v) for v in shift], "axes": out_axes}
 
 
-def pool_shifts(runs: Sequence[dict[str, Any]], min_share: float = 0.1) -> list[dict[str, Any]]:
-    """One entry per building any run saw, sorted by the number of runs (most first), then OSM id."""
+def pool_shifts(runs: Sequence[dict[str, Any]], min_share: float = 0.1,
+                max_spread: float = CONSISTENT_SPREAD_M) -> list[dict[str, Any]]:
+    """One entry per building any run saw, sorted by the number of runs (most first), then OSM id. An axis is
+    ``consistent`` when at least two runs observed it and their spread is at most ``max_spread``: a spread
+    larger than the error being measured says the runs do not agree on it (a wall matched to the wrong
+    outline in one run, a building seen from too few poses)."""
     by_id: dict[str, list[dict[str, Any]]] = {}
     for r in runs:
         for b in r.get("buildings", []):
@@ -91,7 +102,7 @@ def pool_shifts(runs: Sequence[dict[str, Any]], min_share: float = 0.1) -> list[
     for osm_id, rows in by_id.items():
         e = {"osm_id": osm_id, "runs": len(rows), "keyframes": int(sum(b["keyframes"] for b in rows))}
         for fr in FRAMES:
-            e[fr] = _pool_frame([b[fr] for b in rows], min_share)
+            e[fr] = _pool_frame([b[fr] for b in rows], min_share, max_spread)
         out.append(e)
     out.sort(key=lambda e: (-e["runs"], e["osm_id"]))
     return out
@@ -135,20 +146,20 @@ def _csv_row(e: dict[str, Any]) -> list[Any]:
         if j < len(axes):
             a = axes[j]
             row += [round(a["direction_deg"], 2), round(a["shift_m"], 4),
-                    "" if a["spread_m"] is None else round(a["spread_m"], 4), a["runs"]]
+                    "" if a["spread_m"] is None else round(a["spread_m"], 4), a["runs"], int(a["consistent"])]
         else:
-            row += ["", "", "", ""]
+            row += ["", "", "", "", ""]
     return [round(v, 4) if isinstance(v, float) else v for v in row]
 
 
-def write_correction_table(out_dir: Path, run_paths: Iterable[Path], prior, min_share: float = 0.1
-                           ) -> dict[str, Any]:
+def write_correction_table(out_dir: Path, run_paths: Iterable[Path], prior, min_share: float = 0.1,
+                           max_spread: float = CONSISTENT_SPREAD_M) -> dict[str, Any]:
     """Pool the runs and write ``building_corrections.geojson`` and ``.csv`` into ``out_dir``; returns the
     file paths, the entries and the run count."""
     from ..io.atomic import atomic_output
 
     runs = load_run_shifts(run_paths)
-    entries = pool_shifts(runs, min_share)
+    entries = pool_shifts(runs, min_share, max_spread)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     gj = out_dir / "building_corrections.geojson"
