@@ -9,11 +9,10 @@ import time
 
 import numpy as np
 import pytest
-from test_online_server import BAG, CFG, Daemon, _raw_exchange  # noqa: F401  (the subprocess daemon helpers)
+from test_online_server import BAG, CFG, Daemon, _raw_exchange, replay_until_a_third_acked
 
 from graphloc.io.source import open_source
 from graphloc.io.trajectory_files import read_trajectory
-from graphloc.online.client import DaemonClient
 from graphloc.online.journal import Journal
 from graphloc.online.liveness import LivenessRules, SensorClock, degraded_reasons
 from graphloc.online.protocol import encode
@@ -35,18 +34,8 @@ def test_sigterm_writes_the_trajectory_so_far_and_the_restart_loses_nothing(tmp_
     msgs = husky[:N]
     state = tmp_path / "state"
     d = Daemon(state, "--config", str(CFG), "--sensors", "odom,imu,gnss", "--log-format", "json").start()
-    client = DaemonClient(d.url, window=32, reconnect_timeout_s=90)
-    result = {}
-
-    def run():
-        result["r"] = asyncio.run(replay_messages(msgs, d.url, rate=0.0, client=client, drain_timeout_s=120))
-
-    th = threading.Thread(target=run)
-    th.start()
     try:
-        deadline = time.monotonic() + 60
-        while client.stats.acked < N // 3 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        client, th, result = replay_until_a_third_acked(msgs, d)
         d.proc.send_signal(signal.SIGTERM)
         code = d.proc.wait(timeout=60)
         acked_at_term = set(client.acked_seqs)

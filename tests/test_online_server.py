@@ -158,23 +158,30 @@ def test_http_needs_the_token_and_off_loopback_needs_one(daemon):
     assert r.returncode == 2 and "needs a token" in r.stderr
 
 
-def test_kill9_restart_loses_no_acknowledged_message(tmp_path, husky):
-    N = 3000
-    msgs = husky[:N]
-    d = Daemon(tmp_path / "state", "--config", str(CFG), "--sensors", "odom,imu,gnss").start()
+def replay_until_a_third_acked(msgs: list, d: Daemon) -> tuple[DaemonClient, threading.Thread, dict]:
+    """Stream ``msgs`` to ``d`` as fast as acknowledged, in a thread that survives the daemon's restarts; return
+    once a third are acknowledged (the moment a test stops the daemon). ``result["r"]``: the replay's result."""
     client = DaemonClient(d.url, window=32, reconnect_timeout_s=90)
-    acked_at_kill: set = set()
-    result = {}
+    result: dict = {}
 
     def run():
         result["r"] = asyncio.run(replay_messages(msgs, d.url, rate=0.0, client=client, drain_timeout_s=120))
 
     th = threading.Thread(target=run)
     th.start()
+    deadline = time.monotonic() + 60
+    while client.stats.acked < len(msgs) // 3 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return client, th, result
+
+
+def test_kill9_restart_loses_no_acknowledged_message(tmp_path, husky):
+    N = 3000
+    msgs = husky[:N]
+    d = Daemon(tmp_path / "state", "--config", str(CFG), "--sensors", "odom,imu,gnss").start()
+    acked_at_kill: set = set()
     try:
-        deadline = time.monotonic() + 60
-        while client.stats.acked < N // 3 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        client, th, result = replay_until_a_third_acked(msgs, d)
         d.kill9()
         acked_at_kill = set(client.acked_seqs)
         time.sleep(0.5)

@@ -152,24 +152,19 @@ def error_figure(t: np.ndarray, parts: dict[str, np.ndarray], label: str, outage
     fig, axes = plt.subplots(2 if along else 1, 1, figsize=(PAGE_IN, 5.2 if along else 2.8), sharex=True,
                              squeeze=False)
     t0 = float(t[0])
-    ax = axes[0, 0]
-    ax.plot(t - t0, parts["horizontal"], lw=1, color="tab:blue", label="horizontal")
-    ax.plot(t - t0, parts["vertical"], lw=1, color="tab:gray", label="vertical (signed)")
-    _shade(ax, t0, outages)
-    ax.axhline(0, color="k", lw=0.5)
-    ax.set_ylabel("error [m]")
-    ax.set_title(label, fontsize=9)
-    ax.legend(fontsize=7, loc="upper left")
-    ax.grid(alpha=0.3)
+    panels = [[("horizontal", "tab:blue", "horizontal"), ("vertical", "tab:gray", "vertical (signed)")]]
     if along:
-        ax = axes[1, 0]
-        ax.plot(t - t0, parts["lateral"], lw=1, color="tab:red", label="lateral (+: left of the reference)")
-        ax.plot(t - t0, parts["longitudinal"], lw=1, color="tab:green", label="longitudinal (+: ahead)")
+        panels.append([("lateral", "tab:red", "lateral (+: left of the reference)"),
+                       ("longitudinal", "tab:green", "longitudinal (+: ahead)")])
+    for ax, curves in zip(axes[:, 0], panels):
+        for key, colour, name in curves:
+            ax.plot(t - t0, parts[key], lw=1, color=colour, label=name)
         _shade(ax, t0, outages)
         ax.axhline(0, color="k", lw=0.5)
         ax.set_ylabel("error [m]")
         ax.legend(fontsize=7, loc="upper left")
         ax.grid(alpha=0.3)
+    axes[0, 0].set_title(label, fontsize=9)
     axes[-1, 0].set_xlabel("time [s]")
     fig.tight_layout()
     return fig

@@ -327,7 +327,8 @@ class Daemon:
             try:
                 if hasattr(q, "cancel_join_thread"):
                     q.cancel_join_thread()  # the worker is gone: nothing in the feeder is worth waiting for
-                q.close()
+                if hasattr(q, "close"):
+                    q.close()
             except (OSError, ValueError):
                 pass
         self._in_q = self._out_q = None
