@@ -33,6 +33,30 @@ def _positions(values: gtsam.Values, n: int) -> np.ndarray:
     return np.stack([values.atPose3(X(i)).translation() for i in range(n)])
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_set_of_place_recognition_candidates():
+    """map-closures seeds its RANSAC from std::random_device, so two calls on one estimate may propose different
+    candidates (docs/architecture.md). The comparisons here are between runs that differ in one injected candidate
+    or closure: every run in this module takes the candidates the first call proposed, so that one difference is
+    all that differs."""
+    import copy
+
+    import graphloc.loops.closer as closer
+
+    first = {}
+    real = closer.place_recognition
+
+    def once(scans, poses, *args, **kw):
+        key = (len(scans.points), np.asarray(poses).tobytes())  # one estimate of one log: its first answer
+        if key not in first:
+            first[key] = real(scans, poses, *args, **kw)
+        return copy.deepcopy(first[key])
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(closer, "place_recognition", once)
+        yield
+
+
 @pytest.fixture(scope="module")
 def aces(real_data):
     """The whole ACES log without loop closing: the estimate loops are closed on."""

@@ -45,11 +45,7 @@ def test_sigterm_writes_the_trajectory_so_far_and_the_restart_loses_nothing(tmp_
         th.join(timeout=150)
         assert not th.is_alive()
         r = result["r"]
-        for _ in range(50):
-            h = d.get("/health").json()
-            if h["estimator"]["messages"] == N:
-                break
-            time.sleep(0.1)
+        h = d.health_after(N)
     finally:
         d.stop()
     assert code in (0, -signal.SIGTERM)  # uvicorn re-raises the signal after its graceful stop, as systemd expects

@@ -64,6 +64,16 @@ class Daemon:
         h = {"Authorization": f"Bearer {self.token}"} if self.token else {}
         return httpx.get(f"http://127.0.0.1:{self.port}{path}", headers=h, timeout=10, **kw)
 
+    def health_after(self, n: int) -> dict:
+        """/health once the estimator has processed ``n`` messages (its counters follow its last result within a
+        moment), or the last answer after 5 s."""
+        for _ in range(50):
+            h = self.get("/health").json()
+            if h["estimator"]["messages"] == n:
+                break
+            time.sleep(0.1)
+        return h
+
     @property
     def url(self) -> str:
         return f"ws://127.0.0.1:{self.port}/ws"
@@ -190,11 +200,7 @@ def test_kill9_restart_loses_no_acknowledged_message(tmp_path, husky):
         assert not th.is_alive()
         r = result["r"]
         assert r.drained and r.stats.reconnects >= 1 and r.stats.resent >= 1
-        for _ in range(50):  # the estimator's counters follow its last result within a moment
-            h = d.get("/health").json()
-            if h["estimator"]["messages"] == N:
-                break
-            time.sleep(0.1)
+        h = d.health_after(N)
     finally:
         d.stop()
     assert len(acked_at_kill) >= N // 3
