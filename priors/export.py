@@ -19,8 +19,9 @@ from .prior_file import PriorData, PriorWriteError
 __all__ = ["to_wgs84", "prior_geojson", "write_geojson"]
 
 
-def to_wgs84(data: PriorData) -> np.ndarray:
-    """Footprints as shapely geometries in (lon, lat) degrees, single parts unwrapped to Polygon."""
+def to_wgs84(data: PriorData, unwrap_single: bool = True) -> np.ndarray:
+    """Footprints as shapely geometries in (lon, lat) degrees, single parts unwrapped to Polygon (unless
+    ``unwrap_single`` is False: every footprint stays the MultiPolygon the prior stores)."""
     dat = data.datum
 
     def enu_to_lonlat(xy: np.ndarray) -> np.ndarray:
@@ -28,6 +29,8 @@ def to_wgs84(data: PriorData) -> np.ndarray:
         return np.stack([llh[:, 1], llh[:, 0]], axis=1)
 
     geoms = shapely.transform(data.polygons, enu_to_lonlat)
+    if not unwrap_single:
+        return geoms
     single = shapely.get_num_geometries(geoms) == 1
     geoms = geoms.copy()
     geoms[single] = shapely.get_geometry(geoms[single], 0)

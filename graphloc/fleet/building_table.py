@@ -108,27 +108,21 @@ def pool_shifts(runs: Sequence[dict[str, Any]], min_share: float = 0.1,
     return out
 
 
-def _ring(coords: np.ndarray, datum) -> list[list[float]]:
-    c = np.asarray(coords)[:, :2]
-    g = datum.to_geodetic(c[:, 0], c[:, 1], np.zeros(len(c)))
-    return [[round(float(lo), 9), round(float(la), 9)] for la, lo in zip(g[:, 0], g[:, 1])]
-
-
-def _geometry(poly, datum) -> dict[str, Any]:
-    polys = list(poly.geoms) if poly.geom_type == "MultiPolygon" else [poly]
-    parts = [[_ring(p.exterior.coords, datum)] + [_ring(r.coords, datum) for r in p.interiors] for p in polys]
-    return {"type": "MultiPolygon", "coordinates": parts}
-
-
 def correction_table_geojson(entries: Sequence[dict[str, Any]], prior, n_runs: int) -> dict[str, Any]:
     """FeatureCollection (WGS84): each building's published outline from ``prior`` with its pooled shift.
     A building the prior does not hold (another area's run) keeps its row with no geometry."""
+    import shapely
+
+    from priors.export import to_wgs84
+
     data = prior.data
     row_of = {f"{t}/{int(i)}": k for k, (t, i) in enumerate(zip(data.osm_type, data.osm_id))}
+    rows = [row_of.get(e["osm_id"]) for e in entries]
+    shown = [k for k in rows if k is not None]
+    geo = dict(zip(shown, shapely.to_geojson(to_wgs84(data, unwrap_single=False)[shown]))) if shown else {}
     feats = []
-    for e in entries:
-        k = row_of.get(e["osm_id"])
-        geom = _geometry(data.polygons[k], data.datum) if k is not None else None
+    for e, k in zip(entries, rows):
+        geom = json.loads(geo[k]) if k is not None else None
         props = {"osm_id": e["osm_id"], "runs": e["runs"], "keyframes": e["keyframes"],
                  "shift_m": e["world"]["shift_m"], "shift_axes": e["world"]["axes"],
                  "relative_shift_m": e["relative"]["shift_m"], "relative_axes": e["relative"]["axes"],

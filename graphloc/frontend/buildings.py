@@ -538,16 +538,17 @@ class BuildingLinesFrontend(Frontend):
         matched = self.matched_world_edges(values)
         if len(matched):
             out.report["matched_edges"] = matched
-        if datum is not None:
-            from ..lines.export import matched_lines_geojson
+        from ..lines.export import matched_lines_geojson, matched_segments
 
+        rows = matched_segments(self, values)  # one walk over the matches for both files
+        if datum is not None:
             p = Path(out_dir) / "building_matches.geojson"
-            p.write_text(json.dumps(matched_lines_geojson(self, values, datum)))
+            p.write_text(json.dumps(matched_lines_geojson(self, values, datum, rows)))
             out.files["building_matches_geojson"] = str(p)
         if self.prior is not None:
             from ..lines.building_shifts import run_building_shifts
 
-            shifts = run_building_shifts(self, values)
+            shifts = run_building_shifts(self, values, rows=rows)
             shifts["prior"] = {"source": str(self.prior.data.provenance.get("source", "")),
                                "datum": self.prior.datum.to_dict()}
             shifts["offsets"] = out.summary["building_offsets"]

@@ -109,13 +109,14 @@ def _normals(edges: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
-def run_building_shifts(frontend, values, *, min_share: float = 0.1, min_obs: int = 3) -> dict[str, Any]:
+def run_building_shifts(frontend, values, *, min_share: float = 0.1, min_obs: int = 3, rows=None) -> dict[str, Any]:
     """Every matched building's shift in this run (``frontend``: a BuildingLinesFrontend after its last
-    round), in both frames, keyed by the prior's building row and OSM id."""
+    round), in both frames, keyed by the prior's building row and OSM id. ``rows``: the frontend's
+    :func:`graphloc.lines.export.matched_segments`, when the caller already walked them."""
     from .export import matched_segments
 
     prior = frontend.prior
-    rows = matched_segments(frontend, values)
+    rows = matched_segments(frontend, values) if rows is None else rows
     out: dict[str, Any] = {"format": FORMAT, "min_share": min_share, "min_observations": min_obs, "buildings": []}
     if prior is None or not rows:
         return out
@@ -124,7 +125,7 @@ def run_building_shifts(frontend, values, *, min_share: float = 0.1, min_obs: in
     seg_mid = np.array([s.mean(0) for _, s, _ in rows])
     e_rel = np.array([e.reshape(4) for _, _, e in rows])
     e_pub = prior.edges[edge]
-    n_pub, n_rel = _normals(e_pub), _normals(e_rel)
+    n_pub, n_rel = prior.normals[edge], _normals(e_rel)  # the published edges' own, and the moved edges'
     d_world = np.einsum("ij,ij->i", seg_mid - e_pub[:, :2], n_pub)
     d_rel = np.einsum("ij,ij->i", seg_mid - e_rel[:, :2], n_rel)
     data = prior.data

@@ -40,8 +40,9 @@ def matched_segments(frontend, values: gtsam.Values) -> list[tuple[dict[str, Any
     return out
 
 
-def matched_lines_geojson(frontend, values: gtsam.Values, datum: Datum) -> dict[str, Any]:
-    """FeatureCollection of every keyframe's current matches (``frontend``: a BuildingLinesFrontend)."""
+def matched_lines_geojson(frontend, values: gtsam.Values, datum: Datum, rows=None) -> dict[str, Any]:
+    """FeatureCollection of every keyframe's current matches (``frontend``: a BuildingLinesFrontend; ``rows``:
+    its :func:`matched_segments` when the caller already has them)."""
     feats: list[dict] = []
 
     def lonlat(xy: np.ndarray) -> list[list[float]]:
@@ -49,7 +50,7 @@ def matched_lines_geojson(frontend, values: gtsam.Values, datum: Datum) -> dict[
         lat, lon = g[:, 0], g[:, 1]
         return [[float(a), float(b)] for a, b in zip(lon, lat)]
 
-    for props, seg, edge in matched_segments(frontend, values):
+    for props, seg, edge in (matched_segments(frontend, values) if rows is None else rows):
         feats.append({"type": "Feature", "geometry": {"type": "LineString", "coordinates": lonlat(seg)},
                       "properties": {**props, "kind": "scan_segment"}})
         feats.append({"type": "Feature", "geometry": {"type": "LineString", "coordinates": lonlat(edge)},
